@@ -1,0 +1,1 @@
+"""The ``puppet`` command line."""
