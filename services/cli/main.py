@@ -13,7 +13,10 @@ import logging
 import sys
 
 #: Modules that register subcommands, in help order.
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = (
+    "services.cli.record_cmd",
+    "services.cli.topic_cmd",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,161 @@
+"""``puppet topic list | echo TOPIC | hz TOPIC``: look at a running stack, like ``ros2 topic``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from collections import defaultdict
+
+import msgspec
+import zmq
+
+from protocol.codec import FrameDecoder
+from protocol.topics import TOPICS, UnknownTopic, spec
+from services.cli.stack import NoStack, find_stack, tool_name
+from services.runtime.bus import Bus, read_peers
+from services.runtime.paths import pid_alive
+
+
+def _bus(run: str | None, topics: list[str]) -> Bus:
+    return Bus(tool_name("topic"), find_stack(run), topics, publish=False, recv_hwm=100_000)
+
+
+def _wait(bus: Bus, seconds: float) -> list[tuple[str, bytes]]:
+    """Collect messages for ``seconds`` (refreshing peers)."""
+    out: list[tuple[str, bytes]] = []
+    end = time.monotonic() + seconds
+    while (left := end - time.monotonic()) > 0:
+        if bus.sub.poll(min(100, int(left * 1000) + 1), zmq.POLLIN):
+            out.extend(bus.recv_all())
+        bus.refresh_peers()
+    return out
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    run = find_stack(args.run)
+    topics = [t.name for t in TOPICS.values()]
+    bus = Bus(tool_name("topic"), run, topics, publish=False, recv_hwm=100_000)
+    try:
+        msgs = _wait(bus, args.seconds)
+    finally:
+        bus.close()
+    counts: dict[str, int] = defaultdict(int)
+    for t, _ in msgs:
+        counts[t] += 1
+    peers = [p.name for p in read_peers(run) if pid_alive(p.pid)]
+    print(f"stack {run.name}: {len(peers)} publishers ({', '.join(peers)})")
+    print(f"{'topic':<20} {'type':<18} {'nominal Hz':>10} {'measured Hz':>12}  recorded")
+    for t in TOPICS.values():
+        hz = counts.get(t.name, 0) / args.seconds
+        if args.active and not hz:
+            continue
+        kind = t.frame.__struct_config__.tag
+        print(f"{t.name:<20} {kind:<18} {t.rate_hz:>10g} {hz:>12.1f}  {'yes' if t.recorded else 'no'}")
+    return 0
+
+
+def cmd_echo(args: argparse.Namespace) -> int:
+    spec(args.topic)  # raises UnknownTopic with the list of topics
+    bus = _bus(args.run, [args.topic])
+    dec = FrameDecoder()
+    shown = 0
+    try:
+        while args.count <= 0 or shown < args.count:
+            if not bus.sub.poll(200, zmq.POLLIN):
+                bus.refresh_peers()
+                continue
+            for topic, payload in bus.recv_all():
+                frame = dec.decode(topic, payload)
+                if frame is None:
+                    continue
+                data = msgspec.to_builtins(frame)
+                if args.json:
+                    print(json.dumps(data), flush=True)
+                else:
+                    print(f"--- {topic}")
+                    for k, v in data.items():
+                        if isinstance(v, list) and len(v) > 12 and not args.full:
+                            shown_v = ", ".join(f"{x:.3f}" if isinstance(x, float) else str(x) for x in v[:12])
+                            v = f"[{shown_v}, ... ({len(v)} values)]"
+                        print(f"{k}: {v}")
+                    sys.stdout.flush()
+                shown += 1
+                if 0 < args.count <= shown:
+                    break
+    except KeyboardInterrupt:
+        pass
+    finally:
+        bus.close()
+    return 0
+
+
+def cmd_hz(args: argparse.Namespace) -> int:
+    spec(args.topic)
+    bus = _bus(args.run, [args.topic])
+    stamps: list[int] = []
+    reports = 0
+    try:
+        next_report = time.monotonic() + 1.0
+        while args.reports <= 0 or reports < args.reports:
+            if bus.sub.poll(50, zmq.POLLIN):
+                now = time.monotonic_ns()
+                stamps.extend(now for _ in bus.recv_all())
+                stamps = stamps[-args.window :]
+            if time.monotonic() >= next_report:
+                next_report += 1.0
+                bus.refresh_peers()
+                reports += 1
+                if len(stamps) < 2:
+                    print(f"{args.topic}: no new messages", flush=True)
+                    continue
+                gaps = [(b - a) / 1e9 for a, b in zip(stamps, stamps[1:])]
+                mean = statistics.fmean(gaps)
+                print(
+                    f"average rate: {1.0 / mean:.3f}\n"
+                    f"\tmin: {min(gaps):.3f}s max: {max(gaps):.3f}s "
+                    f"std dev: {statistics.pstdev(gaps):.5f}s window: {len(stamps)}",
+                    flush=True,
+                )
+    except KeyboardInterrupt:
+        pass
+    finally:
+        bus.close()
+    return 0
+
+
+def _guard(func):  # type: ignore[no-untyped-def]
+    def run(args: argparse.Namespace) -> int:
+        try:
+            return int(func(args))
+        except (NoStack, UnknownTopic) as exc:
+            msg = exc.args[0] if exc.args else str(exc)
+            print(f"puppet topic: error: {msg}", file=sys.stderr)
+            return 2
+
+    return run
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    """Add ``puppet topic``."""
+    p = sub.add_parser("topic", help="inspect topics of a running stack (list, echo, hz)")
+    tsub = p.add_subparsers(dest="topic_command", metavar="ACTION", required=True)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--run", help="stack name (default: the only running one)")
+    pl = tsub.add_parser("list", parents=[common], help="topics with nominal and measured rates")
+    pl.add_argument("--seconds", type=float, default=1.5, help="how long to measure")
+    pl.add_argument("--active", action="store_true", help="only topics with traffic")
+    pl.set_defaults(func=_guard(cmd_list))
+    pe = tsub.add_parser("echo", parents=[common], help="print frames of a topic")
+    pe.add_argument("topic")
+    pe.add_argument("-n", "--count", type=int, default=0, help="stop after N frames")
+    pe.add_argument("--json", action="store_true", help="one JSON object per line")
+    pe.add_argument("--full", action="store_true", help="print long arrays in full")
+    pe.set_defaults(func=_guard(cmd_echo))
+    ph = tsub.add_parser("hz", parents=[common], help="measure the publishing rate of a topic")
+    ph.add_argument("topic")
+    ph.add_argument("--window", type=int, default=300, help="messages in the rate window")
+    ph.add_argument("--reports", type=int, default=0, help="stop after N reports")
+    ph.set_defaults(func=_guard(cmd_hz))

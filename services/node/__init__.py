@@ -1,0 +1,1 @@
+"""Service process entry point."""

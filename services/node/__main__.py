@@ -1,0 +1,8 @@
+"""``python -m services.node SPEC.json`` runs one service (the supervisor starts them so)."""
+
+import sys
+
+from services.runtime.node import main
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Recorder: subscribes to every recorded topic and writes one recording file."""

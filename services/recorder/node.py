@@ -1,0 +1,90 @@
+"""The recorder service: every recorded topic of the topic table into one MCAP file.
+
+It keeps the exact bytes that arrived (after validating them: a frame that does not decode is
+counted and not written, so a recording always replays). The file is written in chunks that
+reach the disk at least every ``flush_interval_s``, so a recorder killed with SIGKILL leaves a
+file readable up to its last complete chunk.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import msgspec
+
+from protocol import frames as f
+from protocol.recording import RecordingWriter
+from protocol.topics import TOPICS, with_namespace
+from services.runtime.node import Declaration, Node
+
+log = logging.getLogger("services.recorder")
+
+
+class RecorderConfig(msgspec.Struct, forbid_unknown_fields=True):
+    """``[services.<name>.config]`` of a recorder."""
+
+    output: str = "recordings/{launch}-{time}.mcap"
+    topics: list[str] = []  # empty: every topic the table marks as recorded
+    namespaces: list[str] = [""]  # record these namespaces too (e.g. ["", "p2"])
+    flush_interval_s: float = 0.5
+
+
+def recorded_topics(config: RecorderConfig) -> list[str]:
+    """The exact topic names the recorder subscribes to."""
+    bases = config.topics or [t.name for t in TOPICS.values() if t.recorded]
+    return [with_namespace(ns, b) for ns in config.namespaces for b in bases]
+
+
+def output_path(template: str, launch: str) -> Path:
+    """Expand ``{time}`` and ``{launch}`` in the output template."""
+    return Path(template.format(time=time.strftime("%Y%m%d-%H%M%S"), launch=launch or "puppet"))
+
+
+class RecorderNode(Node):
+    """Writes every frame it receives, as received."""
+
+    Config = RecorderConfig
+
+    def __init__(self, name: str, config: RecorderConfig, launch_text: str = "") -> None:
+        super().__init__(name, config, launch_text)
+        self.path = output_path(config.output, self.run_name or name)
+        self.writer: RecordingWriter | None = None
+
+    def start(self, now_ns: int) -> None:
+        self.path = output_path(self.config.output, self.run_name or self.name)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        meta = {"recorder": self.name}
+        if self.launch_text:
+            meta["launch"] = self.launch_text
+        self.writer = RecordingWriter(self.path, meta, flush_interval_s=self.config.flush_interval_s)
+        log.info("recording to %s", self.path)
+
+    @classmethod
+    def declare(cls, config: Any) -> Declaration:
+        return Declaration(
+            inputs={t: "all" for t in recorded_topics(config)},
+            raw_inputs=True,
+            recv_hwm=100_000,
+            tick_hz=2.0,  # lets the writer push out a chunk on time even when traffic is low
+        )
+
+    def on_raw(self, topic: str, payload: bytes, frame: f.Frame, now_ns: int) -> None:
+        assert self.writer is not None
+        self.writer.write(topic, payload, log_time_ns=now_ns, publish_time_ns=frame.t_ns, sequence=frame.seq)
+
+    def on_tick(self, now_ns: int) -> None:
+        flush = getattr(self.writer, "flush", None) if self.writer is not None else None
+        if flush is not None:
+            flush()
+
+    def status(self) -> str:
+        return "recording"
+
+    def close(self, now_ns: int) -> None:
+        if self.writer is None:
+            return
+        self.writer.close()
+        log.info("wrote %s (%d messages)", self.path, self.writer.messages_written)

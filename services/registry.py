@@ -1,0 +1,25 @@
+"""Service types by name, as launch files refer to them (``type = "replay"``).
+
+Values are ``module:Class`` strings so the supervisor can look a type up without importing
+every service's dependencies.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+NODE_TYPES: dict[str, str] = {
+    "replay": "services.replay.node:ReplayNode",
+    "recorder": "services.recorder.node:RecorderNode",
+}
+
+
+def node_class(type_name: str) -> type:
+    """The Node subclass registered as ``type_name``; ValueError listing known types."""
+    try:
+        target = NODE_TYPES[type_name]
+    except KeyError:
+        known = ", ".join(sorted(NODE_TYPES))
+        raise ValueError(f"unknown service type {type_name!r}; known types: {known}") from None
+    module, _, cls = target.partition(":")
+    return getattr(importlib.import_module(module), cls)

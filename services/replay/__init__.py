@@ -1,0 +1,1 @@
+"""Replay: publishes a recording in place of capture."""

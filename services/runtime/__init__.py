@@ -1,0 +1,1 @@
+"""The shared service runtime: bus, node loop, rate keeping, heartbeat, config, logging."""

@@ -1,0 +1,368 @@
+"""The node: one service process's loop around a pure ``step``.
+
+A service subclasses :class:`Node`. It declares its ``Config`` struct and its topics, and
+implements any of ``start``, ``on_frame``, ``on_raw``, ``on_tick`` and ``close``, each returning
+the frames to publish as ``(topic, frame)`` pairs (or ``(topic, bytes)`` for pre-encoded
+payloads). The node itself never touches sockets or clocks: the runner passes ``now_ns`` in, so
+tests drive a node directly with made-up times and recorded frames.
+
+:func:`run_node` is the wiring: bus, signal handling, latest-value input draining, the rate
+keeper, the 1 Hz heartbeat, log forwarding, and a ``close()`` that always runs.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import signal
+import statistics
+import sys
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar, Literal
+
+import msgspec
+
+from protocol import frames as f
+from protocol.codec import FrameDecoder
+from protocol.version import PROTOCOL_VERSION
+from services.runtime.bus import Bus
+from services.runtime.config import NodeSpec, validate_config
+from services.runtime.logsetup import setup_logging
+from services.runtime.rate import RateKeeper
+
+log = logging.getLogger("services.node")
+
+InputPolicy = Literal["latest", "all"]
+Output = tuple[str, f.Frame | bytes]
+Outputs = Iterable[Output] | None
+
+
+class EmptyConfig(msgspec.Struct, forbid_unknown_fields=True):
+    """For services without options."""
+
+
+@dataclass
+class Declaration:
+    """What a node subscribes to and publishes (the supervisor reads it before starting)."""
+
+    inputs: dict[str, InputPolicy] = field(default_factory=dict)
+    outputs: list[str] = field(default_factory=list)
+    raw_inputs: bool = False  # deliver validated payload bytes to on_raw() instead of on_frame()
+    tick_hz: float = 0.0  # call on_tick() at this rate (0 = never)
+    recv_hwm: int = 1000
+    nodrop: bool = False  # publisher back-pressure instead of dropping (replay --max)
+
+
+class Node:
+    """Base class of every service. Subclasses set ``Config`` and override the hooks."""
+
+    Config: ClassVar[type[msgspec.Struct]] = EmptyConfig
+    #: The stack (launch) this node runs in; set by :func:`build_node` before ``start``.
+    run_name: str = ""
+
+    def __init__(self, name: str, config: Any, launch_text: str = "") -> None:
+        self.name = name
+        self.config = config
+        self.launch_text = launch_text
+        self.exit_code: int | None = None  # set to finish the service by itself
+
+    @classmethod
+    def declare(cls, config: Any) -> Declaration:
+        """Topics and loop settings for ``config`` (called before the process starts too)."""
+        return Declaration()
+
+    def start(self, now_ns: int) -> Outputs:
+        """Called once, after the subscribers the launch file expects have joined."""
+        return None
+
+    def on_frame(self, topic: str, frame: f.Frame, now_ns: int) -> Outputs:
+        """A validated input frame."""
+        return None
+
+    def on_raw(self, topic: str, payload: bytes, frame: f.Frame, now_ns: int) -> Outputs:
+        """An input payload as received, already validated as ``frame`` (only when
+        ``Declaration.raw_inputs``; recorders keep the exact bytes)."""
+        return None
+
+    def due_ns(self) -> int | None:
+        """Absolute monotonic time at which ``on_tick`` should run next, or None.
+
+        For nodes with their own schedule (replay at recorded times); combines with
+        ``tick_hz``.
+        """
+        return None
+
+    def on_tick(self, now_ns: int) -> Outputs:
+        """Periodic work at ``Declaration.tick_hz``."""
+        return None
+
+    def close(self, now_ns: int) -> Outputs:
+        """Always called when the service stops (signal, error or finish)."""
+        return None
+
+    def status(self) -> str:
+        """A one-word state for the heartbeat."""
+        return "running"
+
+
+def _set_parent_death_signal() -> None:
+    """Ask Linux to SIGTERM us if the supervisor dies, so a killed supervisor leaves no orphans."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        pr_set_pdeathsig = 1
+        libc.prctl(pr_set_pdeathsig, signal.SIGTERM, 0, 0, 0)
+    except OSError:
+        pass
+
+
+class _Stats:
+    """Per-second counters for the heartbeat."""
+
+    def __init__(self) -> None:
+        self.frames_in = 0
+        self.frames_out = 0
+        self.dropped = 0
+        self.out_window = 0
+        self.latencies_ms: list[float] = []
+
+    def latency(self, now_ns: int, frame: f.Frame) -> None:
+        if frame.src_t_ns and len(self.latencies_ms) < 10000:
+            self.latencies_ms.append((now_ns - frame.src_t_ns) / 1e6)
+
+
+def iter_outputs(outs: Outputs) -> Iterator[Output]:
+    """Normalise a hook's return value."""
+    if outs:
+        yield from outs
+
+
+class Runner:
+    """Runs one node on the bus until it finishes or is told to stop."""
+
+    def __init__(self, node: Node, spec: NodeSpec, bus: Bus | None = None) -> None:
+        self.node = node
+        self.spec = spec
+        self.decl = node.declare(node.config)
+        run_dir = Path(spec.run_dir) if spec.run_dir else None
+        self.bus = bus or Bus(
+            spec.name,
+            run_dir,
+            self.decl.inputs.keys(),
+            transport=spec.transport,
+            host=spec.host,
+            port=spec.port,
+            static_peers=spec.static_peers,
+            recv_hwm=self.decl.recv_hwm,
+            nodrop=self.decl.nodrop,
+        )
+        self.decoder = FrameDecoder(logging.getLogger(f"{spec.name}.decode"))
+        self.stop_requested = False
+        self.stats = _Stats()
+        self.hb_seq = 0
+        self.log_seq = 0
+        self.bridge: Any = None
+
+    def request_stop(self, *_: object) -> None:
+        self.stop_requested = True
+
+    # -- publishing ---------------------------------------------------------------------------
+
+    def publish(self, outs: Outputs, now_ns: int) -> None:
+        block = 2000 if self.decl.nodrop else 0
+        for topic, item in iter_outputs(outs):
+            if isinstance(item, (bytes, bytearray, memoryview)):
+                ok = self.bus.publish_raw(topic, bytes(item), block_ms=block)
+            else:
+                if item.t_ns == 0:
+                    item.t_ns = now_ns
+                self.stats.latency(now_ns, item)
+                ok = self.bus.publish(topic, item, block_ms=block)
+            if ok:
+                self.stats.frames_out += 1
+                self.stats.out_window += 1
+
+    def heartbeat(self, now_ns: int, lag_ms: float, window_s: float) -> None:
+        lat = self.stats.latencies_ms
+        hb = f.Heartbeat(
+            seq=self.hb_seq,
+            t_ns=now_ns,
+            service=self.spec.name,
+            pid=os.getpid(),
+            state=self.node.status(),
+            protocol_version=PROTOCOL_VERSION,
+            frames_in=self.stats.frames_in,
+            frames_out=self.stats.frames_out,
+            rejected=self.decoder.rejected,
+            dropped=self.stats.dropped,
+            loop_lag_ms=max(0.0, lag_ms),
+            rate_hz=self.stats.out_window / window_s if window_s > 0 else 0.0,
+            latency_ms=statistics.median(lat) if lat else -1.0,
+        )
+        self.hb_seq += 1
+        self.stats.out_window = 0
+        self.stats.latencies_ms = []
+        self.bus.publish("sys.heartbeat", hb)
+
+    def forward_logs(self, now_ns: int) -> None:
+        if self.bridge is None:
+            return
+        while self.bridge.pending:
+            level, msg = self.bridge.pending.popleft()
+            self.bus.publish(
+                "sys.log",
+                f.Log(seq=self.log_seq, t_ns=now_ns, service=self.spec.name, level=level, message=msg[:4000]),
+            )
+            self.log_seq += 1
+
+    # -- input --------------------------------------------------------------------------------
+
+    def handle_inputs(self, now_ns: int) -> None:
+        msgs = self.bus.recv_all()
+        if not msgs:
+            return
+        self.stats.frames_in += len(msgs)
+        latest_only = {t for t, p in self.decl.inputs.items() if p == "latest"}
+        if latest_only:
+            # Latest-value semantics: of several frames of one topic waiting, keep the newest.
+            newest: dict[str, int] = {}
+            for i, (t, _) in enumerate(msgs):
+                if t in latest_only:
+                    newest[t] = i
+            kept = [m for i, m in enumerate(msgs) if m[0] not in latest_only or newest[m[0]] == i]
+            self.stats.dropped += len(msgs) - len(kept)
+            msgs = kept
+        for topic, payload in msgs:
+            if not topic:
+                self.decoder.reject("malformed", "?", "message without [topic, payload] parts")
+                continue
+            frame = self.decoder.decode(topic, payload)
+            if frame is None:
+                continue
+            if frame.src_t_ns and not self.decl.outputs:
+                self.stats.latency(now_ns, frame)
+            if self.decl.raw_inputs:
+                self.publish(self.node.on_raw(topic, payload, frame, now_ns), now_ns)
+            else:
+                self.publish(self.node.on_frame(topic, frame, now_ns), now_ns)
+
+    # -- the loop -----------------------------------------------------------------------------
+
+    def run(self) -> int:
+        """The service loop; returns the process exit code."""
+        clock = time.monotonic_ns
+        expected = dict(self.spec.expect_subscribers)
+        code = 0
+        try:
+            if expected:
+                missing = self.bus.wait_for_subscribers(
+                    expected, self.spec.wait_subscribers_s, lambda: self.stop_requested
+                )
+                if missing:
+                    log.warning(
+                        "started without all expected subscribers (missing %s); "
+                        "their first frames may be lost",
+                        ", ".join(f"{t} x{n}" for t, n in sorted(missing.items())),
+                    )
+            now = clock()
+            self.publish(self.node.start(now), now)
+            hb_period = self.spec.heartbeat_s
+            hb = RateKeeper(1.0 / hb_period, now - int(hb_period * 1e9))  # first one at once
+            peers = RateKeeper(5.0, now)
+            tick = RateKeeper(self.decl.tick_hz, now) if self.decl.tick_hz > 0 else None
+            last_hb = now
+            poller_sockets = [self.bus.sub]
+            import zmq
+
+            poller = zmq.Poller()
+            for s in poller_sockets:
+                poller.register(s, zmq.POLLIN)
+            while not self.stop_requested and self.node.exit_code is None:
+                now = clock()
+                wait_ns = min(hb.remaining_ns(now), peers.remaining_ns(now))
+                if tick is not None:
+                    wait_ns = min(wait_ns, tick.remaining_ns(now))
+                node_due = self.node.due_ns()
+                if node_due is not None:
+                    wait_ns = min(wait_ns, node_due - now)
+                timeout_ms = max(0.0, wait_ns / 1e6)
+                if self.bus.inputs:
+                    poller.poll(timeout_ms)
+                elif timeout_ms > 0:
+                    time.sleep(timeout_ms / 1000.0)
+                now = clock()
+                self.handle_inputs(now)
+                node_due = self.node.due_ns()
+                if (tick is not None and tick.due(now)) or (node_due is not None and node_due <= now):
+                    self.publish(self.node.on_tick(now), now)
+                if peers.due(now):
+                    self.bus.refresh_peers()
+                    self.bus.poll_subscriptions()
+                if hb.due(now):
+                    lag = tick.reset_lag() if tick is not None else hb.reset_lag()
+                    self.heartbeat(now, lag, (now - last_hb) / 1e9)
+                    last_hb = now
+                    self.forward_logs(now)
+            if self.node.exit_code is not None:
+                code = self.node.exit_code
+        except Exception:
+            log.exception("service failed")
+            code = 1
+        finally:
+            now = clock()
+            try:
+                self.publish(self.node.close(now), now)
+            except Exception:
+                log.exception("close() failed")
+                code = code or 1
+            try:
+                self.heartbeat(now, 0.0, 1.0)
+                self.forward_logs(now)
+            except Exception:  # noqa: BLE001 - shutting down anyway
+                pass
+            self.bus.close()
+        return code
+
+
+def build_node(spec: NodeSpec) -> Node:
+    """Instantiate the node class for ``spec.type`` with its validated config."""
+    from services.registry import node_class
+
+    cls = node_class(spec.type)
+    config = validate_config(spec.name, cls.Config, spec.config)
+    node = cls(spec.name, config, spec.launch_text)
+    node.run_name = Path(spec.run_dir).name if spec.run_dir else ""
+    return node
+
+
+def run_node(spec: NodeSpec) -> int:
+    """Run a service process from its spec: logging, signals, loop, close."""
+    bridge = setup_logging(spec.name, spec.log_level)
+    if spec.supervisor_pid:
+        _set_parent_death_signal()
+        if os.getppid() != spec.supervisor_pid:
+            log.error("supervisor %d is gone before start; exiting", spec.supervisor_pid)
+            return 1
+    node = build_node(spec)
+    runner = Runner(node, spec)
+    runner.bridge = bridge
+    signal.signal(signal.SIGINT, runner.request_stop)
+    signal.signal(signal.SIGTERM, runner.request_stop)
+    return runner.run()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m services.node SPEC.json``: run one service from a spec file."""
+    args = sys.argv[1:] if argv is None else argv
+    if len(args) != 1:
+        print("usage: python -m services.node SPEC.json", file=sys.stderr)
+        return 2
+    spec = msgspec.json.decode(Path(args[0]).read_bytes(), type=NodeSpec)
+    try:
+        return run_node(spec)
+    except Exception as exc:  # config errors and the like: one clear line, distinct code
+        print(f"{spec.name}: error: {exc}", file=sys.stderr)
+        return 3

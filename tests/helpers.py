@@ -1,0 +1,39 @@
+"""Shared test helpers: short run dirs, bounded waiting, sample frames."""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from protocol import frames as f
+
+
+@contextmanager
+def short_run_dir() -> Iterator[Path]:
+    """A run directory short enough for ipc:// socket paths."""
+    d = Path(tempfile.mkdtemp(prefix="pp-", dir="/tmp"))
+    try:
+        yield d
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def wait_for(cond: Callable[[], object], timeout_s: float = 5.0, what: str = "condition") -> object:
+    """Poll ``cond`` until truthy; fail the test with ``what`` on timeout."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        v = cond()
+        if v:
+            return v
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(0.01)
+
+
+def skeleton(seq: int, t_ns: int = 0) -> f.Skeleton:
+    """A valid skeleton frame."""
+    return f.Skeleton(seq=seq, t_ns=t_ns, src_t_ns=t_ns, pos=[0.01 * i for i in range(45)], conf=[1.0] * 15)
