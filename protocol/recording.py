@@ -1,0 +1,1119 @@
+"""Recording files: MCAP with msgpack frames, crash-safe writing, truncation-tolerant reading.
+
+File layout (standard MCAP, readable by any MCAP tool, e.g. the ``mcap`` Python package or CLI):
+
+- one channel per topic; the channel topic is the bus topic, namespace included
+  (``p2/capture.skeleton``); ``message_encoding`` is ``"msgpack"``; channel metadata holds
+  ``{"frame_kind": <kind>}``;
+- one schema per frame kind, named ``creature_puppetry.<kind>`` (``creature_puppetry.skeleton``,
+  ...) with schema encoding ``""`` and empty data. msgpack maps are self-describing and the
+  definitions live in :mod:`protocol.frames`, so the schema only *names* the frame type;
+- message data are the exact bytes of :func:`protocol.codec.encode` (written and read back byte
+  for byte), with log time, publish time and the publisher's sequence number (MCAP sequence
+  numbers are 32 bit, so ``seq`` is stored modulo 2**32);
+- a Metadata record named ``creature_puppetry`` right after the header, before any message, with
+  ``protocol_version``, ``package_version``, ``created`` (ISO 8601, UTC) and the caller's keys
+  (e.g. ``launch``, ``source``);
+- zstd-compressed chunks with message indexes, and a summary (chunk/metadata indexes,
+  statistics) written on :meth:`RecordingWriter.close`.
+
+Crash safety: the writer cuts a chunk when ``chunk_size`` bytes are pending *or* when the oldest
+pending message is ``flush_interval_s`` old (a background thread enforces the second rule when
+no writes arrive), and flushes the file after every chunk. A process killed with SIGKILL
+therefore loses at most the last ``flush_interval_s`` of messages. The reader uses the summary
+when the file is complete; when the footer is missing it scans the records sequentially,
+stops at the first incomplete or damaged record, and sets ``truncated``. That also makes a
+recording that is still being written readable up to its last chunk.
+"""
+
+from __future__ import annotations
+
+import heapq
+import io
+import logging
+import math
+import os
+import struct
+import sys
+import threading
+import time
+import zlib
+from collections.abc import Collection, Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as _dist_version
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Self, TypeVar
+
+import msgspec
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    Footer,
+    Message,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+)
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.writer import CompressionType
+from mcap.writer import Writer as _McapWriter
+
+from protocol import frames as f
+from protocol.codec import AnyFrame, decode_strict, encode
+from protocol.topics import TOPICS, UnknownTopic, is_known, spec
+from protocol.version import PROTOCOL_VERSION
+
+log = logging.getLogger("protocol.recording")
+
+#: Name of the Metadata record describing the recording.
+METADATA_NAME = "creature_puppetry"
+#: Schema names are this prefix plus the frame kind (``creature_puppetry.skeleton``).
+SCHEMA_PREFIX = "creature_puppetry."
+#: Channel ``message_encoding`` of every channel.
+MESSAGE_ENCODING = "msgpack"
+#: Metadata keys the writer sets itself; callers may not supply them.
+RESERVED_METADATA_KEYS = frozenset({"protocol_version", "package_version", "created"})
+
+_MAGIC = b"\x89MCAP0\r\n"
+_RECORD_HEADER = struct.Struct("<BQ")  # opcode, body length
+_FOOTER_BODY = 8 + 8 + 4  # summary_start, summary_offset_start, summary_crc
+_FOOTER_RECORD = _RECORD_HEADER.size + _FOOTER_BODY
+# A Message record is opcode+length (9) + channel id (2) + sequence (4) + two times (16).
+_MESSAGE_OVERHEAD = 31
+_U32 = 0xFFFFFFFF
+_U64 = 0xFFFFFFFFFFFFFFFF
+
+
+class RecordingError(Exception):
+    """A recording cannot be written or read; the message says what is wrong and what to do."""
+
+
+@dataclass(frozen=True, slots=True)
+class RecordedMessage:
+    """One message of a recording: the topic and the exact payload bytes, with its times."""
+
+    topic: str
+    log_time_ns: int
+    publish_time_ns: int
+    sequence: int
+    payload: bytes
+
+
+@dataclass
+class TopicInfo:
+    """Per-topic summary of a recording.
+
+    ``rate_hz`` is ``(count - 1) / (last_ns - first_ns)`` in Hz (0.0 with fewer than two
+    messages or when they share one timestamp).
+    """
+
+    topic: str
+    frame_kind: str
+    count: int
+    first_ns: int
+    last_ns: int
+    rate_hz: float
+
+
+@dataclass
+class RecordingInfo:
+    """Summary of a recording, as printed by :func:`format_info`.
+
+    Times are log times in nanoseconds (the clock the recorder used, usually monotonic).
+    ``start_ns``/``end_ns`` are 0 for a recording without messages.
+    """
+
+    path: Path
+    size_bytes: int
+    protocol_version: int
+    metadata: dict[str, str]
+    start_ns: int
+    end_ns: int
+    duration_s: float
+    message_count: int
+    topics: list[TopicInfo] = field(default_factory=list)
+    truncated: bool = False
+
+
+def frame_kind(frame_type: type[f.Frame]) -> str:
+    """The ``kind`` tag of a frame type (``"skeleton"`` for :class:`protocol.frames.Skeleton`)."""
+    tag = frame_type.__struct_config__.tag
+    return str(tag) if tag is not None else frame_type.__name__
+
+
+def _package_version() -> str:
+    try:
+        return _dist_version("creature-puppetry")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def _check_int(name: str, value: int, limit: int) -> int:
+    # bool is an int subclass but is never a sensible timestamp.
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+    if value < 0 or value > limit:
+        raise ValueError(f"{name} must lie in 0..{limit}, got {value}")
+    return value
+
+
+def _check_topic(topic: str) -> None:
+    if not isinstance(topic, str) or not is_known(topic):
+        known = ", ".join(sorted(TOPICS))
+        raise ValueError(
+            f"cannot record topic {topic!r}: it is not in the topic table (protocol.topics); "
+            f"known topics: {known} (optionally namespaced, e.g. 'p2/capture.skeleton')"
+        )
+
+
+def _build_metadata(user: Mapping[str, str] | None) -> dict[str, str]:
+    meta: dict[str, str] = {}
+    for key, value in (user or {}).items():
+        if not isinstance(key, str) or not isinstance(value, str):
+            raise TypeError(
+                f"recording metadata must map str to str; got {key!r}: {type(value).__name__}"
+            )
+        if key in RESERVED_METADATA_KEYS:
+            raise ValueError(
+                f"recording metadata key {key!r} is set by the writer itself; "
+                f"use another key (reserved: {', '.join(sorted(RESERVED_METADATA_KEYS))})"
+            )
+        meta[key] = value
+    meta["protocol_version"] = str(PROTOCOL_VERSION)
+    meta["package_version"] = _package_version()
+    meta["created"] = datetime.now(UTC).isoformat(timespec="milliseconds")
+    return meta
+
+
+# -- writing ------------------------------------------------------------------------------------
+
+
+class RecordingWriter:
+    """Writes one recording file; use as a context manager (or call :meth:`close`).
+
+    ``chunk_size`` is the uncompressed size at which a chunk is cut; ``flush_interval_s`` bounds
+    how long a written message may stay in memory before its chunk is on disk (a background
+    thread cuts the chunk when no further write does). The writer is thread-safe. Without
+    :meth:`close` the file has no summary; it still reads back (as truncated) up to the last
+    flushed chunk.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        metadata: Mapping[str, str] | None = None,
+        *,
+        chunk_size: int = 256 * 1024,
+        flush_interval_s: float = 0.5,
+    ) -> None:
+        if not isinstance(chunk_size, int) or chunk_size <= 0:
+            raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
+        if not (isinstance(flush_interval_s, (int, float)) and math.isfinite(flush_interval_s)):
+            raise ValueError(f"flush_interval_s must be a finite number, got {flush_interval_s!r}")
+        if flush_interval_s <= 0:
+            raise ValueError(f"flush_interval_s must be > 0, got {flush_interval_s!r}")
+        meta = _build_metadata(metadata)
+        self.path = Path(path)
+        #: Messages accepted by :meth:`write` so far.
+        self.messages_written = 0
+        #: Chunks written to the file so far.
+        self.chunks_written = 0
+        self._chunk_size = chunk_size
+        self._interval = float(flush_interval_s)
+        # One condition guards the mcap writer: write() and the flusher thread both use it.
+        self._cond = threading.Condition(threading.Lock())
+        self._closed = False
+        self._error: BaseException | None = None
+        self._schemas: dict[type[f.Frame], int] = {}
+        self._channels: dict[str, int] = {}
+        self._pending_messages = 0
+        self._pending_bytes = 0
+        self._pending_since = 0.0
+        if not hasattr(_McapWriter, "flush"):
+            raise RecordingError(
+                "the installed mcap package has no Writer.flush() (added in mcap 1.5), which "
+                "crash-safe chunking needs: pip install 'mcap>=1.5'"
+            )
+        try:
+            # The file lives as long as the writer; close() closes it.
+            self._file: IO[bytes] = open(self.path, "wb")  # noqa: SIM115
+        except OSError as exc:
+            raise RecordingError(
+                f"cannot create recording {self.path}: {exc.strerror or exc}; "
+                "check that the directory exists and is writable"
+            ) from exc
+        try:
+            # The mcap writer's own size trigger cuts chunks without flushing the file, so it is
+            # disabled (chunk_size=maxsize) and every chunk is cut by Writer.flush(), which ends
+            # the open chunk, writes it with its message indexes, and flushes the stream.
+            self._mcap = _McapWriter(
+                self._file, chunk_size=sys.maxsize, compression=CompressionType.ZSTD
+            )
+            self._mcap.start(profile="", library=f"creature-puppetry/{meta['package_version']}")
+            self._mcap.add_metadata(METADATA_NAME, meta)
+            # Header and metadata reach the file now, so even a recorder killed before its first
+            # chunk leaves a file that says what it is.
+            self._mcap.flush()
+        except OSError as exc:
+            self._file.close()
+            raise RecordingError(f"cannot write recording {self.path}: {exc}") from exc
+        self._thread = threading.Thread(
+            target=self._flusher, name=f"recording-flusher:{self.path.name}", daemon=True
+        )
+        self._thread.start()
+
+    # -- context manager
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        # Finish the file even when the body raised: a complete file is always better.
+        self.close()
+
+    # -- writing
+
+    def write(
+        self,
+        topic: str,
+        payload: bytes | bytearray | memoryview,
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+        sequence: int = 0,
+    ) -> None:
+        """Append one message with the exact ``payload`` bytes.
+
+        ``topic`` must be in :mod:`protocol.topics` (namespaced names allowed), else
+        ``ValueError``. ``publish_time_ns`` defaults to ``log_time_ns``; ``sequence`` is stored
+        modulo 2**32. Raises :class:`RecordingError` when the writer is closed or the file
+        cannot be written.
+        """
+        _check_topic(topic)
+        if not isinstance(payload, (bytes, bytearray, memoryview)):
+            raise TypeError(f"payload must be bytes, got {type(payload).__name__}")
+        data = bytes(payload)
+        _check_int("log_time_ns", log_time_ns, _U64)
+        if publish_time_ns is None:
+            publish_time_ns = log_time_ns
+        _check_int("publish_time_ns", publish_time_ns, _U64)
+        if not isinstance(sequence, int) or sequence < 0:
+            raise ValueError(f"sequence must be a non-negative int, got {sequence!r}")
+        with self._cond:
+            self._check_usable()
+            try:
+                channel_id = self._channels.get(topic)
+                if channel_id is None:
+                    channel_id = self._register(topic)
+                self._mcap.add_message(
+                    channel_id=channel_id,
+                    log_time=log_time_ns,
+                    data=data,
+                    publish_time=publish_time_ns,
+                    sequence=sequence & _U32,
+                )
+            except OSError as exc:
+                self._error = exc
+                raise self._failure() from exc
+            self.messages_written += 1
+            now = time.monotonic()
+            first = self._pending_messages == 0
+            if first:
+                self._pending_since = now
+            self._pending_messages += 1
+            self._pending_bytes += len(data) + _MESSAGE_OVERHEAD
+            if (
+                self._pending_bytes >= self._chunk_size
+                or now - self._pending_since >= self._interval
+            ):
+                self._flush_locked()
+            elif first:
+                # Wake the flusher so it times this chunk from now.
+                self._cond.notify_all()
+
+    def write_frame(self, topic: str, frame: f.Frame, log_time_ns: int | None = None) -> None:
+        """Encode ``frame`` and :meth:`write` it; log time defaults to ``frame.t_ns``.
+
+        The frame's type must be the one the topic carries (``ValueError`` otherwise); publish
+        time is ``frame.t_ns`` and the sequence number ``frame.seq``.
+        """
+        _check_topic(topic)
+        expected = spec(topic).frame
+        if type(frame) is not expected:
+            raise ValueError(
+                f"cannot record a {type(frame).__name__} on {topic!r}: "
+                f"that topic carries {expected.__name__} frames"
+            )
+        self.write(
+            topic,
+            encode(frame),
+            frame.t_ns if log_time_ns is None else log_time_ns,
+            publish_time_ns=frame.t_ns,
+            sequence=frame.seq,
+        )
+
+    def flush(self) -> None:
+        """Cut the open chunk now and flush the file (no-op when nothing is pending)."""
+        with self._cond:
+            self._check_usable()
+            if self._pending_messages:
+                self._flush_locked()
+
+    def close(self) -> None:
+        """Write the last chunk and the summary, and close the file. Idempotent."""
+        with self._cond:
+            if self._closed:
+                return
+            self._closed = True
+            self._cond.notify_all()
+        self._thread.join()
+        with self._cond:
+            try:
+                if self._error is None:
+                    self._mcap.finish()
+                    if self._pending_messages:
+                        self.chunks_written += 1
+                    self._pending_messages = 0
+                    self._file.flush()
+            except OSError as exc:
+                self._error = exc
+            finally:
+                self._file.close()
+            if self._error is not None:
+                raise self._failure() from self._error
+
+    # -- internals
+
+    def _failure(self) -> RecordingError:
+        return RecordingError(
+            f"writing recording {self.path} failed: {self._error}; the file holds the chunks "
+            "written before the failure (check free disk space and the device)"
+        )
+
+    def _check_usable(self) -> None:
+        if self._error is not None:
+            raise self._failure()
+        if self._closed:
+            raise RecordingError(f"recording {self.path} is closed; open a new RecordingWriter")
+
+    def _register(self, topic: str) -> int:
+        frame_type = spec(topic).frame
+        kind = frame_kind(frame_type)
+        schema_id = self._schemas.get(frame_type)
+        if schema_id is None:
+            schema_id = self._mcap.register_schema(name=SCHEMA_PREFIX + kind, encoding="", data=b"")
+            self._schemas[frame_type] = schema_id
+        channel_id = self._mcap.register_channel(
+            topic=topic,
+            message_encoding=MESSAGE_ENCODING,
+            schema_id=schema_id,
+            metadata={"frame_kind": kind},
+        )
+        self._channels[topic] = channel_id
+        return channel_id
+
+    def _flush_locked(self) -> None:
+        """Cut the open chunk and flush the file; caller holds the lock."""
+        try:
+            self._mcap.flush()
+        except OSError as exc:
+            self._error = exc
+            raise self._failure() from exc
+        self.chunks_written += 1
+        self._pending_messages = 0
+        self._pending_bytes = 0
+
+    def _flusher(self) -> None:
+        """Background thread: cut a chunk once its oldest message is ``flush_interval_s`` old."""
+        with self._cond:
+            while not self._closed and self._error is None:
+                if self._pending_messages == 0:
+                    self._cond.wait()
+                    continue
+                delay = self._pending_since + self._interval - time.monotonic()
+                if delay > 0:
+                    self._cond.wait(delay)
+                    continue
+                try:
+                    self._flush_locked()
+                except RecordingError:
+                    # _error is set; the next write() or close() reports it to the caller.
+                    return
+
+
+def write_frames(
+    path: str | Path,
+    frames: Iterable[tuple[str, f.Frame]],
+    metadata: Mapping[str, str] | None = None,
+) -> int:
+    """Write ``(topic, frame)`` pairs to a new recording (log time = ``frame.t_ns``).
+
+    Returns the number of messages written.
+    """
+    with RecordingWriter(path, metadata) as writer:
+        for topic, frame in frames:
+            writer.write_frame(topic, frame)
+        return writer.messages_written
+
+
+# -- reading ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class _DataRef:
+    """Where messages live: a Chunk record (or a lone Message record) and its time span."""
+
+    offset: int
+    start_ns: int
+    end_ns: int
+    channel_ids: frozenset[int] | None  # None: unknown (chunk without message indexes)
+
+
+@dataclass
+class _Summary:
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    chunk_indexes: list[ChunkIndex] = field(default_factory=list)
+    metadata_offsets: list[tuple[str, int]] = field(default_factory=list)
+    statistics: Statistics | None = None
+
+
+@dataclass
+class _Scan:
+    refs: list[_DataRef]
+    stats: dict[int, list[int]]  # channel id -> [count, first_ns, last_ns]
+    truncated: bool
+
+
+class _Damaged(Exception):
+    """Internal: a record could not be parsed (the file ends or is damaged here)."""
+
+
+R = TypeVar("R")
+
+
+class RecordingReader:
+    """Reads a recording; use as a context manager (or call :meth:`close`).
+
+    Complete files are read through their summary (indexes); files without a footer (the
+    writer crashed or is still writing) are scanned sequentially up to the last complete chunk
+    and flagged ``truncated``. Only one chunk at a time is held in memory (more only where
+    chunks overlap in time).
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        #: True once a read found the file cut short (no footer, or a damaged/incomplete record).
+        self.truncated = False
+        self.metadata: dict[str, str] = {}
+        self.protocol_version = 0
+        self._schemas: dict[int, Schema] = {}
+        self._channels: dict[int, Channel] = {}
+        self._summary: _Summary | None = None
+        self._scan_result: _Scan | None = None
+        self._file = self._open()
+        try:
+            self._size = os.fstat(self._file.fileno()).st_size
+            self._check_magic()
+            self._summary = self._read_summary()
+            self.metadata = self._read_metadata()
+            self.protocol_version = self._check_version()
+        except BaseException:
+            self._file.close()
+            raise
+
+    # -- context manager
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Close the file. Idempotent; iterators still running fail with RecordingError."""
+        self._file.close()
+
+    # -- public reading
+
+    def messages(
+        self,
+        topics: Collection[str] | None = None,
+        start_ns: int | None = None,
+        end_ns: int | None = None,
+    ) -> Iterator[RecordedMessage]:
+        """Messages in log-time order (ties in file order), optionally filtered.
+
+        ``topics``: exact topic names (a single string is one topic); ``start_ns`` inclusive,
+        ``end_ns`` exclusive. On a truncated file the messages of every complete chunk are
+        returned and ``truncated`` is set; iteration does not raise for the truncation.
+        """
+        if isinstance(topics, str):
+            topics = [topics]
+        refs = self._data_refs()  # also completes self._channels
+        wanted: set[int] | None = None
+        if topics is not None:
+            names = set(topics)
+            wanted = {cid for cid, ch in self._channels.items() if ch.topic in names}
+        selected = [
+            r
+            for r in refs
+            if (start_ns is None or r.end_ns >= start_ns)
+            and (end_ns is None or r.start_ns < end_ns)
+            and (wanted is None or r.channel_ids is None or r.channel_ids & wanted)
+        ]
+        selected.sort(key=lambda r: (r.start_ns, r.offset))
+        # k-way merge: load a chunk only when no pending message is older than its start, so
+        # the output is in log-time order while only overlapping chunks are held in memory.
+        heap: list[tuple[int, int, int, RecordedMessage]] = []
+        i = 0
+        while i < len(selected) or heap:
+            while i < len(selected) and (not heap or selected[i].start_ns <= heap[0][0]):
+                ref = selected[i]
+                i += 1
+                for index, msg in enumerate(self._load(ref)):
+                    if wanted is not None and msg.channel_id not in wanted:
+                        continue
+                    if start_ns is not None and msg.log_time < start_ns:
+                        continue
+                    if end_ns is not None and msg.log_time >= end_ns:
+                        continue
+                    channel = self._channels.get(msg.channel_id)
+                    if channel is None:
+                        continue  # a message whose channel record was lost with a damaged chunk
+                    rec = RecordedMessage(
+                        topic=channel.topic,
+                        log_time_ns=msg.log_time,
+                        publish_time_ns=msg.publish_time,
+                        sequence=msg.sequence,
+                        payload=msg.data,
+                    )
+                    heapq.heappush(heap, (msg.log_time, ref.offset, index, rec))
+            if heap:
+                yield heapq.heappop(heap)[3]
+
+    def frames(
+        self,
+        topics: Collection[str] | None = None,
+        *,
+        start_ns: int | None = None,
+        end_ns: int | None = None,
+    ) -> Iterator[tuple[str, int, AnyFrame]]:
+        """``(topic, log_time_ns, frame)`` in log-time order, decoded by the topic's frame type.
+
+        Topics this build does not know (from a newer minor version) are skipped with one
+        warning each. A payload that does not decode raises :class:`RecordingError`.
+        """
+        skipped: set[str] = set()
+        for m in self.messages(topics, start_ns, end_ns):
+            try:
+                frame_type = spec(m.topic).frame
+            except UnknownTopic:
+                if m.topic not in skipped:
+                    skipped.add(m.topic)
+                    log.warning("%s: skipping topic %r unknown to this build", self.path, m.topic)
+                continue
+            try:
+                frame = decode_strict(m.payload, frame_type)
+            except (msgspec.DecodeError, msgspec.ValidationError, f.FrameError) as exc:
+                raise RecordingError(
+                    f"recording {self.path}: message on {m.topic!r} at log time "
+                    f"{m.log_time_ns} does not decode as {frame_type.__name__}: {exc}; "
+                    "use messages() to read the raw bytes"
+                ) from exc
+            yield m.topic, m.log_time_ns, frame  # type: ignore[misc]
+
+    def info(self) -> RecordingInfo:
+        """Counts, times and rates per topic (from the indexes, or a scan when truncated)."""
+        stats = self._stats()
+        by_topic: dict[str, list[int]] = {}
+        kinds: dict[str, str] = {}
+        for cid, channel in self._channels.items():
+            s = stats.get(cid)
+            agg = by_topic.setdefault(channel.topic, [0, 0, 0])
+            kinds.setdefault(channel.topic, self._kind_of(channel))
+            if not s or s[0] == 0:
+                continue
+            if agg[0] == 0:
+                agg[1], agg[2] = s[1], s[2]
+            else:
+                agg[1], agg[2] = min(agg[1], s[1]), max(agg[2], s[2])
+            agg[0] += s[0]
+        topics = []
+        for topic in sorted(by_topic):
+            count, first, last = by_topic[topic]
+            rate = (count - 1) / ((last - first) / 1e9) if count > 1 and last > first else 0.0
+            topics.append(TopicInfo(topic, kinds[topic], count, first, last, rate))
+        counted = [t for t in topics if t.count]
+        start = min((t.first_ns for t in counted), default=0)
+        end = max((t.last_ns for t in counted), default=0)
+        return RecordingInfo(
+            path=self.path,
+            size_bytes=self._size,
+            protocol_version=self.protocol_version,
+            metadata=dict(self.metadata),
+            start_ns=start,
+            end_ns=end,
+            duration_s=(end - start) / 1e9,
+            message_count=sum(t.count for t in topics),
+            topics=topics,
+            truncated=self.truncated,
+        )
+
+    # -- opening
+
+    def _open(self) -> IO[bytes]:
+        if not self.path.exists():
+            raise RecordingError(f"recording {self.path} does not exist; check the path")
+        if self.path.is_dir():
+            raise RecordingError(f"recording {self.path} is a directory, not an .mcap file")
+        try:
+            return open(self.path, "rb")
+        except OSError as exc:
+            raise RecordingError(
+                f"cannot open recording {self.path}: {exc.strerror or exc}; check permissions"
+            ) from exc
+
+    def _check_magic(self) -> None:
+        if self._size == 0:
+            raise RecordingError(
+                f"recording {self.path} is empty (0 bytes), not an MCAP file; the recorder "
+                "probably died before writing anything: record again"
+            )
+        head = self._read_at(0, len(_MAGIC))
+        if not _MAGIC.startswith(head) or (len(head) == len(_MAGIC) and head != _MAGIC):
+            raise RecordingError(
+                f"{self.path} is not an MCAP file (it does not start with the MCAP magic bytes); "
+                "recordings are .mcap files written by the recorder"
+            )
+        if len(head) < len(_MAGIC):
+            raise self._cut_before_metadata()
+
+    def _cut_before_metadata(self) -> RecordingError:
+        return RecordingError(
+            f"recording {self.path} is truncated before its metadata ({self._size} bytes): "
+            "it holds no messages (the recorder died right after starting); record again"
+        )
+
+    def _read_summary(self) -> _Summary | None:
+        """The summary of a complete, indexed file; None (and maybe ``truncated``) otherwise."""
+        footer = self._read_footer()
+        if footer is None:
+            # Every complete MCAP file ends with a footer and the magic: this one was cut short.
+            self.truncated = True
+            return None
+        if footer.summary_start == 0:
+            return None  # complete but unindexed: read sequentially
+        footer_at = self._size - len(_MAGIC) - _FOOTER_RECORD
+        if not len(_MAGIC) <= footer.summary_start <= footer_at:
+            self.truncated = True
+            return None
+        if footer.summary_crc != 0:
+            # The mcap reader does not check the summary CRC; we do, so that a cut file whose
+            # last bytes happen to look like a footer is never trusted.
+            data = self._read_at(footer.summary_start, footer_at - footer.summary_start)
+            crc = zlib.crc32(data)
+            crc = zlib.crc32(
+                _RECORD_HEADER.pack(Opcode.FOOTER, _FOOTER_BODY)
+                + struct.pack("<QQ", footer.summary_start, footer.summary_offset_start),
+                crc,
+            )
+            if crc != footer.summary_crc:
+                self.truncated = True
+                return None
+        summary = _Summary()
+        try:
+            self._file.seek(footer.summary_start)
+            for record in StreamReader(self._file, skip_magic=True).records:
+                if isinstance(record, Schema):
+                    summary.schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    summary.channels[record.id] = record
+                elif isinstance(record, ChunkIndex):
+                    summary.chunk_indexes.append(record)
+                elif isinstance(record, Statistics):
+                    summary.statistics = record
+                elif isinstance(record, MetadataIndex):
+                    summary.metadata_offsets.append((record.name, record.offset))
+                elif isinstance(record, Footer):
+                    break
+        except Exception:  # noqa: BLE001 - any parse failure: do not trust the summary
+            self.truncated = True
+            return None
+        has_messages = summary.statistics is None or summary.statistics.message_count > 0
+        if has_messages and not summary.chunk_indexes:
+            return None  # unchunked or unindexed: read sequentially
+        self._schemas.update(summary.schemas)
+        self._channels.update(summary.channels)
+        return summary
+
+    def _read_footer(self) -> Footer | None:
+        if self._size < 2 * len(_MAGIC) + _FOOTER_RECORD:
+            return None
+        tail = self._read_at(self._size - len(_MAGIC) - _FOOTER_RECORD, _FOOTER_RECORD + 8)
+        if tail[-len(_MAGIC) :] != _MAGIC:
+            return None
+        opcode, length = _RECORD_HEADER.unpack_from(tail)
+        if opcode != Opcode.FOOTER or length != _FOOTER_BODY:
+            return None
+        start, offset_start, crc = struct.unpack_from("<QQI", tail, _RECORD_HEADER.size)
+        return Footer(summary_start=start, summary_offset_start=offset_start, summary_crc=crc)
+
+    def _read_metadata(self) -> dict[str, str]:
+        if self._summary is not None:
+            for name, offset in self._summary.metadata_offsets:
+                if name == METADATA_NAME:
+                    record = self._record_at(offset, Opcode.METADATA)
+                    if record is not None:
+                        return dict(_parse(Metadata, record).metadata)
+        # Sequential: our writer puts the metadata right after the header, before any data.
+        first = True
+        reached_data = False
+        walker = _RecordWalker(self)
+        for offset, opcode, length in walker:
+            if first and opcode != Opcode.HEADER:
+                raise RecordingError(
+                    f"{self.path} is not a valid MCAP file (no header record after the magic)"
+                )
+            first = False
+            if opcode == Opcode.METADATA:
+                try:
+                    meta = _parse(Metadata, self._read_at(offset + 9, length))
+                except _Damaged:
+                    break
+                if meta.name == METADATA_NAME:
+                    return dict(meta.metadata)
+            elif opcode in (Opcode.CHUNK, Opcode.MESSAGE, Opcode.DATA_END):
+                reached_data = True
+                break
+        if not reached_data and not walker.clean:
+            # The file ends before any data and before the metadata: nothing was recorded.
+            self.truncated = True
+            raise self._cut_before_metadata()
+        raise RecordingError(
+            f"{self.path} is an MCAP file but not a creature-puppetry recording "
+            f"(no {METADATA_NAME!r} metadata record); write recordings with RecordingWriter"
+        )
+
+    def _check_version(self) -> int:
+        raw = self.metadata.get("protocol_version")
+        try:
+            version = int(raw) if raw is not None else -1
+        except ValueError:
+            version = -1
+        if version < 0:
+            raise RecordingError(
+                f"recording {self.path} has no valid protocol_version in its metadata "
+                f"(got {raw!r}); it was not written by RecordingWriter"
+            )
+        if version > PROTOCOL_VERSION:
+            raise RecordingError(
+                f"recording {self.path} was written with protocol version {version}; "
+                f"this build reads up to {PROTOCOL_VERSION}: upgrade creature-puppetry"
+            )
+        return version
+
+    # -- low-level file access
+
+    def _read_at(self, offset: int, length: int) -> bytes:
+        # Seek and read together, never across a yield, so several iterators can share the file.
+        if self._file.closed:
+            raise RecordingError(f"recording {self.path} is closed")
+        self._file.seek(offset)
+        return self._file.read(length)
+
+    def _record_at(self, offset: int, opcode: int) -> bytes | None:
+        """Body of the record at ``offset`` if it is complete and has ``opcode``."""
+        head = self._read_at(offset, _RECORD_HEADER.size)
+        if len(head) < _RECORD_HEADER.size:
+            return None
+        op, length = _RECORD_HEADER.unpack(head)
+        if op != opcode or offset + _RECORD_HEADER.size + length > self._size:
+            return None
+        return self._read_at(offset + _RECORD_HEADER.size, length)
+
+    def _load(self, ref: _DataRef) -> list[Message]:
+        """Messages of one chunk (or one lone Message record), in file order."""
+        head = self._read_at(ref.offset, _RECORD_HEADER.size)
+        opcode = head[0] if head else -1
+        if opcode == Opcode.MESSAGE:
+            body = self._record_at(ref.offset, Opcode.MESSAGE)
+            if body is None:
+                raise self._damaged(ref.offset, "incomplete message record")
+            try:
+                return [_parse_message(body)]
+            except _Damaged as exc:
+                raise self._damaged(ref.offset, str(exc)) from exc
+        body = self._record_at(ref.offset, Opcode.CHUNK)
+        if body is None:
+            raise self._damaged(ref.offset, "no complete chunk record there")
+        try:
+            records = breakup_chunk(_parse(Chunk, body), validate_crc=True)
+        except Exception as exc:  # decompression, CRC and parse errors alike
+            raise self._damaged(ref.offset, f"{type(exc).__name__}: {exc}") from exc
+        return [r for r in records if isinstance(r, Message)]
+
+    def _damaged(self, offset: int, what: str) -> RecordingError:
+        return RecordingError(
+            f"recording {self.path} is damaged at byte {offset} ({what}); the file changed "
+            "while being read or is corrupt: copy it again or re-record"
+        )
+
+    # -- indexes and scanning
+
+    def _data_refs(self) -> list[_DataRef]:
+        if self._summary is not None:
+            return [
+                _DataRef(
+                    offset=ci.chunk_start_offset,
+                    start_ns=ci.message_start_time,
+                    end_ns=ci.message_end_time,
+                    channel_ids=frozenset(ci.message_index_offsets) or None,
+                )
+                for ci in self._summary.chunk_indexes
+            ]
+        return self._scan().refs
+
+    def _stats(self) -> dict[int, list[int]]:
+        if self._summary is None:
+            return self._scan().stats
+        stats: dict[int, list[int]] = {}
+        for ci in self._summary.chunk_indexes:
+            if ci.message_index_offsets and ci.message_index_length:
+                start = min(ci.message_index_offsets.values())
+                block = self._read_at(start, ci.message_index_length)
+                if len(block) == ci.message_index_length and _index_stats(block, stats):
+                    continue
+            # No (usable) message index: count from the chunk itself.
+            ref = _DataRef(ci.chunk_start_offset, 0, 0, None)
+            for msg in self._load(ref):
+                _account(stats, msg.channel_id, msg.log_time)
+        return stats
+
+    def _scan(self) -> _Scan:
+        """Read every record sequentially; stop at the first incomplete or damaged one."""
+        if self._scan_result is not None:
+            return self._scan_result
+        refs: list[_DataRef] = []
+        stats: dict[int, list[int]] = {}
+        damaged = False
+        walker = _RecordWalker(self)
+        for offset, opcode, length in walker:
+            if opcode not in (Opcode.CHUNK, Opcode.MESSAGE, Opcode.SCHEMA, Opcode.CHANNEL):
+                continue  # indexes, metadata, attachments...: skipped without reading them
+            body = self._read_at(offset + _RECORD_HEADER.size, length)
+            try:
+                if opcode == Opcode.CHUNK:
+                    records = breakup_chunk(_parse(Chunk, body), validate_crc=True)
+                elif opcode == Opcode.MESSAGE:
+                    records = [_parse_message(body)]
+                elif opcode == Opcode.SCHEMA:
+                    records = [_parse(Schema, body)]
+                else:
+                    records = [_parse(Channel, body)]
+            except Exception:  # noqa: BLE001 - a damaged record ends the readable part
+                damaged = True
+                break
+            ids: set[int] = set()
+            lo, hi = _U64, 0
+            for rec in records:
+                if isinstance(rec, Schema):
+                    self._schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    self._channels[rec.id] = rec
+                elif isinstance(rec, Message):
+                    ids.add(rec.channel_id)
+                    lo, hi = min(lo, rec.log_time), max(hi, rec.log_time)
+                    _account(stats, rec.channel_id, rec.log_time)
+            if ids:
+                # Times from the messages themselves, not the chunk header, for a safe merge.
+                refs.append(_DataRef(offset, lo, hi, frozenset(ids)))
+        if damaged or not walker.clean:
+            self.truncated = True
+        self._scan_result = _Scan(refs, stats, damaged or not walker.clean)
+        return self._scan_result
+
+    def _kind_of(self, channel: Channel) -> str:
+        schema = self._schemas.get(channel.schema_id)
+        if schema is not None and schema.name.startswith(SCHEMA_PREFIX):
+            return schema.name[len(SCHEMA_PREFIX) :]
+        try:
+            return frame_kind(spec(channel.topic).frame)
+        except UnknownTopic:
+            return channel.metadata.get("frame_kind", "unknown")
+
+
+class _RecordWalker:
+    """Iterates ``(offset, opcode, body_length)`` of the complete top-level records.
+
+    Stops at the footer (``clean`` True) or at the first record that is cut short or cannot be
+    a record (``clean`` False). Only the 9-byte record headers are read here.
+    """
+
+    def __init__(self, reader: RecordingReader) -> None:
+        self._reader = reader
+        self.clean = False
+
+    def __iter__(self) -> Iterator[tuple[int, int, int]]:
+        size = self._reader._size
+        pos = len(_MAGIC)
+        while pos + _RECORD_HEADER.size <= size:
+            head = self._reader._read_at(pos, _RECORD_HEADER.size)
+            if len(head) < _RECORD_HEADER.size:
+                return
+            opcode, length = _RECORD_HEADER.unpack(head)
+            # Opcode 0 is reserved: a zero-filled tail (power loss) must not loop forever.
+            if opcode == 0 or pos + _RECORD_HEADER.size + length > size:
+                return
+            if opcode == Opcode.FOOTER:
+                self.clean = True
+                return
+            yield pos, opcode, length
+            pos += _RECORD_HEADER.size + length
+
+
+def _parse(cls: type[R], body: bytes) -> R:
+    try:
+        return cls.read(ReadDataStream(io.BytesIO(body)))  # type: ignore[attr-defined,no-any-return]
+    except Exception as exc:  # EndOfFile, struct.error, UnicodeDecodeError...
+        raise _Damaged(f"bad {cls.__name__} record: {type(exc).__name__}: {exc}") from exc
+
+
+def _parse_message(body: bytes) -> Message:
+    try:
+        return Message.read(ReadDataStream(io.BytesIO(body)), len(body))
+    except Exception as exc:  # as in _parse
+        raise _Damaged(f"bad Message record: {type(exc).__name__}: {exc}") from exc
+
+
+def _account(stats: dict[int, list[int]], channel_id: int, t: int) -> None:
+    s = stats.get(channel_id)
+    if s is None:
+        stats[channel_id] = [1, t, t]
+    else:
+        s[0] += 1
+        s[1] = min(s[1], t)
+        s[2] = max(s[2], t)
+
+
+def _index_stats(block: bytes, stats: dict[int, list[int]]) -> bool:
+    """Add the counts/first/last times of a chunk's MessageIndex records; False if malformed."""
+    import numpy as np  # local: only info() on a complete file needs it
+
+    parsed: list[tuple[int, int, int, int]] = []
+    pos = 0
+    while pos < len(block):
+        if pos + _RECORD_HEADER.size + 6 > len(block):
+            return False
+        opcode, length = _RECORD_HEADER.unpack_from(block, pos)
+        body = pos + _RECORD_HEADER.size
+        if opcode != Opcode.MESSAGE_INDEX or body + length > len(block):
+            return False
+        channel_id, nbytes = struct.unpack_from("<HI", block, body)
+        if nbytes % 16 or 6 + nbytes > length:
+            return False
+        if nbytes:
+            # Each entry is (log_time u64, offset u64): the times are every other u64.
+            times = np.frombuffer(block, dtype="<u8", count=nbytes // 8, offset=body + 6)[0::2]
+            parsed.append((channel_id, len(times), int(times.min()), int(times.max())))
+        pos = body + length
+    # Apply only once the whole block parsed, so a fallback never double counts.
+    for channel_id, count, lo, hi in parsed:
+        s = stats.get(channel_id)
+        if s is None:
+            stats[channel_id] = [count, lo, hi]
+        else:
+            s[0] += count
+            s[1] = min(s[1], lo)
+            s[2] = max(s[2], hi)
+    return True
+
+
+# -- presentation -------------------------------------------------------------------------------
+
+
+def _human_size(n: int) -> str:
+    size = float(n)
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if size < 1024 or unit == "GiB":
+            return f"{size:.0f} {unit}" if unit == "B" else f"{size:.1f} {unit}"
+        size /= 1024
+    return f"{n} B"  # unreachable
+
+
+def _short(value: str, width: int = 60) -> str:
+    if "\n" in value.strip():
+        return f"<{len(value.splitlines())} lines>"
+    value = value.strip()
+    return value if len(value) <= width else value[: width - 3] + "..."
+
+
+def format_info(info: RecordingInfo) -> str:
+    """Human-readable summary of a recording, in the manner of ``ros2 bag info``."""
+    rows = [
+        ("File", str(info.path)),
+        ("Size", f"{_human_size(info.size_bytes)} ({info.size_bytes} bytes)"),
+        (
+            "State",
+            "truncated (recovered up to the last complete chunk)" if info.truncated else "complete",
+        ),
+        ("Protocol version", str(info.protocol_version)),
+        ("Package version", info.metadata.get("package_version", "unknown")),
+        ("Created", info.metadata.get("created", "unknown")),
+        ("Duration", f"{info.duration_s:.3f} s"),
+        ("Start", f"{info.start_ns / 1e9:.9f} s ({info.start_ns} ns)"),
+        ("End", f"{info.end_ns / 1e9:.9f} s ({info.end_ns} ns)"),
+        ("Messages", str(info.message_count)),
+    ]
+    for key in sorted(info.metadata):
+        if key not in RESERVED_METADATA_KEYS:
+            rows.append((key.capitalize() if key.islower() else key, _short(info.metadata[key])))
+    width = max(len(k) for k, _ in rows) + 2
+    lines = [f"{k + ':':<{width}}{v}" for k, v in rows]
+    lines.append("Topics:")
+    header = ("topic", "kind", "count", "rate Hz")
+    table = [(t.topic, t.frame_kind, str(t.count), f"{t.rate_hz:.2f}") for t in info.topics]
+    widths = [max(len(r[i]) for r in [header, *table]) for i in range(4)]
+
+    def fmt(r: tuple[str, str, str, str]) -> str:
+        return (
+            f"  {r[0]:<{widths[0]}}  {r[1]:<{widths[1]}}  {r[2]:>{widths[2]}}  {r[3]:>{widths[3]}}"
+        )
+
+    lines.append(fmt(header))
+    lines.extend(fmt(r) for r in table)
+    if not table:
+        lines.append("  (no messages)")
+    return "\n".join(lines)
+
+
+__all__ = [
+    "MESSAGE_ENCODING",
+    "METADATA_NAME",
+    "SCHEMA_PREFIX",
+    "RecordedMessage",
+    "RecordingError",
+    "RecordingInfo",
+    "RecordingReader",
+    "RecordingWriter",
+    "TopicInfo",
+    "format_info",
+    "frame_kind",
+    "write_frames",
+]
