@@ -28,7 +28,7 @@ class RecorderConfig(msgspec.Struct, forbid_unknown_fields=True):
 
     output: str = "recordings/{launch}-{time}.mcap"
     topics: list[str] = []  # empty: every topic the table marks as recorded
-    namespaces: list[str] = [""]  # record these namespaces too (e.g. ["", "p2"])
+    namespaces: list[str] = msgspec.field(default_factory=lambda: [""])  # e.g. ["", "p2"]
     flush_interval_s: float = 0.5
 
 
