@@ -16,6 +16,8 @@ import sys
 COMMAND_MODULES: tuple[str, ...] = (
     "services.cli.record_cmd",
     "services.cli.topic_cmd",
+    "services.cli.import_cmd",
+    "services.cli.synth_cmd",
 )
 
 
