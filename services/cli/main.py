@@ -14,6 +14,7 @@ import sys
 
 #: Modules that register subcommands, in help order.
 COMMAND_MODULES: tuple[str, ...] = (
+    "services.cli.launch_cmd",
     "services.cli.record_cmd",
     "services.cli.topic_cmd",
     "services.cli.import_cmd",

@@ -105,6 +105,7 @@ class Bus:
         self.inputs: set[str] = set(inputs)
         self.ctx = context or zmq.Context.instance()
         self.connected: set[str] = set()
+        self._peer_pids: dict[str, int] = {}
         self.sub_counts: Counter[str] = Counter()
         self.sent = 0
         self.send_dropped = 0
@@ -160,12 +161,27 @@ class Bus:
         self.connected.add(endpoint)
 
     def refresh_peers(self) -> int:
-        """Connect to newly announced peers; returns how many were added."""
+        """Connect to newly announced peers; returns how many were (re)connected.
+
+        A restarted peer binds the same ``ipc://`` path again; ZeroMQ would find it on its next
+        reconnect attempt, which backs off up to ``RECONNECT_IVL_MAX``. A changed pid in the peer
+        file means a new process, so reconnecting at once is safe and saves that wait.
+        """
         if self.run_dir is None or not self.inputs:
             return 0
         added = 0
         for peer in read_peers(self.run_dir):
-            if peer.name != self.name and peer.endpoint not in self.connected:
+            if peer.name == self.name:
+                continue
+            old = self._peer_pids.get(peer.endpoint)
+            self._peer_pids[peer.endpoint] = peer.pid
+            if peer.endpoint in self.connected and old is not None and old != peer.pid:
+                try:
+                    self.sub.disconnect(peer.endpoint)
+                except zmq.ZMQError:
+                    pass
+                self.connected.discard(peer.endpoint)
+            if peer.endpoint not in self.connected:
                 self.connect(peer.endpoint)
                 added += 1
         return added
@@ -191,16 +207,22 @@ class Bus:
         if self.pub is None:
             raise RuntimeError(f"{self.name}: this bus endpoint does not publish")
         deadline = time.monotonic() + block_ms / 1000.0
+        backoff_s = 0.0001
         while True:
             try:
                 self.pub.send_multipart((topic.encode(), payload), flags=zmq.NOBLOCK, copy=False)
                 self.sent += 1
                 return True
             except zmq.Again:
-                if time.monotonic() >= deadline:
+                now = time.monotonic()
+                if now >= deadline:
                     self.send_dropped += 1
                     return False
-                self.pub.poll(5, zmq.POLLOUT)
+                # An XPUB always reports POLLOUT (libzmq's distributor has no per-pipe
+                # writability), so poll(POLLOUT) returns at once and the wait would busy-spin,
+                # starving the very consumers it waits for. Back off briefly instead.
+                time.sleep(min(backoff_s, deadline - now))
+                backoff_s = min(backoff_s * 2.0, 0.002)
                 self.poll_subscriptions()
 
     def poll_subscriptions(self) -> None:

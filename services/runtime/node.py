@@ -167,6 +167,10 @@ class Runner:
         self.bridge: Any = None
 
     def request_stop(self, *_: object) -> None:
+        """Signal handler: the first signal asks for an orderly stop; a second one, while
+        the loop is stuck (a hung tick), raises SystemExit so ``close()`` still runs."""
+        if self.stop_requested:
+            raise SystemExit(1)
         self.stop_requested = True
 
     # -- publishing ---------------------------------------------------------------------------
@@ -327,6 +331,29 @@ class Runner:
         return code
 
 
+def _orphan_guard(runner: Runner, supervisor_pid: int, grace_s: float) -> None:
+    """Stop when the supervisor is gone, and leave hard if the loop cannot stop itself.
+
+    PR_SET_PDEATHSIG delivers one SIGTERM, which a loop stuck in a hook never sees; this thread
+    makes sure a killed supervisor leaves no orphans even then.
+    """
+    import threading
+
+    def watch() -> None:
+        stop_seen: float | None = None
+        while True:
+            time.sleep(0.25)
+            if os.getppid() != supervisor_pid:
+                runner.stop_requested = True
+            if runner.stop_requested and stop_seen is None:
+                stop_seen = time.monotonic()
+            if stop_seen is not None and os.getppid() != supervisor_pid:
+                if time.monotonic() - stop_seen > grace_s:
+                    os._exit(1)
+
+    threading.Thread(target=watch, name="orphan-guard", daemon=True).start()
+
+
 def build_node(spec: NodeSpec) -> Node:
     """Instantiate the node class for ``spec.type`` with its validated config."""
     from services.registry import node_class
@@ -351,6 +378,8 @@ def run_node(spec: NodeSpec) -> int:
     runner.bridge = bridge
     signal.signal(signal.SIGINT, runner.request_stop)
     signal.signal(signal.SIGTERM, runner.request_stop)
+    if spec.supervisor_pid:
+        _orphan_guard(runner, spec.supervisor_pid, grace_s=10.0)
     return runner.run()
 
 

@@ -1,0 +1,8 @@
+"""``python -m services.supervisor FILE [--no-table] [--log-dir DIR]``: ``puppet launch``."""
+
+import sys
+
+from services.cli.launch_cmd import main
+
+if __name__ == "__main__":
+    sys.exit(main())

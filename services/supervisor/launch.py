@@ -1,0 +1,350 @@
+"""Launch files: which services run, their config, order and restart policy.
+
+A launch file is TOML with three tables (every key optional unless marked)::
+
+    [launch]
+    name = "demo"               # run dir name (services.runtime.paths.run_dir); default: file stem
+    heartbeat_s = 1.0           # heartbeat period of every service
+    heartbeat_timeout_s = 3.0   # no heartbeat for this long from a running service -> restart
+    start_timeout_s = 10.0      # no first heartbeat this long after spawn -> failed start
+    stop_timeout_s = 3.0        # SIGINT to the process group, SIGKILL after this long
+    wait_subscribers_s = 5.0    # how long a publisher waits for its expected subscribers
+    log_level = "info"          # debug | info | warning | error
+
+    [bus]
+    transport = "ipc"           # ipc | tcp
+    host = "127.0.0.1"          # tcp bind address
+    static_peers = []           # extra endpoints to subscribe to (other machines)
+
+    [services.NAME]
+    type = "replay"             # required: a services.registry.NODE_TYPES name
+    after = ["recorder"]        # start only once these have sent their first heartbeat
+    restart = "on-failure"      # never | on-failure | always
+    max_restarts = 5            # restarts allowed within restart_window_s; one more -> failed
+    restart_window_s = 60.0
+    backoff_initial_s = 0.1     # delay before the first restart; doubles per consecutive failure
+    backoff_max_s = 5.0         # cap of that delay
+    backoff_reset_s = 10.0      # running this long without trouble resets the backoff
+    on_exit = "ignore"          # ignore | shutdown: stop the stack when this one ends for good
+    critical = false            # true: if it fails for good, the whole stack stops
+    enabled = true
+
+    [services.NAME.config]      # the node's Config, validated against its Config struct
+    file = "take1.mcap"
+
+Everything that can be checked is checked by :func:`load_launch`, before any process starts:
+unknown keys (named, with the table they are in), wrong types, unknown service types, node config
+errors, unknown ``after`` names and dependency cycles all raise :class:`ConfigError`.
+
+Relative paths inside service configs are passed through unchanged; services open them relative
+to their working directory, which is the supervisor's working directory (children inherit it).
+Run ``puppet launch`` from the directory the paths are written for (usually the repository
+root); :attr:`LaunchFile.launch_dir` is available to tools that want the file's own directory.
+
+A dependency on a disabled service is dropped (disabling a recorder must not force edits to every
+``after`` list); the dependency cycle check still covers disabled services.
+"""
+
+from __future__ import annotations
+
+import builtins
+import logging
+import re
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Literal, cast
+
+import msgspec
+from msgspec import Meta
+
+from services.registry import node_class
+from services.runtime.config import ConfigError, validate_config
+from services.runtime.node import Declaration, Node
+
+log = logging.getLogger("services.supervisor.launch")
+
+RestartPolicy = Literal["never", "on-failure", "always"]
+OnExit = Literal["ignore", "shutdown"]
+
+_PosFloat = Annotated[float, Meta(gt=0)]
+_NonNegFloat = Annotated[float, Meta(ge=0)]
+
+#: Service and launch names become file names (peer files, sockets, specs, run dirs).
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+
+class _LaunchTable(msgspec.Struct, forbid_unknown_fields=True):
+    name: str | None = None
+    heartbeat_s: _PosFloat = 1.0
+    heartbeat_timeout_s: _PosFloat = 3.0
+    start_timeout_s: _PosFloat = 10.0
+    stop_timeout_s: _NonNegFloat = 3.0
+    wait_subscribers_s: _NonNegFloat = 5.0
+    log_level: Literal["debug", "info", "warning", "error"] = "info"
+
+
+class _BusTable(msgspec.Struct, forbid_unknown_fields=True):
+    transport: Literal["ipc", "tcp"] = "ipc"
+    host: str = "127.0.0.1"
+    static_peers: list[str] = []
+
+
+class _ServiceTable(msgspec.Struct, forbid_unknown_fields=True):
+    type: str
+    after: list[str] = []
+    restart: RestartPolicy = "on-failure"
+    max_restarts: Annotated[int, Meta(ge=0)] = 5
+    restart_window_s: _PosFloat = 60.0
+    backoff_initial_s: _NonNegFloat = 0.1
+    backoff_max_s: _NonNegFloat = 5.0
+    backoff_reset_s: _PosFloat = 10.0
+    on_exit: OnExit = "ignore"
+    critical: bool = False
+    enabled: bool = True
+    config: dict[str, Any] = {}
+
+
+@dataclass(frozen=True)
+class ServiceDef:
+    """One validated ``[services.NAME]`` table."""
+
+    name: str
+    type: str
+    after: tuple[str, ...]  # enabled dependencies only
+    restart: RestartPolicy
+    max_restarts: int
+    restart_window_s: float
+    backoff_initial_s: float
+    backoff_max_s: float
+    backoff_reset_s: float
+    on_exit: OnExit
+    critical: bool
+    enabled: bool
+    config: dict[str, Any]  # the raw table, passed to the process in its NodeSpec
+    node_class: builtins.type[Node]  # (the ``type`` field shadows the builtin in this body)
+    declaration: Declaration
+
+
+@dataclass(frozen=True)
+class LaunchFile:
+    """A validated launch file."""
+
+    path: Path
+    text: str
+    name: str
+    heartbeat_s: float
+    heartbeat_timeout_s: float
+    start_timeout_s: float
+    stop_timeout_s: float
+    wait_subscribers_s: float
+    log_level: str
+    transport: str
+    host: str
+    static_peers: tuple[str, ...]
+    services: dict[str, ServiceDef]  # every service, in file order
+    order: tuple[str, ...]  # enabled services in start order (dependencies first)
+
+    @property
+    def launch_dir(self) -> Path:
+        """The directory holding the launch file."""
+        return self.path.parent
+
+    def enabled(self) -> list[ServiceDef]:
+        """Enabled services in start order."""
+        return [self.services[n] for n in self.order]
+
+
+def _convert(table: Any, cls: type[msgspec.Struct], where: str) -> Any:
+    """``msgspec.convert`` with errors rewritten to name the key and the table."""
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where} must be a table")
+    try:
+        return msgspec.convert(table, cls, strict=True)
+    except msgspec.ValidationError as exc:
+        msg = str(exc)
+        m = re.search(r"unknown field `([^`]+)`", msg)
+        if m:
+            known = ", ".join(cls.__struct_fields__)
+            raise ConfigError(
+                f"unknown key {m.group(1)!r} in {where} (known keys: {known})"
+            ) from None
+        m = re.search(r"missing required field `([^`]+)`", msg)
+        if m:
+            raise ConfigError(f"{where}: missing required key {m.group(1)!r}") from None
+        # "Expected `float`, got `str` - at `$.stop_timeout_s`" -> name the key plainly.
+        msg = re.sub(r" - at `\$\.?([^`]*)`", lambda k: f" (key {k.group(1)!r})", msg)
+        raise ConfigError(f"{where}: {msg}") from None
+
+
+def _check_name(name: str, what: str) -> None:
+    if not _NAME.match(name):
+        raise ConfigError(
+            f"{what} {name!r} is not a valid name (letters, digits, '_', '.', '-'; "
+            "starting with a letter or digit; at most 64 characters)"
+        )
+
+
+def _find_cycle(graph: dict[str, list[str]]) -> list[str] | None:
+    """A dependency cycle in ``graph`` (name -> names it comes after), or None."""
+    white, grey, black = 0, 1, 2
+    color = dict.fromkeys(graph, white)
+    stack: list[str] = []
+
+    def visit(n: str) -> list[str] | None:
+        color[n] = grey
+        stack.append(n)
+        for d in graph[n]:
+            if color[d] == grey:
+                return stack[stack.index(d) :] + [d]
+            if color[d] == white:
+                found = visit(d)
+                if found:
+                    return found
+        stack.pop()
+        color[n] = black
+        return None
+
+    for n in graph:
+        if color[n] == white:
+            found = visit(n)
+            if found:
+                return found
+    return None
+
+
+def start_order(services: dict[str, ServiceDef]) -> tuple[str, ...]:
+    """Enabled services, dependencies first; ties keep file order (so the file reads as run)."""
+    pending = [s.name for s in services.values() if s.enabled]
+    done: list[str] = []
+    placed: set[str] = set()
+    while pending:
+        for n in pending:
+            if all(d in placed for d in services[n].after):
+                done.append(n)
+                placed.add(n)
+                pending.remove(n)
+                break
+        else:  # unreachable after the cycle check; guards against an endless loop anyway
+            raise ConfigError(f"dependency cycle among {', '.join(pending)}")
+    return tuple(done)
+
+
+def parse_launch(text: str, path: Path) -> LaunchFile:
+    """Validate launch-file ``text`` (read from ``path``); raises :class:`ConfigError`."""
+    where_file = str(path)
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{where_file}: not valid TOML: {exc}") from None
+    for key in doc:
+        if key not in ("launch", "bus", "services"):
+            raise ConfigError(
+                f"unknown key {key!r} at the top level of {where_file} "
+                "(known tables: launch, bus, services)"
+            )
+    lt: _LaunchTable = _convert(doc.get("launch", {}), _LaunchTable, "[launch]")
+    bt: _BusTable = _convert(doc.get("bus", {}), _BusTable, "[bus]")
+    name = lt.name if lt.name is not None else path.stem
+    _check_name(name, "launch name")
+    if lt.heartbeat_timeout_s <= lt.heartbeat_s:
+        raise ConfigError(
+            f"[launch]: heartbeat_timeout_s ({lt.heartbeat_timeout_s}) must exceed "
+            f"heartbeat_s ({lt.heartbeat_s})"
+        )
+    # A publisher waits for its subscribers before its first heartbeat, so a start timeout
+    # shorter than that wait would kill services that are starting exactly as designed.
+    if lt.start_timeout_s <= lt.wait_subscribers_s:
+        raise ConfigError(
+            f"[launch]: start_timeout_s ({lt.start_timeout_s}) must exceed "
+            f"wait_subscribers_s ({lt.wait_subscribers_s})"
+        )
+
+    raw_services = doc.get("services", {})
+    if not isinstance(raw_services, dict) or not raw_services:
+        raise ConfigError(f"{where_file}: no [services.NAME] tables")
+    tables: dict[str, _ServiceTable] = {}
+    for sname, table in raw_services.items():
+        where = f"[services.{sname}]"
+        _check_name(sname, "service name")
+        tables[sname] = _convert(table, _ServiceTable, where)
+
+    for sname, st in tables.items():
+        for dep in st.after:
+            if dep not in tables:
+                raise ConfigError(
+                    f"[services.{sname}]: after names unknown service {dep!r} "
+                    f"(services: {', '.join(tables)})"
+                )
+        if len(set(st.after)) != len(st.after):
+            raise ConfigError(f"[services.{sname}]: after lists a service twice")
+    cycle = _find_cycle({n: list(t.after) for n, t in tables.items()})
+    if cycle:
+        raise ConfigError(f"dependency cycle: {' -> '.join(cycle)}")
+
+    services: dict[str, ServiceDef] = {}
+    for sname, st in tables.items():
+        where = f"[services.{sname}]"
+        try:
+            cls = cast(type[Node], node_class(st.type))
+        except ValueError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+        except ImportError as exc:
+            raise ConfigError(f"{where}: cannot load service type {st.type!r}: {exc}") from None
+        config = validate_config(sname, cls.Config, st.config)
+        try:
+            decl = cls.declare(config)
+        except Exception as exc:  # noqa: BLE001 - any declare() error is a config problem here
+            raise ConfigError(f"{where}: invalid config: {exc}") from None
+        if st.backoff_max_s < st.backoff_initial_s:
+            raise ConfigError(f"{where}: backoff_max_s is below backoff_initial_s")
+        after = tuple(d for d in st.after if tables[d].enabled)
+        for d in st.after:
+            if not tables[d].enabled:
+                log.info("%s: dependency %s is disabled; not waiting for it", sname, d)
+        services[sname] = ServiceDef(
+            name=sname,
+            type=st.type,
+            after=after,
+            restart=st.restart,
+            max_restarts=st.max_restarts,
+            restart_window_s=st.restart_window_s,
+            backoff_initial_s=st.backoff_initial_s,
+            backoff_max_s=st.backoff_max_s,
+            backoff_reset_s=st.backoff_reset_s,
+            on_exit=st.on_exit,
+            critical=st.critical,
+            enabled=st.enabled,
+            config=dict(st.config),
+            node_class=cls,
+            declaration=decl,
+        )
+    order = start_order(services)
+    if not order:
+        raise ConfigError(f"{where_file}: every service is disabled")
+    return LaunchFile(
+        path=path,
+        text=text,
+        name=name,
+        heartbeat_s=lt.heartbeat_s,
+        heartbeat_timeout_s=lt.heartbeat_timeout_s,
+        start_timeout_s=lt.start_timeout_s,
+        stop_timeout_s=lt.stop_timeout_s,
+        wait_subscribers_s=lt.wait_subscribers_s,
+        log_level=lt.log_level,
+        transport=bt.transport,
+        host=bt.host,
+        static_peers=tuple(bt.static_peers),
+        services=services,
+        order=order,
+    )
+
+
+def load_launch(path: str | Path) -> LaunchFile:
+    """Read and validate the launch file at ``path``; raises :class:`ConfigError`."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"cannot read launch file {p}: {exc.strerror or exc}") from None
+    return parse_launch(text, p.absolute())

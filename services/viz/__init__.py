@@ -1,0 +1,1 @@
+"""Offline visualisation (matplotlib, headless): contact sheets of creatures."""

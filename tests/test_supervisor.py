@@ -1,0 +1,630 @@
+"""The supervisor and launch files: validation, start/stop order, restarts, no orphans.
+
+Stacks run as real processes: the supervisor in a subprocess (``python -m services.supervisor``)
+so tests can signal it, its services as its children. Tests observe through
+``<run_dir>/supervisor.json`` (rewritten on every state change), the test nodes' events and seq
+files, and process liveness. Every wait is a bounded polling loop that fails with a message.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import textwrap
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from services.runtime.config import ConfigError
+from services.runtime.paths import pid_alive
+from services.supervisor.launch import parse_launch
+from services.supervisor.supervisor import RestartTracker, build_spec, expected_subscribers
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def wait_for(cond: Callable[[], Any], timeout: float, what: str, interval: float = 0.005) -> Any:
+    """Poll ``cond`` until truthy (returned) or fail after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = cond()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(interval)
+
+
+def group_alive(pgid: int) -> bool:
+    """True if a live (non-zombie) process is left in process group ``pgid``.
+
+    Zombies do not count: once the supervisor is gone, its dead children are reaped by init,
+    which may take a while, but a zombie runs no code.
+    """
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat", "rb") as fh:
+                fields = fh.read().rsplit(b")", 1)[1].split()
+        except OSError:
+            continue
+        # After the command: state, ppid, pgrp, ...
+        if int(fields[2]) == pgid and fields[0] != b"Z":
+            return True
+    return False
+
+
+@pytest.fixture
+def base(monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
+    """A short private directory (ipc:// paths must stay under 100 chars) as PUPPET_RUN_BASE."""
+    d = Path(tempfile.mkdtemp(prefix="pp-", dir="/tmp"))
+    monkeypatch.setenv("PUPPET_RUN_BASE", str(d / "run"))
+    yield d
+    shutil.rmtree(d, ignore_errors=True)
+
+
+class Stack:
+    """A supervisor subprocess running one launch file."""
+
+    def __init__(self, base: Path, name: str, toml: str, *, cli: list[str] | None = None) -> None:
+        self.base = base
+        self.name = name
+        self.path = base / f"{name}.toml"
+        self.path.write_text(textwrap.dedent(toml))
+        self.run_dir = base / "run" / name
+        self.out_path = base / f"{name}.out"
+        self.err_path = base / f"{name}.err"
+        cmd = cli or [sys.executable, "-m", "services.supervisor", str(self.path), "--no-table"]
+        with open(self.out_path, "wb") as out, open(self.err_path, "wb") as err:
+            self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=out, stderr=err)
+        self.seen_pids: set[int] = set()
+
+    def status(self) -> dict[str, Any] | None:
+        try:
+            data = json.loads((self.run_dir / "supervisor.json").read_text())
+        except (OSError, ValueError):
+            return None
+        if data.get("pid") != self.proc.pid:
+            return None  # not written by this supervisor
+        for svc in data["services"].values():
+            if svc["pid"]:
+                self.seen_pids.add(svc["pid"])
+        return data
+
+    def svc(self, name: str) -> dict[str, Any]:
+        st = self.status()
+        return st["services"][name] if st else {}
+
+    def wait_state(self, name: str, state: str, timeout: float = 10.0) -> dict[str, Any]:
+        return wait_for(
+            lambda: (s := self.svc(name)) and s["state"] == state and s,
+            timeout,
+            f"{name} to be {state} (last: {self.svc(name)}); stderr:\n{self.stderr()[-3000:]}",
+        )
+
+    def wait_exit(self, timeout: float = 15.0) -> int:
+        try:
+            return self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(
+                f"supervisor still running after {timeout} s; stderr:\n{self.stderr()[-3000:]}"
+            ) from None
+
+    def stderr(self) -> str:
+        return self.err_path.read_text(errors="replace")
+
+    def stdout(self) -> str:
+        return self.out_path.read_text(errors="replace")
+
+    def assert_all_gone(self, timeout: float = 5.0) -> None:
+        """No service process and no process in any service's group remains."""
+        self.status()
+        assert self.seen_pids, "no service pid was ever seen"
+        wait_for(
+            lambda: not any(pid_alive(p) or group_alive(p) for p in self.seen_pids),
+            timeout,
+            f"every service process to be gone: {sorted(self.seen_pids)}",
+        )
+
+    def cleanup(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(10)
+        self.status()
+        for pid in self.seen_pids:  # safety net: a failed test must not leak processes
+            try:
+                os.killpg(pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+
+
+@pytest.fixture
+def stacks() -> Iterator[list[Stack]]:
+    made: list[Stack] = []
+    yield made
+    for s in made:
+        s.cleanup()
+
+
+def events(path: Path) -> list[tuple[str, str, int]]:
+    out = []
+    for line in path.read_text().splitlines():
+        what, name, t = line.split()
+        out.append((what, name, int(t)))
+    return out
+
+
+# A stack that reacts quickly: fast heartbeats, short waits.
+FAST = """
+[launch]
+heartbeat_s = 0.2
+heartbeat_timeout_s = 1.0
+start_timeout_s = 5.0
+stop_timeout_s = 2.0
+wait_subscribers_s = 2.0
+"""
+
+
+# -- launch file validation (no processes) ---------------------------------------------------
+
+
+def _parse(text: str) -> Any:
+    return parse_launch(textwrap.dedent(text), Path("/tmp/x/demo.toml"))
+
+
+GOOD_SERVICE = """
+[services.tick]
+type = "test.ticker"
+"""
+
+
+@pytest.mark.parametrize(
+    ("text", "needles"),
+    [
+        ("[launch]\nheartbeat_timeot_s = 2\n" + GOOD_SERVICE, ["heartbeat_timeot_s", "[launch]"]),
+        ("[bus]\ntransprt = 'tcp'\n" + GOOD_SERVICE, ["transprt", "[bus]"]),
+        ("[extra]\na = 1\n" + GOOD_SERVICE, ["extra", "top level"]),
+        (GOOD_SERVICE + "restrat = 'never'\n", ["restrat", "[services.tick]"]),
+        (GOOD_SERVICE + "after = ['nobody']\n", ["nobody", "[services.tick]"]),
+        (GOOD_SERVICE + "after = ['tick']\n", ["cycle", "tick -> tick"]),
+        (
+            GOOD_SERVICE + "after = ['b']\n[services.a]\ntype='test.ticker'\nafter=['tick']\n"
+            "[services.b]\ntype='test.ticker'\nafter=['a']\n",
+            ["cycle", "tick", "a", "b"],
+        ),
+        ("[services.x]\ntype = 'no.such.type'\n", ["no.such.type", "[services.x]"]),
+        (GOOD_SERVICE + "[services.tick.config]\nrate_hzz = 5\n", ["rate_hzz", "tick"]),
+        (GOOD_SERVICE + "[services.tick.config]\nrate_hz = 'fast'\n", ["tick", "rate_hz"]),
+        (GOOD_SERVICE + "[services.tick.config]\nrate_hz = -1\n", ["tick", "rate_hz"]),
+        (GOOD_SERVICE + "restart = 'sometimes'\n", ["[services.tick]", "restart"]),
+        ("[services.x]\nafter = []\n", ["[services.x]", "type"]),
+        ("[launch]\nstart_timeout_s = 1\n" + GOOD_SERVICE, ["start_timeout_s"]),
+        ("[launch]\n", ["no [services"]),
+        ("[services.'bad name']\ntype = 'test.ticker'\n", ["bad name"]),
+    ],
+)
+def test_launch_validation_errors(text: str, needles: list[str]) -> None:
+    with pytest.raises(ConfigError) as info:
+        _parse(text)
+    for needle in needles:
+        assert needle in str(info.value), str(info.value)
+
+
+def test_launch_defaults_and_order() -> None:
+    lf = _parse(
+        """
+        [services.c]
+        type = "test.ticker"
+        after = ["b"]
+        [services.b]
+        type = "test.ticker"
+        after = ["a", "off"]
+        [services.a]
+        type = "test.ticker"
+        [services.off]
+        type = "test.sink"
+        enabled = false
+        """
+    )
+    assert lf.name == "demo"  # the file stem
+    assert lf.order == ("a", "b", "c")  # dependencies first, disabled left out
+    assert lf.services["b"].after == ("a",)  # a disabled dependency is dropped
+    a = lf.services["a"]
+    assert (a.restart, a.max_restarts, a.restart_window_s) == ("on-failure", 5, 60.0)
+    assert (a.backoff_initial_s, a.backoff_max_s, a.on_exit, a.critical) == (
+        0.1,
+        5.0,
+        "ignore",
+        False,
+    )
+    assert (lf.heartbeat_timeout_s, lf.start_timeout_s, lf.stop_timeout_s) == (3.0, 10.0, 3.0)
+    assert lf.transport == "ipc"
+
+
+def test_expected_subscribers() -> None:
+    sink_first = _parse(
+        """
+        [services.sink]
+        type = "test.sink"
+        [services.tick]
+        type = "test.ticker"
+        after = ["sink"]
+        [services.other]
+        type = "test.sink"
+        enabled = false
+        """
+    )
+    # The disabled sink is not counted; the supervisor waits on sys.heartbeat.
+    assert expected_subscribers(sink_first, "tick") == {"capture.skeleton": 1, "sys.heartbeat": 1}
+    assert expected_subscribers(sink_first, "sink") == {"sys.heartbeat": 1}
+    spec = build_spec(sink_first, "tick", Path("/tmp/r"), 1234)
+    assert spec.supervisor_pid == 1234 and spec.run_dir == "/tmp/r"
+    assert spec.expect_subscribers == {"capture.skeleton": 1, "sys.heartbeat": 1}
+    # A subscriber that has ended (or cannot start yet) is not waited for.
+    assert expected_subscribers(sink_first, "tick", {"sink"}) == {"sys.heartbeat": 1}
+
+
+def test_restart_tracker_backoff_and_window() -> None:
+    t = RestartTracker(max_restarts=3, window_s=10.0, backoff_initial_s=0.1, backoff_max_s=0.3)
+    assert t.on_failure(0.0) == pytest.approx(0.1)
+    assert t.on_failure(1.0) == pytest.approx(0.2)
+    assert t.on_failure(2.0) == pytest.approx(0.3)  # capped
+    assert t.on_failure(3.0) is None  # a fourth restart within 10 s: give up
+    # Once the first restart has left the window, one more is allowed.
+    t2 = RestartTracker(max_restarts=2, window_s=10.0, backoff_initial_s=0.1, backoff_max_s=5.0)
+    assert t2.on_failure(0.0) is not None and t2.on_failure(5.0) is not None
+    assert t2.on_failure(9.0) is None
+    assert t2.on_failure(10.5) == pytest.approx(0.4)
+    t2.mark_stable()  # ran stably: the backoff starts over
+    assert t2.on_failure(16.0) == pytest.approx(0.1)
+    assert t2.total == 4
+
+
+# -- running stacks ----------------------------------------------------------------------------
+
+
+def test_start_order_follows_after_and_stop_is_reversed(base: Path, stacks: list[Stack]) -> None:
+    ev = base / "events.txt"
+    # File order is the opposite of the dependency order, so order cannot come from the file.
+    s = Stack(
+        base,
+        "order",
+        FAST
+        + f"""
+        [services.c]
+        type = "test.ticker"
+        after = ["b"]
+        config = {{ events = "{ev}", rate_hz = 20 }}
+        [services.b]
+        type = "test.ticker"
+        after = ["a"]
+        config = {{ events = "{ev}", rate_hz = 20 }}
+        [services.a]
+        type = "test.ticker"
+        config = {{ events = "{ev}", rate_hz = 20 }}
+        """,
+    )
+    stacks.append(s)
+    s.wait_state("c", "running")
+    st = s.status()
+    assert st is not None
+    svc = st["services"]
+    assert st["spawn_order"] == ["a", "b", "c"]
+    # Each dependent was spawned only after its dependency's first heartbeat arrived, so its
+    # own first heartbeat (and its start() call) came later too.
+    assert svc["a"]["started_t_ns"] <= svc["b"]["spawned_t_ns"] < svc["b"]["started_t_ns"]
+    assert svc["b"]["started_t_ns"] <= svc["c"]["spawned_t_ns"] < svc["c"]["started_t_ns"]
+    starts = [n for what, n, _ in events(ev) if what == "start"]
+    assert starts == ["a", "b", "c"]
+
+    s.proc.send_signal(signal.SIGINT)
+    assert s.wait_exit() == 0, s.stderr()
+    closes = [n for what, n, _ in events(ev) if what == "close"]
+    assert closes == ["c", "b", "a"]  # reverse start order
+    final = s.status()
+    assert final is not None and final["state"] == "stopped" and final["exit_code"] == 0
+    assert {v["state"] for v in final["services"].values()} == {"stopped"}
+    s.assert_all_gone(timeout=1.0)
+
+
+def test_sigkilled_child_restarts_within_one_second(base: Path, stacks: list[Stack]) -> None:
+    s = Stack(
+        base,
+        "crash",
+        FAST
+        + """
+        [services.tick]
+        type = "test.ticker"
+        """,
+    )
+    stacks.append(s)
+    old = s.wait_state("tick", "running")["pid"]
+    t0 = time.monotonic()
+    os.kill(old, signal.SIGKILL)
+    new = wait_for(
+        lambda: (v := s.svc("tick")) and v["pid"] not in (0, old) and v,
+        2.0,
+        "a new tick process",
+        interval=0.002,
+    )
+    spawned_after = time.monotonic() - t0
+    wait_for(
+        lambda: (v := s.svc("tick")) and v["pid"] == new["pid"] and v["state"] == "running",
+        2.0,
+        "the new tick process's first heartbeat",
+        interval=0.002,
+    )
+    running_after = time.monotonic() - t0
+    assert spawned_after < 1.0, f"new process only after {spawned_after:.3f} s"
+    assert running_after < 1.0, f"first heartbeat of the new process after {running_after:.3f} s"
+    assert s.svc("tick")["restarts"] == 1
+    assert not pid_alive(old)
+    s.proc.send_signal(signal.SIGTERM)
+    assert s.wait_exit() == 0, s.stderr()
+    s.assert_all_gone(timeout=1.0)
+
+
+@pytest.mark.parametrize("how", ["hang", "sigstop"])
+def test_silent_child_is_killed_and_restarted(base: Path, stacks: list[Stack], how: str) -> None:
+    hang = 10 if how == "hang" else -1  # 10 ticks at 20 Hz: hangs after about 0.5 s
+    s = Stack(
+        base,
+        how,
+        FAST
+        + f"""
+        [services.tick]
+        type = "test.ticker"
+        config = {{ rate_hz = 20, hang_after_ticks = {hang} }}
+        """,
+    )
+    stacks.append(s)
+    first = s.wait_state("tick", "running")["pid"]
+    t0 = time.monotonic()
+    if how == "sigstop":
+        os.kill(first, signal.SIGSTOP)
+    wait_for(
+        lambda: (v := s.svc("tick")) and v["pid"] != first and v["state"] == "running",
+        5.0,
+        "tick restarted after missing heartbeats",
+    )
+    elapsed = time.monotonic() - t0
+    v = s.svc("tick")
+    assert v["restarts"] >= 1
+    assert "no heartbeat" in v["reason"]
+    # Killed only after heartbeat_timeout_s (1 s) of silence, not before.
+    assert elapsed > 0.9, elapsed
+    wait_for(lambda: not pid_alive(first), 2.0, "the silent process to be dead")
+    s.proc.send_signal(signal.SIGINT)
+    # A hanging ticker ignores SIGINT: the stop escalates to SIGKILL after stop_timeout_s.
+    assert s.wait_exit() == 0, s.stderr()
+    s.assert_all_gone(timeout=1.0)
+
+
+def test_max_restarts_then_failed_and_critical_stops_stack(base: Path, stacks: list[Stack]) -> None:
+    ev = base / "events.txt"
+    s = Stack(
+        base,
+        "critical",
+        FAST
+        + f"""
+        [services.bystander]
+        type = "test.ticker"
+        config = {{ rate_hz = 20, events = "{ev}" }}
+        [services.servo]
+        type = "test.ticker"
+        after = ["bystander"]
+        critical = true
+        max_restarts = 2
+        restart_window_s = 30.0
+        backoff_initial_s = 0.05
+        config = {{ rate_hz = 100, crash_after = 5 }}
+        """,
+    )
+    stacks.append(s)
+    code = s.wait_exit(20.0)
+    assert code == 1, s.stderr()
+    st = s.status()
+    assert st is not None
+    servo = st["services"]["servo"]
+    assert servo["state"] == "failed"
+    assert servo["restarts"] == 2 and servo["spawns"] == 3
+    assert "gave up after 2 restarts" in servo["reason"]
+    assert "critical service servo failed" in st["stop_reason"]
+    assert st["services"]["bystander"]["state"] == "stopped"
+    assert [w for w, n, _ in events(ev)] == ["start", "close"]  # stopped in order, cleanly
+    s.assert_all_gone(timeout=1.0)
+
+
+def test_non_critical_failure_keeps_stack_running(base: Path, stacks: list[Stack]) -> None:
+    s = Stack(
+        base,
+        "noncrit",
+        FAST
+        + """
+        [services.ok]
+        type = "test.ticker"
+        config = { rate_hz = 20 }
+        [services.flaky]
+        type = "test.ticker"
+        restart = "never"
+        config = { rate_hz = 100, crash_after = 3 }
+        """,
+    )
+    stacks.append(s)
+    s.wait_state("flaky", "failed")
+    ok = s.wait_state("ok", "running")
+    assert s.proc.poll() is None  # the stack keeps going
+    assert pid_alive(ok["pid"])
+    s.proc.send_signal(signal.SIGTERM)
+    assert s.wait_exit() == 1  # but the exit code reports the failure
+    s.assert_all_gone(timeout=1.0)
+
+
+def test_on_exit_shutdown_stops_stack_when_service_finishes(
+    base: Path, stacks: list[Stack]
+) -> None:
+    s = Stack(
+        base,
+        "finish",
+        FAST
+        + """
+        [services.idle]
+        type = "test.ticker"
+        config = { rate_hz = 20 }
+        [services.job]
+        type = "test.ticker"
+        on_exit = "shutdown"
+        config = { rate_hz = 100, count = 20, finish = true }
+        """,
+    )
+    stacks.append(s)
+    assert s.wait_exit() == 0, s.stderr()
+    st = s.status()
+    assert st is not None
+    assert st["services"]["job"]["state"] == "finished"
+    assert st["services"]["idle"]["state"] == "stopped"
+    assert "job finished" in st["stop_reason"]
+    s.assert_all_gone(timeout=1.0)
+
+
+def test_supervisor_sigkill_leaves_no_orphans(base: Path, stacks: list[Stack]) -> None:
+    s = Stack(
+        base,
+        "orphans",
+        FAST
+        + """
+        [services.sink]
+        type = "test.sink"
+        [services.t1]
+        type = "test.ticker"
+        after = ["sink"]
+        [services.t2]
+        type = "test.ticker"
+        after = ["sink"]
+        """,
+    )
+    stacks.append(s)
+    for name in ("sink", "t1", "t2"):
+        s.wait_state(name, "running")
+    pids = [s.svc(n)["pid"] for n in ("sink", "t1", "t2")]
+    assert all(pid_alive(p) for p in pids)
+    s.proc.send_signal(signal.SIGKILL)
+    s.proc.wait(5)
+    wait_for(
+        lambda: not any(pid_alive(p) for p in pids),
+        5.0,
+        f"services {pids} to die with their supervisor",
+        interval=0.02,
+    )
+    s.assert_all_gone(timeout=1.0)
+
+
+def test_no_frames_lost_from_first_frame(base: Path, stacks: list[Stack]) -> None:
+    seqs = base / "seqs.txt"
+    n = 300
+    s = Stack(
+        base,
+        "noloss",
+        FAST
+        + f"""
+        [services.sink]
+        type = "test.sink"
+        on_exit = "shutdown"
+        config = {{ file = "{seqs}", count = {n} }}
+        [services.ticker]
+        type = "test.ticker"
+        after = ["sink"]
+        config = {{ rate_hz = 500, count = {n} }}
+        """,
+    )
+    stacks.append(s)
+    assert s.wait_exit(20.0) == 0, s.stderr()
+    got = [int(x) for x in seqs.read_text().split()]
+    assert got == list(range(n)), f"received {len(got)} frames, first {got[:5]}"
+    s.assert_all_gone(timeout=1.0)
+
+
+def test_cli_runs_launch_file_to_completion(base: Path, stacks: list[Stack]) -> None:
+    # Through the real ``puppet`` entry point, with launch_cmd registered as main.py will.
+    code = (
+        "import sys, services.cli.main as m; "
+        "m.COMMAND_MODULES = ('services.cli.launch_cmd',); sys.exit(m.main(sys.argv[1:]))"
+    )
+    toml = (
+        FAST
+        + """
+        [services.alpha]
+        type = "test.ticker"
+        config = { rate_hz = 20 }
+        [services.beta]
+        type = "test.ticker"
+        after = ["alpha"]
+        on_exit = "shutdown"
+        config = { rate_hz = 50, count = 10, finish = true }
+        """
+    )
+    path = base / "cli.toml"
+    s = Stack(
+        base,
+        "cli",
+        toml,
+        cli=[sys.executable, "-c", code, "launch", str(path), "--no-table"],
+    )
+    stacks.append(s)
+    assert s.wait_exit() == 0, s.stderr()
+    out = s.stdout()
+    assert "alpha: stopped" in out and "beta: finished" in out, out
+    s.assert_all_gone(timeout=1.0)
+
+
+def test_cli_reports_launch_errors(base: Path) -> None:
+    path = base / "bad.toml"
+    path.write_text(GOOD_SERVICE + "[services.tick.config]\nrat_hz = 5\n")
+    proc = subprocess.run(
+        [sys.executable, "-m", "services.supervisor", str(path), "--no-table"],
+        cwd=REPO,
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert proc.returncode == 2
+    assert proc.stderr.startswith("puppet launch: error:") and "rat_hz" in proc.stderr
+    assert not (base / "run" / "bad").exists()  # nothing started
+
+
+def test_second_signal_skips_the_stop_grace_period(base: Path, stacks: list[Stack]) -> None:
+    s = Stack(
+        base,
+        "hurry",
+        """
+        [launch]
+        heartbeat_s = 0.2
+        heartbeat_timeout_s = 30.0
+        start_timeout_s = 5.0
+        stop_timeout_s = 20.0
+        wait_subscribers_s = 2.0
+        [services.tick]
+        type = "test.ticker"
+        config = { rate_hz = 20 }
+        """,
+    )
+    stacks.append(s)
+    pid = s.wait_state("tick", "running")["pid"]
+    os.kill(pid, signal.SIGSTOP)  # a stopped process cannot act on SIGINT: the stop must wait
+    t0 = time.monotonic()
+    s.proc.send_signal(signal.SIGINT)
+    s.wait_state("tick", "stopping", timeout=5.0)
+    s.proc.send_signal(signal.SIGINT)
+    assert s.wait_exit(10.0) == 0, s.stderr()
+    assert time.monotonic() - t0 < 5.0  # far below stop_timeout_s
+    s.assert_all_gone(timeout=1.0)
