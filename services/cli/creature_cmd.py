@@ -34,7 +34,7 @@ def cmd_show(args: argparse.Namespace) -> int:
     except KeyError as exc:
         print(exc.args[0], file=sys.stderr)
         return 2
-    except CreatureUnavailableError as exc:
+    except (CreatureUnavailableError, FileNotFoundError) as exc:  # e.g. the Fox without Fox.glb
         print(exc, file=sys.stderr)
         return 1
     # matplotlib is imported only when a sheet is drawn: `creature list` stays light.

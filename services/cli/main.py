@@ -18,6 +18,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "services.cli.record_cmd",
     "services.cli.topic_cmd",
     "services.cli.import_cmd",
+    "services.cli.creature_cmd",
     "services.cli.synth_cmd",
 )
 
