@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+import scipy.sparse as sp
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
@@ -118,10 +119,46 @@ class Rig:
 
     def global_transforms(self, local: FloatArray) -> FloatArray:
         """Global (model-space) transforms (..., J, 4, 4) from local ones (..., J, 4, 4)."""
+        local = np.asarray(local)
+        levels = self._levels()
+        if local.ndim == 3 and len(levels) * 5 > self.num_joints:
+            # Single pose: a per-joint loop writing 4x4 products in place has the least
+            # overhead (~1 us per joint) unless the tree is very bushy.
+            out = np.empty_like(local)
+            for j, p in enumerate(self._parent_list()):
+                if p < 0:
+                    out[j] = local[j]
+                else:
+                    np.matmul(out[p], local[j], out=out[j])
+            return out
+        if len(levels) * 2 <= self.num_joints:
+            # Batches over bushy trees: one batched matmul per depth level.
+            out = np.empty_like(local)
+            out[..., levels[0], :, :] = local[..., levels[0], :, :]
+            for idx in levels[1:]:
+                out[..., idx, :, :] = out[..., self.parents[idx], :, :] @ local[..., idx, :, :]
+            return out
         out = np.empty_like(local)
-        for j, p in enumerate(self.parents):
-            out[..., j, :, :] = local[..., j, :, :] if p < 0 else out[..., p, :, :] @ local[..., j, :, :]
+        for j, p in enumerate(self._parent_list()):
+            lj = local[..., j, :, :]
+            out[..., j, :, :] = lj if p < 0 else out[..., p, :, :] @ lj
         return out
+
+    def _parent_list(self) -> list[int]:
+        return [int(p) for p in self.parents]
+
+    def _levels(self) -> list[IntArray]:
+        """Joint indices grouped by depth (roots first); cached per parents array."""
+        cache = self.__dict__.get("_levels_cache")
+        key = self.parents.tobytes()
+        if cache is not None and cache[0] == key:
+            return cache[1]
+        depth = np.zeros(self.num_joints, dtype=np.int64)
+        for j, p in enumerate(self.parents):
+            depth[j] = 0 if p < 0 else depth[p] + 1
+        levels = [np.nonzero(depth == d)[0] for d in range(int(depth.max(initial=0)) + 1)]
+        self.__dict__["_levels_cache"] = (key, levels)
+        return levels
 
     def rest_global(self) -> FloatArray:
         """Global transforms of the rest pose (J, 4, 4)."""
@@ -200,6 +237,18 @@ class Creature:
     def __post_init__(self) -> None:
         self._dof_joint = np.array([self.rig.index(d.joint) for d in self.dofs], dtype=np.int64)
         self._skin_cache: tuple[object, FloatArray] | None = None
+        # DOFs grouped by their rank on their joint (0 = the joint's first DOF, ...): each
+        # group touches distinct joints, so a group composes in one batched matmul while the
+        # per-joint DOF order is kept.
+        rank: dict[int, int] = {}
+        groups: list[list[int]] = []
+        for i, j in enumerate(self._dof_joint):
+            r = rank.get(int(j), 0)
+            rank[int(j)] = r + 1
+            if r == len(groups):
+                groups.append([])
+            groups[r].append(i)
+        self._dof_groups = [np.array(g, dtype=np.int64) for g in groups]
 
     # -- DOF bookkeeping --------------------------------------------------------------------
 
@@ -247,17 +296,27 @@ class Creature:
         v = np.asarray(values, dtype=np.float64)
         batch = v.shape[:-1]
         local = np.broadcast_to(self.rig.rest_local, batch + self.rig.rest_local.shape).copy()
-        for i, d in enumerate(self.dofs):
-            j = self._dof_joint[i]
-            off = v[..., i] - d.rest
-            m = np.zeros(batch + (4, 4))
-            if d.kind == "rot":
-                m[..., :3, :3] = axis_angle_matrix(np.array(d.axis), off)
-            else:
-                m[..., :3, :3] = np.eye(3)
-                m[..., :3, 3] = np.asarray(d.axis, dtype=np.float64) * off[..., None]
-            m[..., 3, 3] = 1.0
-            local[..., j, :, :] = local[..., j, :, :] @ m
+        n = len(self.dofs)
+        if n == 0:
+            return local
+        # All DOF transforms at once: Rodrigues for rotations, a shift for translations.
+        rest = np.array([d.rest for d in self.dofs])
+        axes = np.array([d.axis for d in self.dofs], dtype=np.float64)
+        is_rot = np.array([d.kind == "rot" for d in self.dofs])
+        unit = axes / np.where(is_rot, np.linalg.norm(axes, axis=1), 1.0)[:, None]
+        off = v - rest  # (..., N)
+        x, y, z = unit[:, 0], unit[:, 1], unit[:, 2]
+        zero = np.zeros(n)
+        k = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=-1).reshape(n, 3, 3)
+        kk = k @ k
+        rot_off = np.where(is_rot, off, 0.0)[..., None, None]
+        m = np.zeros(batch + (n, 4, 4))
+        m[..., :3, :3] = np.eye(3) + np.sin(rot_off) * k + (1.0 - np.cos(rot_off)) * kk
+        m[..., :3, 3] = np.where(is_rot, 0.0, off)[..., None] * np.where(is_rot[:, None], 0.0, axes)
+        m[..., 3, 3] = 1.0
+        for g in self._dof_groups:
+            j = self._dof_joint[g]
+            local[..., j, :, :] = local[..., j, :, :] @ m[..., g, :, :]
         return local
 
     def global_transforms(self, values: FloatArray) -> FloatArray:
@@ -274,8 +333,78 @@ class Creature:
         return skin_vertices(self.mesh, skin_m)
 
 
+def _skin_operator(mesh: Mesh) -> tuple[sp.csr_matrix, int]:
+    """Sparse (V, 4 * J) operator ``A`` with ``A[v, 4 j + c] = sum of w_vk [x, y, z, 1]_c`` over
+    the influences k of vertex v on joint j, so skinning is ``A @ stack_j(M_j[:3, :].T)``.
+
+    Cached on the mesh. The key holds the arrays' identities and shapes and a weighted checksum
+    of their contents, so in-place edits are seen too (the checksum costs ~2% of a skin call).
+    """
+    key = _skin_key(mesh)
+    cached = mesh.__dict__.get("_skin_operator")
+    if cached is not None and cached[0] == key:
+        return cached[1], cached[2]
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    j = np.asarray(mesh.joints, dtype=np.int64)
+    w = np.asarray(mesh.weights, dtype=np.float64)
+    nv, nk = j.shape
+    nj = int(j.max(initial=-1)) + 1
+    vh = np.concatenate([v, np.ones((nv, 1))], axis=1)
+    rows = np.repeat(np.arange(nv), nk * 4)
+    cols = (4 * j[:, :, None] + np.arange(4)).reshape(-1)
+    vals = (w[:, :, None] * vh[:, None, :]).reshape(-1)
+    keep = vals != 0.0  # zero weights cost nothing
+    a = sp.csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(nv, 4 * max(nj, 1)))
+    a.sum_duplicates()  # a joint listed twice for a vertex: weights add, as in the blend
+    a.sort_indices()
+    mesh.__dict__["_skin_operator"] = (key, a, nj)
+    return a, nj
+
+
+_CHECK_RNG = np.random.default_rng(20130721)
+_check_vectors: dict[tuple[int, bool], np.ndarray] = {}
+
+
+def _checksum(a: np.ndarray) -> float | int:
+    """A weighted sum of ``a`` with fixed pseudo-random weights (order- and value-sensitive).
+
+    Integer arrays use integer weights: converting them to float first would cost 5x more.
+    """
+    flat = np.ascontiguousarray(a).reshape(-1)
+    is_int = flat.dtype.kind in "iu"
+    r = _check_vectors.get((flat.size, is_int))
+    if r is None:
+        r = (
+            _CHECK_RNG.integers(1, 1 << 20, flat.size)
+            if is_int
+            else _CHECK_RNG.random(flat.size) + 0.5
+        )
+        _check_vectors[(flat.size, is_int)] = r
+    if is_int:
+        return int(np.dot(flat.astype(np.int64, copy=False), r))
+    return float(np.dot(flat.astype(np.float64, copy=False), r))
+
+
+def _skin_key(mesh: Mesh) -> tuple[object, ...]:
+    arrays = (mesh.vertices, mesh.joints, mesh.weights)
+    return tuple((id(a), np.shape(a), _checksum(np.asarray(a))) for a in arrays)
+
+
 def skin_vertices(mesh: Mesh, skin_matrices: FloatArray) -> FloatArray:
-    """Deform ``mesh`` by per-joint skinning matrices (..., J, 4, 4) -> (..., V, 3)."""
-    m = skin_matrices[..., mesh.joints, :3, :]  # (..., V, 4, 3, 4)
-    blended = np.einsum("vk,...vkij->...vij", mesh.weights, m)  # (..., V, 3, 4)
-    return np.einsum("...vij,vj->...vi", blended[..., :3], mesh.vertices) + blended[..., 3]
+    """Deform ``mesh`` by per-joint skinning matrices (..., J, 4, 4) -> (..., V, 3).
+
+    Linear blend skinning ``sum_k w_vk M_{j_vk} [v, 1]`` (weights used as given). Implemented
+    as one sparse product with a cached operator (see :func:`_skin_operator`): ~16 nonzeros per
+    vertex, all poses of a batch at once.
+    """
+    m = np.asarray(skin_matrices, dtype=np.float64)
+    nj_m = m.shape[-3]
+    a, nj = _skin_operator(mesh)
+    if nj > nj_m:
+        raise IndexError(f"mesh refers to joint {nj - 1} but only {nj_m} skinning matrices given")
+    batch = m.shape[:-3]
+    b = int(np.prod(batch, dtype=np.int64))
+    # rhs[4 j + c, (pose, r)] = M_j[r, c]
+    rhs = m[..., :nj, :3, :].reshape((b, nj, 3, 4)).transpose(1, 3, 0, 2).reshape(4 * nj, 3 * b)
+    out = a @ np.ascontiguousarray(rhs)  # (V, 3 b)
+    return out.reshape(-1, b, 3).transpose(1, 0, 2).reshape(batch + (mesh.num_vertices, 3))
