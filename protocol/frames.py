@@ -214,7 +214,7 @@ class Heartbeat(Frame, tag="heartbeat"):
     rejected: NonNeg = 0
     dropped: NonNeg = 0  # frames superseded before processing (latest-value semantics)
     loop_lag_ms: float = 0.0  # worst lag of the loop behind its schedule over the last second
-    rate_hz: float = 0.0  # outputs per second over the last second
+    rate_hz: float = 0.0  # outputs per second over the last second (inputs for a sink)
     latency_ms: float = -1.0  # now - src_t_ns of the newest output, -1 when unknown
 
     def __post_init__(self) -> None:

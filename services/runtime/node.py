@@ -127,6 +127,7 @@ class _Stats:
         self.frames_out = 0
         self.dropped = 0
         self.out_window = 0
+        self.in_window = 0
         self.latencies_ms: list[float] = []
 
     def latency(self, now_ns: int, frame: f.Frame) -> None:
@@ -203,11 +204,16 @@ class Runner:
             rejected=self.decoder.rejected,
             dropped=self.stats.dropped,
             loop_lag_ms=max(0.0, lag_ms),
-            rate_hz=self.stats.out_window / window_s if window_s > 0 else 0.0,
+            # A sink (recorder) reports the rate it takes frames in; everything else its output.
+            rate_hz=(self.stats.out_window if self.decl.outputs else self.stats.in_window)
+            / window_s
+            if window_s > 0
+            else 0.0,
             latency_ms=statistics.median(lat) if lat else -1.0,
         )
         self.hb_seq += 1
         self.stats.out_window = 0
+        self.stats.in_window = 0
         self.stats.latencies_ms = []
         self.bus.publish("sys.heartbeat", hb)
 
@@ -229,6 +235,7 @@ class Runner:
         if not msgs:
             return
         self.stats.frames_in += len(msgs)
+        self.stats.in_window += len(msgs)
         latest_only = {t for t, p in self.decl.inputs.items() if p == "latest"}
         if latest_only:
             # Latest-value semantics: of several frames of one topic waiting, keep the newest.
