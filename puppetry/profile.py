@@ -1,0 +1,277 @@
+"""Puppet profiles: the design phase's output, the puppetry phase's input.
+
+One file per creature and designer, holding everything the services need and nothing they
+would have to recompute: the DOF set and ranges, the direct mapping (selected feature names and
+their evaluator settings, a sparse A and b), the motion classifier as explicit arrays, the
+paired cycle clips (the designer's features per frame beside the creature's DOF values) with
+their masks, and the rest pose.
+
+File format (versioned, no pickle): a zip archive with
+
+- ``profile.json``: format name and version, scalars, names, nested plain data, and for every
+  array its file name, dtype, shape and SHA-256;
+- one ``.npy`` file per array (``numpy.load(..., allow_pickle=False)``).
+
+Loading checks the format version, every array's digest (a corrupted or tampered file is
+refused), shapes against each other and finiteness; errors name the file and what is wrong.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+FORMAT = "creature-puppetry-profile"
+PROFILE_VERSION = 1
+_MAX_ARRAY_BYTES = 256 * 1024 * 1024
+
+FloatArray = NDArray[np.float64]
+
+
+class ProfileError(ValueError):
+    """A profile file that cannot be used; the message names the file and the problem."""
+
+
+@dataclass
+class CycleProfile:
+    """One cyclic motion: what the classifier calls it and what coupling plays."""
+
+    name: str
+    mask: FloatArray  # (N,) Eq. 7's m
+    human_features: FloatArray  # (M, D) the designer's classifier features per clip frame
+    creature_values: FloatArray  # (M, N) the creature clip's DOF values
+    fps: float
+
+
+@dataclass
+class Profile:
+    """Everything the mapping, classify and blend services need for one creature."""
+
+    creature: str
+    designer: str
+    dof_names: list[str]
+    dof_lower: FloatArray
+    dof_upper: FloatArray
+    dof_rest: FloatArray
+    feature_spec: dict[str, Any]  # CompiledFeatures.spec(): names, fps, window, floor_y
+    a_data: FloatArray  # CSR of A (N x K)
+    a_indices: NDArray[np.int64]
+    a_indptr: NDArray[np.int64]
+    b: FloatArray  # (N,)
+    classifier: dict[str, Any]  # MotionClassifier.to_arrays(): arrays and plain values
+    cycles: list[CycleProfile]
+    rest_pose: FloatArray  # (15, 3) the designer's rest pose, stack convention
+    fps: float = 30.0
+    info: dict[str, Any] = field(default_factory=dict)  # report summary, provenance
+    version: int = PROFILE_VERSION
+
+    @property
+    def num_dofs(self) -> int:
+        return len(self.dof_names)
+
+    @property
+    def dof_set(self) -> str:
+        """Identifier of the DOF list carried in pose frames: creature plus a short hash."""
+        h = hashlib.sha256("\n".join(self.dof_names).encode()).hexdigest()[:8]
+        return f"{self.creature}-{h}"
+
+    def a_dense(self) -> FloatArray:
+        """A as a dense (N, K) array."""
+        k = len(self.feature_spec.get("names", []))
+        a = np.zeros((self.num_dofs, k))
+        for i in range(self.num_dofs):
+            lo, hi = self.a_indptr[i], self.a_indptr[i + 1]
+            a[i, self.a_indices[lo:hi]] = self.a_data[lo:hi]
+        return a
+
+    def cycle_names(self) -> list[str]:
+        return [c.name for c in self.cycles]
+
+    def validate(self, where: str = "profile") -> None:
+        """Check shapes and finiteness; :class:`ProfileError` says what is wrong."""
+        n = self.num_dofs
+        k = len(self.feature_spec.get("names", []))
+
+        def need(cond: bool, msg: str) -> None:
+            if not cond:
+                raise ProfileError(f"{where}: {msg}")
+
+        need(n > 0, "no DOFs")
+        for name in ("dof_lower", "dof_upper", "dof_rest", "b"):
+            arr = getattr(self, name)
+            need(arr.shape == (n,), f"{name} has shape {arr.shape}, expected ({n},)")
+        need(bool(np.all(self.dof_lower <= self.dof_upper)), "a DOF's lower limit exceeds its upper")
+        need(self.a_indptr.shape == (n + 1,), f"A has {self.a_indptr.shape[0] - 1} rows, expected {n}")
+        need(int(self.a_indptr[-1]) == self.a_data.shape[0] == self.a_indices.shape[0], "A's CSR arrays disagree")
+        need(bool(np.all(np.diff(self.a_indptr) >= 0)), "A's row pointers decrease")
+        if self.a_indices.size:
+            need(int(self.a_indices.min()) >= 0 and int(self.a_indices.max()) < k, "A refers to a feature that is not selected")
+        need(self.rest_pose.shape == (15, 3), f"rest_pose has shape {self.rest_pose.shape}, expected (15, 3)")
+        for c in self.cycles:
+            need(c.mask.shape == (n,), f"cycle {c.name!r}: mask shape {c.mask.shape}, expected ({n},)")
+            need(c.creature_values.ndim == 2 and c.creature_values.shape[1] == n, f"cycle {c.name!r}: creature values need {n} columns")
+            need(c.human_features.shape[0] == c.creature_values.shape[0], f"cycle {c.name!r}: human and creature frame counts differ")
+            need(c.fps > 0, f"cycle {c.name!r}: fps must be positive")
+        for name, arr in self._arrays().items():
+            if np.issubdtype(arr.dtype, np.floating):
+                need(bool(np.all(np.isfinite(arr))), f"array {name} holds NaN or Inf")
+
+    # -- file I/O -----------------------------------------------------------------------------
+
+    def _arrays(self) -> dict[str, np.ndarray]:
+        arrays: dict[str, np.ndarray] = {
+            "dof_lower": self.dof_lower,
+            "dof_upper": self.dof_upper,
+            "dof_rest": self.dof_rest,
+            "a_data": self.a_data,
+            "a_indices": self.a_indices,
+            "a_indptr": self.a_indptr,
+            "b": self.b,
+            "rest_pose": self.rest_pose,
+        }
+        for i, c in enumerate(self.cycles):
+            arrays[f"cycle{i}.mask"] = c.mask
+            arrays[f"cycle{i}.human_features"] = c.human_features
+            arrays[f"cycle{i}.creature_values"] = c.creature_values
+        for key, value in self.classifier.items():
+            if isinstance(value, np.ndarray):
+                arrays[f"classifier.{key}"] = value
+        return arrays
+
+    def save(self, path: str | Path) -> Path:
+        """Write the profile (validated first)."""
+        self.validate()
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        arrays = self._arrays()
+        index: dict[str, Any] = {}
+        with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            for name, arr in arrays.items():
+                buf = io.BytesIO()
+                np.save(buf, np.ascontiguousarray(arr), allow_pickle=False)
+                data = buf.getvalue()
+                fname = f"arrays/{name}.npy"
+                zf.writestr(fname, data)
+                index[name] = {
+                    "file": fname,
+                    "dtype": str(arr.dtype),
+                    "shape": list(arr.shape),
+                    "sha256": hashlib.sha256(data).hexdigest(),
+                }
+            header = {
+                "format": FORMAT,
+                "version": self.version,
+                "creature": self.creature,
+                "designer": self.designer,
+                "dof_names": self.dof_names,
+                "dof_set": self.dof_set,
+                "feature_spec": self.feature_spec,
+                "classifier": {k: v for k, v in self.classifier.items() if not isinstance(v, np.ndarray)},
+                "classifier_arrays": [k for k, v in self.classifier.items() if isinstance(v, np.ndarray)],
+                "cycles": [{"name": c.name, "fps": c.fps} for c in self.cycles],
+                "fps": self.fps,
+                "info": self.info,
+                "arrays": index,
+            }
+            zf.writestr("profile.json", json.dumps(header, indent=1, sort_keys=True))
+        return path
+
+
+def _read_array(zf: zipfile.ZipFile, where: str, name: str, meta: dict[str, Any]) -> np.ndarray:
+    try:
+        info = zf.getinfo(meta["file"])
+    except KeyError:
+        raise ProfileError(f"{where}: array {name} is missing from the file") from None
+    if info.file_size > _MAX_ARRAY_BYTES:
+        raise ProfileError(f"{where}: array {name} is implausibly large ({info.file_size} bytes)")
+    data = zf.read(info)
+    if hashlib.sha256(data).hexdigest() != meta.get("sha256"):
+        raise ProfileError(
+            f"{where}: array {name} does not match its checksum: the file is corrupted or was "
+            "modified; re-run `puppet design fit` to make a new profile"
+        )
+    try:
+        arr = np.load(io.BytesIO(data), allow_pickle=False)
+    except ValueError as exc:
+        raise ProfileError(f"{where}: array {name} is not a plain numeric array ({exc})") from None
+    if list(arr.shape) != list(meta.get("shape", [])) or str(arr.dtype) != meta.get("dtype"):
+        raise ProfileError(f"{where}: array {name} has shape/dtype {arr.shape}/{arr.dtype}, header says {meta.get('shape')}/{meta.get('dtype')}")
+    return arr
+
+
+def load_profile(path: str | Path) -> Profile:
+    """Read and validate a profile; :class:`ProfileError` with a clear message otherwise."""
+    path = Path(path)
+    where = str(path)
+    if not path.is_file():
+        raise ProfileError(f"{where}: no such profile file (make one with `puppet design fit`)")
+    try:
+        zf = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError) as exc:
+        raise ProfileError(f"{where}: not a profile file ({exc})") from None
+    with zf:
+        try:
+            header = json.loads(zf.read("profile.json"))
+        except KeyError:
+            raise ProfileError(f"{where}: not a profile file (no profile.json inside)") from None
+        except (ValueError, zipfile.BadZipFile, OSError) as exc:
+            raise ProfileError(f"{where}: profile header unreadable ({exc})") from None
+        if not isinstance(header, dict) or header.get("format") != FORMAT:
+            raise ProfileError(f"{where}: not a creature-puppetry profile")
+        version = header.get("version")
+        if not isinstance(version, int) or version > PROFILE_VERSION:
+            raise ProfileError(
+                f"{where}: profile format version {version} is newer than this build reads "
+                f"({PROFILE_VERSION}): upgrade creature-puppetry"
+            )
+        try:
+            index = header["arrays"]
+            arr = {name: _read_array(zf, where, name, meta) for name, meta in index.items()}
+            classifier: dict[str, Any] = dict(header["classifier"])
+            for key in header["classifier_arrays"]:
+                classifier[key] = arr[f"classifier.{key}"]
+            cycles = [
+                CycleProfile(
+                    name=str(c["name"]),
+                    fps=float(c["fps"]),
+                    mask=arr[f"cycle{i}.mask"],
+                    human_features=arr[f"cycle{i}.human_features"],
+                    creature_values=arr[f"cycle{i}.creature_values"],
+                )
+                for i, c in enumerate(header["cycles"])
+            ]
+            profile = Profile(
+                creature=str(header["creature"]),
+                designer=str(header["designer"]),
+                dof_names=[str(n) for n in header["dof_names"]],
+                dof_lower=arr["dof_lower"],
+                dof_upper=arr["dof_upper"],
+                dof_rest=arr["dof_rest"],
+                feature_spec=dict(header["feature_spec"]),
+                a_data=arr["a_data"],
+                a_indices=arr["a_indices"].astype(np.int64),
+                a_indptr=arr["a_indptr"].astype(np.int64),
+                b=arr["b"],
+                classifier=classifier,
+                cycles=cycles,
+                rest_pose=arr["rest_pose"],
+                fps=float(header.get("fps", 30.0)),
+                info=dict(header.get("info", {})),
+                version=version,
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            if isinstance(exc, ProfileError):
+                raise
+            raise ProfileError(f"{where}: profile is incomplete or malformed ({type(exc).__name__}: {exc})") from None
+    if header.get("dof_set") not in (None, profile.dof_set):
+        raise ProfileError(f"{where}: DOF names do not match the recorded DOF set id")
+    profile.validate(where)
+    return profile
