@@ -11,6 +11,7 @@ import importlib
 NODE_TYPES: dict[str, str] = {
     "replay": "services.replay.node:ReplayNode",
     "recorder": "services.recorder.node:RecorderNode",
+    "blend": "services.blend.node:BlendNode",
     # Test-only node types (supervisor tests); importable wherever the repository is.
     "test.ticker": "tests.nodes_for_tests:TickerNode",
     "test.sink": "tests.nodes_for_tests:SinkNode",

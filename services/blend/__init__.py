@@ -1,0 +1,1 @@
+"""Blend: Eq. 7 of direct and coupled poses, smoothing, clamping."""

@@ -1,0 +1,169 @@
+"""The blend service: joins ``mapping.direct`` and ``classify.coupled`` by ``seq``.
+
+Both derive from the same skeleton frame, so they carry its ``seq``. A direct pose waits at
+most ``join_timeout_ms`` for its coupled partner; then it is blended with what there is (the
+last coupled state, or direct only) and the frame is flagged ``POSE_PARTIAL`` and counted.
+Poses leave in ``seq`` order with ``src_t_ns`` carried through. A pose for another rig (its
+``dof_set`` differs from the profile's) is rejected and counted.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import msgspec
+import numpy as np
+
+from protocol import frames as f
+from protocol.topics import with_namespace
+from puppetry.blending import Blender
+from puppetry.profile import load_profile
+from services.runtime.node import Declaration, Node, Output
+
+log = logging.getLogger("services.blend")
+
+#: Skeleton flags that make the output unreliable: downstream should hold.
+_HOLD_FLAGS = f.SKEL_LOST | f.SKEL_STALE
+
+
+class BlendConfig(msgspec.Struct, forbid_unknown_fields=True):
+    """``[services.<name>.config]`` of a blend service."""
+
+    profile: str
+    namespace: str = ""
+    join_timeout_ms: float = 30.0
+    smoothing: list[float] = msgspec.field(default_factory=lambda: [0.5, 0.3, 0.2])
+    max_pending: int = 64
+
+
+class BlendCore:
+    """The pure join-and-blend logic (tests drive it without a bus)."""
+
+    def __init__(self, dof_set: str, lower: np.ndarray, upper: np.ndarray, config: BlendConfig) -> None:
+        self.dof_set = dof_set
+        self.n = len(lower)
+        self.blender = Blender(lower, upper, tuple(config.smoothing))
+        self.timeout_ns = int(config.join_timeout_ms * 1e6)
+        self.max_pending = config.max_pending
+        self.direct: dict[int, tuple[int, f.DirectPose]] = {}  # seq -> (arrival, frame)
+        self.coupled: dict[int, f.CoupledPose] = {}
+        self.last_coupled: f.CoupledPose | None = None
+        self.last_seq = -1
+        self.joined = 0
+        self.partial = 0
+        self.wrong_rig = 0
+        self.late = 0
+
+    def _ok(self, frame: f.DirectPose | f.CoupledPose) -> bool:
+        if frame.dof_set != self.dof_set or len(frame.values) != self.n:
+            self.wrong_rig += 1
+            if self.wrong_rig in (1, 10, 100) or self.wrong_rig % 1000 == 0:
+                log.warning(
+                    "pose for DOF set %r (%d values) does not match the profile's %r (%d DOFs): "
+                    "dropped (%d so far); check that every service loads the same profile",
+                    frame.dof_set, len(frame.values), self.dof_set, self.n, self.wrong_rig,
+                )
+            return False
+        return True
+
+    def add_direct(self, frame: f.DirectPose, now_ns: int) -> list[f.CreaturePose]:
+        if not self._ok(frame):
+            return []
+        if frame.seq <= self.last_seq:
+            self.late += 1
+            return []
+        self.direct[frame.seq] = (now_ns, frame)
+        return self.flush(now_ns)
+
+    def add_coupled(self, frame: f.CoupledPose, now_ns: int) -> list[f.CreaturePose]:
+        if frame.mask and len(frame.mask) != self.n:
+            self.wrong_rig += 1
+            return []
+        if not self._ok(frame):
+            return []
+        if frame.seq <= self.last_seq:
+            self.late += 1
+            return []
+        self.coupled[frame.seq] = frame
+        while len(self.coupled) > self.max_pending:
+            self.coupled.pop(min(self.coupled))
+        return self.flush(now_ns)
+
+    def next_deadline(self) -> int | None:
+        if not self.direct:
+            return None
+        return min(t for t, _ in self.direct.values()) + self.timeout_ns
+
+    def flush(self, now_ns: int) -> list[f.CreaturePose]:
+        """Emit, in seq order, every direct pose that is joined or has waited long enough."""
+        out: list[f.CreaturePose] = []
+        for seq in sorted(self.direct):
+            arrived, d = self.direct[seq]
+            c = self.coupled.pop(seq, None)
+            if c is None and now_ns - arrived < self.timeout_ns and len(self.direct) <= self.max_pending:
+                break  # keep order: later frames wait for this one
+            del self.direct[seq]
+            out.append(self._blend(d, c))
+        for s in [s for s in self.coupled if s <= self.last_seq]:
+            del self.coupled[s]
+        return out
+
+    def _blend(self, d: f.DirectPose, c: f.CoupledPose | None) -> f.CreaturePose:
+        flags = 0
+        if c is None:
+            self.partial += 1
+            flags |= f.POSE_PARTIAL
+            c = self.last_coupled  # hold the coupling state for one frame rather than snapping
+        else:
+            self.joined += 1
+            self.last_coupled = c
+        if c is not None and c.active >= 0 and c.values:
+            y = self.blender.step(np.asarray(d.values), np.asarray(c.values), np.asarray(c.mask), c.weight)
+        else:
+            y = self.blender.step(np.asarray(d.values))
+        if d.flags & _HOLD_FLAGS:
+            flags |= f.POSE_HOLD
+        self.last_seq = d.seq
+        return f.CreaturePose(seq=d.seq, src_t_ns=d.src_t_ns, dof_set=self.dof_set, values=y.tolist(), flags=flags)
+
+
+class BlendNode(Node):
+    """Wires :class:`BlendCore` to the bus."""
+
+    Config = BlendConfig
+
+    def __init__(self, name: str, config: BlendConfig, launch_text: str = "") -> None:
+        super().__init__(name, config, launch_text)
+        profile = load_profile(config.profile)
+        self.core = BlendCore(profile.dof_set, profile.dof_lower, profile.dof_upper, config)
+        ns = config.namespace
+        self.t_direct = with_namespace(ns, "mapping.direct")
+        self.t_coupled = with_namespace(ns, "classify.coupled")
+        self.t_out = with_namespace(ns, "creature.pose")
+
+    @classmethod
+    def declare(cls, config: Any) -> Declaration:
+        ns = config.namespace
+        return Declaration(
+            inputs={with_namespace(ns, "mapping.direct"): "all", with_namespace(ns, "classify.coupled"): "all"},
+            outputs=[with_namespace(ns, "creature.pose")],
+        )
+
+    def on_frame(self, topic: str, frame: f.Frame, now_ns: int) -> list[Output]:
+        if topic == self.t_direct and isinstance(frame, f.DirectPose):
+            poses = self.core.add_direct(frame, now_ns)
+        elif topic == self.t_coupled and isinstance(frame, f.CoupledPose):
+            poses = self.core.add_coupled(frame, now_ns)
+        else:
+            return []
+        return [(self.t_out, p) for p in poses]
+
+    def due_ns(self) -> int | None:
+        return self.core.next_deadline()
+
+    def on_tick(self, now_ns: int) -> list[Output]:
+        return [(self.t_out, p) for p in self.core.flush(now_ns)]
+
+    def status(self) -> str:
+        return "blending"
