@@ -12,6 +12,7 @@ NODE_TYPES: dict[str, str] = {
     "replay": "services.replay.node:ReplayNode",
     "recorder": "services.recorder.node:RecorderNode",
     "blend": "services.blend.node:BlendNode",
+    "mapping": "services.mapping.node:MappingNode",
     # Test-only node types (supervisor tests); importable wherever the repository is.
     "test.ticker": "tests.nodes_for_tests:TickerNode",
     "test.sink": "tests.nodes_for_tests:SinkNode",

@@ -1,0 +1,82 @@
+"""The mapping service: skeleton frames in, direct poses out.
+
+Per frame: missing or low-confidence joints are conditioned (extrapolated for a bounded time,
+then flagged), only the profile's selected features are computed, y_D = A x + b is published
+with the skeleton's ``seq`` and ``src_t_ns``. A lost performer resets the feature history, so a
+re-acquired one does not produce a velocity spike.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import msgspec
+import numpy as np
+
+from protocol import frames as f
+from protocol.topics import with_namespace
+from puppetry.conditioning import JointConditioner
+from puppetry.direct_mapper import DirectMapper
+from puppetry.performer import load_rest_pose
+from puppetry.profile import load_profile
+from services.runtime.node import Declaration, Node, Output
+
+
+class MappingConfig(msgspec.Struct, forbid_unknown_fields=True):
+    """``[services.<name>.config]`` of a mapping service."""
+
+    profile: str
+    namespace: str = ""
+    performer: str = ""  # a performer file from `puppet rest capture` (rest-pose tuning)
+    performer_id: int = -1  # only this performer's frames (-1: any)
+
+
+class MappingCore:
+    """Pure per-frame logic of the mapping service."""
+
+    def __init__(self, config: MappingConfig) -> None:
+        self.profile = load_profile(config.profile)
+        rest = load_rest_pose(config.performer) if config.performer else None
+        self.mapper = DirectMapper(self.profile, rest)
+        self.conditioner = JointConditioner()
+        self.performer_id = config.performer_id
+        self.dof_set = self.profile.dof_set
+
+    def step(self, frame: f.Skeleton) -> f.DirectPose | None:
+        if self.performer_id >= 0 and frame.performer != self.performer_id:
+            return None
+        pos = np.asarray(frame.pos, dtype=np.float64).reshape(15, 3)
+        pos, _, flags = self.conditioner.step(frame.src_t_ns / 1e9, pos, np.asarray(frame.conf))
+        flags |= frame.flags
+        if flags & f.SKEL_LOST:
+            self.mapper.reset()
+        y = self.mapper.step(pos)
+        return f.DirectPose(seq=frame.seq, src_t_ns=frame.src_t_ns, dof_set=self.dof_set, values=y.tolist(), flags=flags)
+
+
+class MappingNode(Node):
+    """Wires :class:`MappingCore` to the bus."""
+
+    Config = MappingConfig
+
+    def __init__(self, name: str, config: MappingConfig, launch_text: str = "") -> None:
+        super().__init__(name, config, launch_text)
+        self.core = MappingCore(config)
+        self.t_out = with_namespace(config.namespace, "mapping.direct")
+
+    @classmethod
+    def declare(cls, config: Any) -> Declaration:
+        ns = config.namespace
+        return Declaration(
+            inputs={with_namespace(ns, "capture.skeleton"): "latest"},
+            outputs=[with_namespace(ns, "mapping.direct")],
+        )
+
+    def on_frame(self, topic: str, frame: f.Frame, now_ns: int) -> list[Output]:
+        if not isinstance(frame, f.Skeleton):
+            return []
+        out = self.core.step(frame)
+        return [(self.t_out, out)] if out is not None else []
+
+    def status(self) -> str:
+        return "mapping"
