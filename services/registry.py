@@ -13,6 +13,7 @@ NODE_TYPES: dict[str, str] = {
     "recorder": "services.recorder.node:RecorderNode",
     "blend": "services.blend.node:BlendNode",
     "mapping": "services.mapping.node:MappingNode",
+    "classify": "services.classify.node:ClassifyNode",
     # Test-only node types (supervisor tests); importable wherever the repository is.
     "test.ticker": "tests.nodes_for_tests:TickerNode",
     "test.sink": "tests.nodes_for_tests:SinkNode",

@@ -1,0 +1,1 @@
+"""Classify: the motion classifier, queues and motion coupling (paper section 5)."""
