@@ -42,3 +42,19 @@ def test_rest_capture_refuses_bad_input(tmp_path: Path) -> None:
     bad.write_text(json.dumps({"format": "creature-puppetry-performer", "version": 1, "rest_pose": [[0, 0]]}))
     with pytest.raises(PerformerError, match="15 finite"):
         load_rest_pose(str(bad))
+
+
+def test_rest_capture_cli_from_a_recording(tmp_path: Path) -> None:
+    from protocol.recording import write_frames
+    from puppetry.performance import Performance
+    from services.cli.main import main
+
+    rest = preset("child").rest_positions(3.0)
+    t = np.arange(30) / 30.0
+    perf = Performance(t, np.repeat(rest[None], 30, axis=0), np.ones((30, 15)), "test", 30.0)
+    rec = tmp_path / "rest.mcap"
+    write_frames(rec, [("capture.skeleton", fr) for fr in perf.to_frames()])
+    out = tmp_path / "kid.json"
+    assert main(["rest", "capture", "--performer", "kid", "--recording", str(rec), "-o", str(out)]) == 0
+    assert np.allclose(load_rest_pose(str(out)), rest, atol=1e-6)
+    assert main(["rest", "capture", "--performer", "kid", "--recording", str(rec), "--start", "5", "-o", str(out)]) == 2

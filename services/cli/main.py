@@ -20,6 +20,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "services.cli.import_cmd",
     "services.cli.creature_cmd",
     "services.cli.synth_cmd",
+    "services.cli.rest_cmd",
 )
 
 
