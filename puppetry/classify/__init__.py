@@ -1,0 +1,1 @@
+"""Runtime motion classification: the numpy SVM decision and the paper's queue rule."""

@@ -1,0 +1,926 @@
+"""The motion classifier (paper section 4.2.2): which registered cycle is the performer mimicking?
+
+**Classes.** One class per cycle take, indexed 0..K-1 in the order of ``cycle_takes``, plus
+**None = -1** (the performer mimics no registered cycle). :attr:`MotionClassifier.classes`
+names the cycle classes; :data:`NONE` (-1) is the None decision everywhere (``predict``,
+``step``, the queues of :mod:`puppetry.classify.queues`); its label is :data:`NONE_LABEL`.
+
+**Features** (:class:`FeatureExtractor`), per frame, causal, identical in batch and online:
+
+1. Missing joints (NaN) hold their last observed position (the paper extrapolates; holding is
+   the bounded version of that). A joint not yet observed since :meth:`~FeatureExtractor.reset`
+   takes the torso's position; a frame without any observation so far is all zeros.
+2. Root coordinates: minus the torso, heading undone (:func:`puppetry.features.kinematics.to_root`).
+3. ``recipe="robust"`` only: times ``reference_scale / performer_scale``, where a scale is the
+   sum of the 14 median bone lengths of a rest take (pose independent, so robust to how still
+   the performer stands), so a child's mimic lands where the designer's would; then minus the
+   performer's own rest pose (the median scaled root coordinates of their rest take). Before a
+   performer is calibrated (:meth:`MotionClassifier.calibrate`) the designer's values are used.
+4. Velocity and acceleration of (3) from the causal least-squares quadratic over the last
+   ``derivative_window`` frames (:func:`puppetry.features.kinematics.derivatives`); the robust
+   recipe uses a longer window (15 frames = 0.5 s at 30 Hz): at 3.5 m a Kinect's jitter is
+   2-4 cm and a 7-frame acceleration is then mostly noise.
+5. ``recipe="robust"`` only: a summary of the last ``summary_s`` (0.8) seconds of (3):
+   per-dimension mean and standard deviation. The std is what tells a cycle (periodic motion:
+   large std) from a static pose that happens to lie on the cycle's path (std near 0).
+   (``log_std`` / ``velocity_std`` add log-std and velocity-std blocks; off by default, they
+   did not help on the synthetic naive users.)
+
+So the paper recipe gives the paper's 135 dimensions (45 position + 45 velocity + 45
+acceleration) and the robust recipe 225 (+45 window mean +45 window std).
+
+**Standardization.** ``StandardScaler`` statistics of the training samples (stored). The
+robust recipe floors each dimension's scale (``scale^2 + floor^2``): by the std that dimension
+shows for a still pose under ``noise_floor_m`` (5 cm) of AR(1) jitter, run through the same
+feature pipeline, and, for position-like blocks (pos, mean, std), by ``pose_floor_m`` (8 cm),
+how far a performer's joints sit or move differently from the designer's. Without the floors a
+dimension nearly constant in the designer's data (a still joint's window std) becomes a hair
+trigger: any real performer lies "many standard deviations" away and falls into None.
+
+**None data** (decisions; the paper gives no numbers). Both recipes: the designer's rest take,
+and "background points": cycle feature vectors (standardized) plus independent Gaussian noise
+of ``background_sigma`` (paper 1.0, robust 1.5) on every dimension, ``background_ratio`` (paper
+1.0, robust 0.5) points per cycle sample. The robust recipe adds "almost but not quite" motions
+built from the designer's own takes, in body coordinates:
+
+- *static holds*: one frame of a cycle held still (a pose on the cycle's path without motion);
+- *desynchronised* cycles: the arms, one side of the body, the legs or the head play the cycle
+  shifted by a quarter to three quarters of its period (estimated by autocorrelation);
+- *partial* cycles: one such group frozen at rest or exaggerated 2.2x;
+- optionally (``scrambled_none``) time-scrambled ones: every group wanders through the cycle's
+  poses on its own random back-and-forth timeline.
+
+These, and any ``none_takes``, are filtered: a sample nearer (standardized) to some cycle
+sample than ``conflict_factor`` (2) times that cycle's median nearest-neighbour spacing is
+dropped, since it would only teach the SVM that a legitimate variant of a cycle is None; at most
+``generated_ratio`` (0.5) of them per cycle sample are kept.
+
+**Augmentation** (robust only). Real performers are not the designer: each cycle take (and the
+rest take) is also replayed as ``augment_copies`` (3) variants with a random tempo
+(``augment_tempo`` 0.7-1.4, by resampling), amplitude about the rest pose (``augment_amplitude``
+0.7-1.3, in body coordinates), extra AR(1) jitter (uniform up to ``augment_jitter_m`` = 5 cm,
+tau 0.1 s) and a few short joint holds (the runtime's fill of sensor dropouts). Body size,
+heading and distance need no augmentation: steps 2-3 normalise them away. Training frames are
+evenly strided down to ``max_frames_per_take`` per source take (paper 240, robust 90) to keep
+training (with the CV) under 3 s for 3 cycles + None.
+
+**Hyper-parameters.** ``C`` and ``gamma`` (in units of 1/D, scikit-learn's "scale" for
+standardized data) by a small grid search with *contiguous-segment* folds: every source take is
+cut into ``cv_folds`` contiguous time blocks and fold k holds out block k of every take (and
+every sample generated from it), so neighbouring, nearly identical frames never sit on both
+sides of a split. The score is the mean per-class recall (balanced accuracy). For the robust
+recipe the held-out blocks contain augmented variants, so the search rewards generalisation to
+other tempos and amplitudes rather than memorising the designer.
+
+Everything is stored as explicit arrays (:meth:`MotionClassifier.to_arrays`), no pickles; the
+runtime decision is :class:`puppetry.classify.svm.SvmDecision` (numpy only).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+from numpy.typing import NDArray
+
+from puppetry.classify.svm import SvmDecision, arrays_from_sklearn
+from puppetry.features.kinematics import derivative_weights, derivatives, to_root
+from puppetry.human import INDEX, NUM_JOINTS, PARENT_INDEX
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+#: The None decision (no registered cycle).
+NONE = -1
+#: Label of the None class in label files and tables.
+NONE_LABEL = "none"
+RECIPES: tuple[str, ...] = ("paper", "robust")
+ARRAYS_FORMAT = "creature-puppetry/motion-classifier"
+ARRAYS_VERSION = 1
+
+_ROOT = INDEX["torso"]
+#: Floors inside the log of window std features (metres, metres per second).
+_LOG_FLOOR_POS = 0.01
+_LOG_FLOOR_VEL = 0.1
+_BONES: tuple[tuple[int, int], ...] = tuple((p, c) for c, p in enumerate(PARENT_INDEX) if p >= 0)
+
+#: Body groups of the robust recipe's perturbed None motions (joint indices).
+_GROUPS: dict[str, tuple[int, ...]] = {
+    "arms": tuple(INDEX[f"{s}_{j}"] for s in ("left", "right") for j in ("elbow", "hand")),
+    "legs": tuple(INDEX[f"{s}_{j}"] for s in ("left", "right") for j in ("knee", "foot")),
+    "head": (INDEX["head"], INDEX["neck"]),
+    "left": tuple(INDEX[f"left_{j}"] for j in ("elbow", "hand", "knee", "foot")),
+}
+
+
+# -- configuration ----------------------------------------------------------------------------
+
+#: Per-recipe defaults of every :class:`ClassifierConfig` field left as None.
+_RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
+    "paper": {
+        "derivative_window": 7,
+        "summary_s": 0.0,
+        "normalise_scale": False,
+        "subtract_rest": False,
+        "background_sigma": 1.0,
+        "background_ratio": 1.0,
+        "augment_copies": 0,
+        "perturbed_none": False,
+        "noise_floor_m": 0.0,
+        "pose_floor_m": 0.0,
+        "log_std": False,
+        "velocity_std": False,
+        "max_frames_per_take": 240,
+    },
+    "robust": {
+        "derivative_window": 15,
+        "summary_s": 0.8,
+        "normalise_scale": True,
+        "subtract_rest": True,
+        "background_sigma": 1.5,
+        "background_ratio": 0.5,
+        "augment_copies": 3,
+        "perturbed_none": True,
+        "noise_floor_m": 0.05,
+        "pose_floor_m": 0.08,
+        "log_std": False,
+        "velocity_std": False,
+        "max_frames_per_take": 90,
+    },
+}
+
+
+@dataclass(frozen=True)
+class ClassifierConfig:
+    """Training recipe of the motion classifier.
+
+    ``recipe="paper"`` is section 4.2.2 as written (135-D per-frame features, background
+    points, rest frames); ``recipe="robust"`` adds body-size and rest-pose normalisation, a
+    longer derivative window, window summary features, augmentation and perturbed None motions
+    (see the module docstring). Fields left as None take the recipe's default; any can be set
+    explicitly to mix.
+    """
+
+    recipe: str = "robust"
+    derivative_window: int | None = None
+    summary_s: float | None = None
+    normalise_scale: bool | None = None
+    subtract_rest: bool | None = None
+    background_sigma: float | None = None
+    background_ratio: float | None = None
+    augment_copies: int | None = None
+    perturbed_none: bool | None = None
+    noise_floor_m: float | None = None
+    pose_floor_m: float | None = None
+    log_std: bool | None = None
+    velocity_std: bool | None = None
+    #: Training frames kept per source take after warm-up (evenly strided beyond this).
+    max_frames_per_take: int | None = None
+    #: Generated (perturbed) None samples kept, per cycle-class sample.
+    generated_ratio: float = 0.5
+    #: A generated None sample nearer to a class sample than this many times the class's
+    #: median nearest-neighbour spacing is dropped.
+    conflict_factor: float = 2.0
+    #: Also generate time-scrambled None motions (off by default: measured on the synthetic
+    #: naive users they take more cycle frames into None than they keep free motion out).
+    scrambled_none: bool = False
+    balanced: bool | None = None
+    augment_tempo: tuple[float, float] = (0.7, 1.4)
+    augment_amplitude: tuple[float, float] = (0.7, 1.3)
+    augment_jitter_m: float = 0.05
+    c_grid: tuple[float, ...] = (3.0, 30.0)
+    gamma_grid: tuple[float, ...] = (0.5, 1.0, 2.0)
+    cv_folds: int = 3
+
+    def __post_init__(self) -> None:
+        if self.recipe not in RECIPES:
+            raise ValueError(f"recipe must be one of {RECIPES}, got {self.recipe!r}")
+        for name, value in _RECIPE_DEFAULTS[self.recipe].items():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, value)
+        if int(self.derivative_window or 0) < 3:  # type: ignore[arg-type]
+            raise ValueError("derivative_window must be at least 3")
+        if self.cv_folds < 2 and (len(self.c_grid) > 1 or len(self.gamma_grid) > 1):
+            raise ValueError("a grid search needs cv_folds >= 2")
+
+
+@dataclass(frozen=True)
+class FeatureSettings:
+    """What the feature extractor computes (stored with the model)."""
+
+    fps: float
+    derivative_window: int = 7
+    summary_frames: int = 0
+    normalise_scale: bool = False
+    subtract_rest: bool = False
+    #: Window std features as log(std + floor) (floors: 1 cm, 0.1 m/s), so a performer's
+    #: amplitude and tempo become shifts rather than scalings.
+    log_std: bool = False
+    #: Add the window std of the velocity (with the position std it encodes the tempo).
+    velocity_std: bool = False
+
+    @classmethod
+    def from_config(cls, config: ClassifierConfig, fps: float) -> FeatureSettings:
+        summary = round(float(config.summary_s or 0.0) * fps)
+        return cls(
+            fps=float(fps),
+            derivative_window=int(config.derivative_window),  # type: ignore[arg-type]
+            # A 1-frame "window" has std 0 everywhere: no summary then.
+            summary_frames=summary if summary >= 2 else 0,
+            normalise_scale=bool(config.normalise_scale),
+            subtract_rest=bool(config.subtract_rest),
+            log_std=bool(config.log_std),
+            velocity_std=bool(config.velocity_std),
+        )
+
+    def kinds(self) -> list[str]:
+        """The feature blocks (45 dims each) in order."""
+        out = ["pos", "vel", "acc"]
+        if self.summary_frames:
+            out += ["mean", "lstd" if self.log_std else "std"]
+            if self.velocity_std:
+                out.append("lvstd" if self.log_std else "vstd")
+        return out
+
+    @property
+    def dim(self) -> int:
+        """Feature dimension: 135 (paper), plus 45 per summary block."""
+        return 3 * NUM_JOINTS * len(self.kinds())
+
+    def names(self) -> list[str]:
+        """Name of every feature dimension, e.g. ``"vel:left_hand:y"``."""
+        from puppetry.human import JOINTS
+
+        return [f"{k}:{j}:{a}" for k in self.kinds() for j in JOINTS for a in "xyz"]
+
+
+# -- body scale, filling ------------------------------------------------------------------------
+
+
+def body_scale(positions: FloatArray) -> float:
+    """Sum of the 14 median bone lengths (metres) over frames (T, 15, 3); NaN frames skipped."""
+    p = np.asarray(positions, dtype=np.float64).reshape(-1, NUM_JOINTS, 3)
+    total = 0.0
+    for par, ch in _BONES:
+        length = np.linalg.norm(p[:, ch] - p[:, par], axis=-1)
+        finite = length[np.isfinite(length)]
+        if finite.size == 0:
+            raise ValueError("body_scale: a bone is never observed in the calibration frames")
+        total += float(np.median(finite))
+    return total
+
+
+def fill_missing(positions: FloatArray) -> FloatArray:
+    """Causal fill (T, 15, 3): hold each joint's last observation (see the module docstring)."""
+    p = np.asarray(positions, dtype=np.float64)
+    t = p.shape[0]
+    ok = np.all(np.isfinite(p), axis=-1)  # (T, 15)
+    idx = np.arange(t)[:, None]
+    last = np.maximum.accumulate(np.where(ok, idx, -1), axis=0)  # (T, 15)
+    out = np.take_along_axis(p, np.maximum(last, 0)[..., None], axis=0)
+    seen = last >= 0
+    torso = np.where(seen[:, _ROOT, None], out[:, _ROOT], 0.0)
+    out = np.where(seen[..., None], out, torso[:, None, :])
+    return out
+
+
+class FeatureExtractor:
+    """Causal per-frame features, online (:meth:`step`) and in batch (:meth:`transform`).
+
+    ``transform(P)`` equals ``reset()`` followed by ``step`` on every frame of ``P`` (up to
+    floating-point summation order), and does not touch the online state.
+
+    Args:
+        settings: what to compute.
+        reference_scale: the designer's body scale (robust recipe's size normalisation).
+        reference_rest: (15, 3) the designer's rest pose in (scaled) root coordinates.
+    """
+
+    def __init__(
+        self,
+        settings: FeatureSettings,
+        reference_scale: float = 1.0,
+        reference_rest: FloatArray | None = None,
+    ) -> None:
+        self.settings = settings
+        self.reference_scale = float(reference_scale)
+        self.reference_rest = (
+            np.zeros((NUM_JOINTS, 3))
+            if reference_rest is None
+            else np.asarray(reference_rest, dtype=np.float64).reshape(NUM_JOINTS, 3)
+        )
+        self.performer_scale = self.reference_scale
+        self.performer_rest = self.reference_rest.copy()
+        wv, wa = derivative_weights(settings.derivative_window)
+        self._wv, self._wa = wv, wa
+        self._hist = max(settings.derivative_window, settings.summary_frames, 1)
+        self.reset()
+
+    # -- calibration ------------------------------------------------------------------------
+
+    def _factor(self) -> float:
+        if not self.settings.normalise_scale:
+            return 1.0
+        return self.reference_scale / self.performer_scale
+
+    def rest_pose(self, rest_positions: FloatArray, scale: float) -> FloatArray:
+        """Median scaled root coordinates (15, 3) of rest frames for a body of ``scale``."""
+        p = np.asarray(rest_positions, dtype=np.float64)
+        factor = self.reference_scale / scale if self.settings.normalise_scale else 1.0
+        return np.median(to_root(fill_missing(p)) * factor, axis=0)  # type: ignore[no-any-return]
+
+    def calibrate(self, rest_positions: FloatArray) -> None:
+        """Measure a performer's body scale and rest pose from their rest take (T, 15, 3)."""
+        scale = body_scale(rest_positions)
+        self.performer_scale = scale
+        self.performer_rest = self.rest_pose(rest_positions, scale)
+
+    def uncalibrate(self) -> None:
+        """Back to the designer's scale and rest pose."""
+        self.performer_scale = self.reference_scale
+        self.performer_rest = self.reference_rest.copy()
+
+    # -- online -------------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Forget the history (a new take): the next frame is treated as the first."""
+        self._last = np.full((NUM_JOINTS, 3), np.nan)
+        self._buf = np.zeros((self._hist, NUM_JOINTS, 3))
+        self._vbuf = np.zeros((max(self.settings.summary_frames, 1), 3 * NUM_JOINTS))
+        self._n = 0
+
+    def _body(self, r: FloatArray) -> FloatArray:
+        """Root coordinates (..., 15, 3) to the robust recipe's scaled, rest-relative ones."""
+        out = r * self._factor()
+        if self.settings.subtract_rest:
+            out = out - self.performer_rest
+        return out
+
+    def step(self, positions: FloatArray) -> FloatArray:
+        """Features (D,) of the newest frame (15, 3) (NaN = joint missing)."""
+        p = np.asarray(positions, dtype=np.float64).reshape(NUM_JOINTS, 3)
+        ok = np.all(np.isfinite(p), axis=-1)
+        self._last[ok] = p[ok]
+        filled = self._last.copy()
+        seen = np.all(np.isfinite(filled), axis=-1)
+        torso = filled[_ROOT] if seen[_ROOT] else np.zeros(3)
+        filled[~seen] = torso
+        x = self._body(to_root(filled))
+        if self._n == 0:
+            self._buf[:] = x  # padded with the first frame, as kinematics.derivatives does
+        else:
+            self._buf = np.roll(self._buf, -1, axis=0)
+            self._buf[-1] = x
+        self._n += 1
+        s = self.settings
+        w = s.derivative_window
+        recent = self._buf[self._hist - w :]
+        vel = np.zeros_like(x)
+        acc = np.zeros_like(x)
+        for i in range(w):
+            vel += self._wv[i] * recent[i]
+            acc += self._wa[i] * recent[i]
+        v = (vel * s.fps).reshape(-1)
+        parts = [x.reshape(-1), v, (acc * s.fps * s.fps).reshape(-1)]
+        if s.summary_frames:
+            win = self._buf[self._hist - s.summary_frames :].reshape(s.summary_frames, -1)
+            if self._n == 1:
+                self._vbuf[:] = v
+            else:
+                self._vbuf = np.roll(self._vbuf, -1, axis=0)
+                self._vbuf[-1] = v
+            parts += self._summary(win.mean(axis=0), win.std(axis=0), self._vbuf.std(axis=0))
+        return np.concatenate(parts)
+
+    def _summary(self, mean: FloatArray, std: FloatArray, vstd: FloatArray) -> list[FloatArray]:
+        s = self.settings
+        if s.log_std:
+            std, vstd = np.log(std + _LOG_FLOOR_POS), np.log(vstd + _LOG_FLOOR_VEL)
+        return [mean, std, vstd] if s.velocity_std else [mean, std]
+
+    # -- batch --------------------------------------------------------------------------------
+
+    def body_coordinates(self, positions: FloatArray) -> FloatArray:
+        """Filled, root, (scaled, rest-relative) coordinates (T, 15, 3): step 1-3 of the docs."""
+        return self._body(to_root(fill_missing(positions)))
+
+    def transform(self, positions: FloatArray) -> FloatArray:
+        """Features (T, D) of a take (T, 15, 3), as :meth:`step` frame by frame after a reset."""
+        x = self.body_coordinates(positions)
+        return self.features_of_body(x)
+
+    def features_of_body(self, x: FloatArray) -> FloatArray:
+        """Features (T, D) from body coordinates (T, 15, 3) (see :meth:`body_coordinates`)."""
+        s = self.settings
+        t = x.shape[0]
+        if t == 0:
+            return np.zeros((0, s.dim))
+        vel, acc = derivatives(x, s.fps, s.derivative_window)
+        parts = [x.reshape(t, -1), vel.reshape(t, -1), acc.reshape(t, -1)]
+        if s.summary_frames:
+            m = s.summary_frames
+            flat = x.reshape(t, -1)
+            pad = np.concatenate([np.repeat(flat[:1], m - 1, axis=0), flat], axis=0)
+            win = sliding_window_view(pad, m, axis=0)  # (T, 45, m)
+            vflat = parts[1]
+            vpad = np.concatenate([np.repeat(vflat[:1], m - 1, axis=0), vflat], axis=0)
+            vwin = sliding_window_view(vpad, m, axis=0)
+            parts += self._summary(win.mean(axis=-1), win.std(axis=-1), vwin.std(axis=-1))
+        return np.concatenate(parts, axis=1)
+
+    @property
+    def warmup(self) -> int:
+        """Frames after a reset before every feature sees only real history."""
+        return self._hist - 1
+
+
+# -- the classifier --------------------------------------------------------------------------
+
+
+@dataclass
+class MotionClassifier:
+    """A trained motion classifier: features plus an RBF SVM, decisions -1 (None) or 0..K-1.
+
+    Online use: :meth:`calibrate` with the new performer's rest take (paper section 5's rest
+    pose tuning; needed by the robust recipe for body size), :meth:`reset`, then :meth:`step`
+    per frame. Batch use: :meth:`predict`.
+    """
+
+    classes: list[str]
+    settings: FeatureSettings
+    recipe: str
+    reference_scale: float
+    reference_rest: FloatArray
+    svm: SvmDecision
+    info: dict[str, Any] = field(default_factory=dict)
+    #: The fitted scikit-learn SVC when trained in this process (not stored by to_arrays; the
+    #: runtime uses :attr:`svm`). Input to it is standardized with ``svm.mean``/``svm.scale``.
+    sklearn_model: Any = field(default=None, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        self.features = FeatureExtractor(self.settings, self.reference_scale, self.reference_rest)
+
+    @property
+    def num_classes(self) -> int:
+        """Cycle classes (None not counted)."""
+        return len(self.classes)
+
+    def label(self, decision: int) -> str:
+        """Class name of a decision (``"none"`` for -1)."""
+        return NONE_LABEL if decision == NONE else self.classes[decision]
+
+    def calibrate(self, rest_positions: FloatArray) -> None:
+        """Rest-pose tuning for a new performer (body scale and rest pose, no retraining)."""
+        self.features.calibrate(rest_positions)
+
+    def reset(self) -> None:
+        self.features.reset()
+
+    def step(self, positions: FloatArray) -> int:
+        """Decision for one new frame (15, 3)."""
+        return int(self.svm.predict(self.features.step(positions)))
+
+    def decide(self, features: FloatArray) -> IntArray:
+        """Decisions (T,) for feature rows (T, D)."""
+        return np.asarray(self.svm.predict(np.atleast_2d(features)), dtype=np.int64)
+
+    def predict(self, positions: FloatArray) -> IntArray:
+        """Decisions (T,) for a whole take (T, 15, 3), as online from a reset."""
+        return self.decide(self.features.transform(positions))
+
+    # -- explicit arrays --------------------------------------------------------------------------
+
+    def to_arrays(self) -> dict[str, Any]:
+        """Everything needed to rebuild the classifier, as arrays, lists, strings and floats."""
+        s = self.settings
+        svm = self.svm
+        assert svm.mean is not None and svm.scale is not None
+        return {
+            "format": ARRAYS_FORMAT,
+            "version": ARRAYS_VERSION,
+            "classes": list(self.classes),
+            "recipe": self.recipe,
+            "fps": float(s.fps),
+            "derivative_window": int(s.derivative_window),
+            "summary_frames": int(s.summary_frames),
+            "normalise_scale": int(s.normalise_scale),
+            "subtract_rest": int(s.subtract_rest),
+            "log_std": int(s.log_std),
+            "velocity_std": int(s.velocity_std),
+            "reference_scale": float(self.reference_scale),
+            "reference_rest": np.asarray(self.reference_rest, dtype=np.float64),
+            "scaler_mean": np.asarray(svm.mean, dtype=np.float64),
+            "scaler_scale": np.asarray(svm.scale, dtype=np.float64),
+            "support_vectors": svm.support_vectors,
+            "dual_coef": svm.dual_coef,
+            "intercept": svm.intercept,
+            "n_support": svm.n_support,
+            "gamma": float(svm.gamma),
+            "svm_classes": np.asarray(svm.classes, dtype=np.int64),
+            "info_json": json.dumps(self.info, sort_keys=True),
+        }
+
+    @classmethod
+    def from_arrays(cls, d: Mapping[str, Any]) -> MotionClassifier:
+        """Inverse of :meth:`to_arrays` (values may be numpy arrays or plain lists/scalars)."""
+        if str(np.asarray(d["format"])) != ARRAYS_FORMAT:
+            raise ValueError(f"not a motion classifier: format {d.get('format')!r}")
+        if int(np.asarray(d["version"])) != ARRAYS_VERSION:
+            raise ValueError(f"unsupported motion classifier version {d['version']!r}")
+        settings = FeatureSettings(
+            fps=float(np.asarray(d["fps"])),
+            derivative_window=int(np.asarray(d["derivative_window"])),
+            summary_frames=int(np.asarray(d["summary_frames"])),
+            normalise_scale=bool(int(np.asarray(d["normalise_scale"]))),
+            subtract_rest=bool(int(np.asarray(d["subtract_rest"]))),
+            log_std=bool(int(np.asarray(d["log_std"]))),
+            velocity_std=bool(int(np.asarray(d["velocity_std"]))),
+        )
+        svm = SvmDecision(
+            support_vectors=np.asarray(d["support_vectors"], dtype=np.float64),
+            dual_coef=np.asarray(d["dual_coef"], dtype=np.float64),
+            intercept=np.asarray(d["intercept"], dtype=np.float64),
+            n_support=np.asarray(d["n_support"], dtype=np.int64),
+            gamma=float(np.asarray(d["gamma"])),
+            classes=np.asarray(d["svm_classes"], dtype=np.int64),
+            mean=np.asarray(d["scaler_mean"], dtype=np.float64),
+            scale=np.asarray(d["scaler_scale"], dtype=np.float64),
+        )
+        if svm.num_features != settings.dim:
+            raise ValueError(f"support vectors have {svm.num_features} dims, settings {settings.dim}")
+        classes = [str(c) for c in np.asarray(d["classes"]).reshape(-1).tolist()]
+        if sorted(svm.classes.tolist()) != list(range(-1, len(classes))):
+            raise ValueError("SVM classes must be -1 (None) and 0..K-1")
+        return cls(
+            classes=classes,
+            settings=settings,
+            recipe=str(np.asarray(d["recipe"])),
+            reference_scale=float(np.asarray(d["reference_scale"])),
+            reference_rest=np.asarray(d["reference_rest"], dtype=np.float64).reshape(NUM_JOINTS, 3),
+            svm=svm,
+            info=json.loads(str(np.asarray(d.get("info_json", "{}")))),
+        )
+
+
+# -- training ---------------------------------------------------------------------------------
+
+
+@dataclass
+class _Samples:
+    """Feature rows with their class label and CV block (the source take's time block)."""
+
+    x: list[FloatArray] = field(default_factory=list)
+    y: list[IntArray] = field(default_factory=list)
+    block: list[IntArray] = field(default_factory=list)
+
+    def add(self, x: FloatArray, label: int, block: IntArray) -> None:
+        self.x.append(x)
+        self.y.append(np.full(x.shape[0], label, dtype=np.int64))
+        self.block.append(np.asarray(block, dtype=np.int64))
+
+    def arrays(self) -> tuple[FloatArray, IntArray, IntArray]:
+        return np.concatenate(self.x), np.concatenate(self.y), np.concatenate(self.block)
+
+
+def _positions(take: Any) -> FloatArray:
+    p = np.asarray(getattr(take, "positions", take), dtype=np.float64)
+    if p.ndim != 3 or p.shape[1:] != (NUM_JOINTS, 3):
+        raise ValueError(f"a take must be (T, {NUM_JOINTS}, 3), got {p.shape}")
+    return p
+
+
+def _blocks(source_frames: FloatArray, n_source: int, folds: int) -> IntArray:
+    """CV block of each sample from its (fractional) frame index in a source take of n frames."""
+    b = np.floor(np.asarray(source_frames) / max(n_source, 1) * folds).astype(np.int64)
+    return np.clip(b, 0, folds - 1)
+
+
+def _keep(n: int, warmup: int, max_frames: int) -> IntArray:
+    """Frame indices kept for training: after the warm-up, evenly strided to ``max_frames``."""
+    idx = np.arange(min(warmup, max(n - 1, 0)), n)
+    if idx.size > max_frames:
+        idx = idx[np.linspace(0, idx.size - 1, max_frames).round().astype(np.int64)]
+    return idx
+
+
+def _resample(x: FloatArray, tempo: float) -> tuple[FloatArray, FloatArray]:
+    """Replay (T, ...) at ``tempo`` times the speed (linear interpolation); source frame times."""
+    n = x.shape[0]
+    src = np.arange(0.0, n - 1, tempo)
+    i0 = np.floor(src).astype(np.int64)
+    w = (src - i0).reshape((-1,) + (1,) * (x.ndim - 1))
+    i1 = np.minimum(i0 + 1, n - 1)
+    return (1.0 - w) * x[i0] + w * x[i1], src
+
+
+def _ar1_noise(shape: tuple[int, ...], rho: float, rng: np.random.Generator) -> FloatArray:
+    from scipy.signal import lfilter
+
+    e = rng.standard_normal(shape)
+    e[1:] *= math.sqrt(1.0 - rho * rho)
+    return lfilter([1.0], [1.0, -rho], e, axis=0)  # type: ignore[no-any-return]
+
+
+def _augment(
+    body: FloatArray, rest: FloatArray, config: ClassifierConfig, fps: float,
+    rng: np.random.Generator, tempo: bool = True,
+) -> tuple[FloatArray, FloatArray]:
+    """One variant of a take in body coordinates (T, 15, 3) and each frame's source time."""
+    x = body
+    src = np.arange(x.shape[0], dtype=np.float64)
+    if tempo:
+        x, src = _resample(x, float(rng.uniform(*config.augment_tempo)))
+    amp = float(rng.uniform(*config.augment_amplitude))
+    x = rest + amp * (x - rest)
+    if config.augment_jitter_m > 0:
+        rho = math.exp(-1.0 / (0.1 * fps))
+        sd = float(rng.uniform(0.0, config.augment_jitter_m))
+        x = x + sd * _ar1_noise(x.shape, rho, rng)
+    # Short holds of single joints, as the runtime's fill produces for sensor dropouts.
+    x = x.copy()
+    for _ in range(max(1, x.shape[0] // 60)):
+        j = int(rng.integers(NUM_JOINTS))
+        a = int(rng.integers(1, max(2, x.shape[0] - 8)))
+        b = min(x.shape[0], a + int(rng.integers(2, 9)))
+        x[a:b, j] = x[a - 1, j]
+    return x, src
+
+
+def estimate_period(x: FloatArray, fps: float, min_s: float = 0.3) -> int:
+    """Period in frames of a cyclic take (T, ...) from its autocorrelation's highest peak."""
+    flat = np.asarray(x, dtype=np.float64).reshape(x.shape[0], -1)
+    flat = flat - flat.mean(axis=0)
+    n = flat.shape[0]
+    lo = max(2, round(min_s * fps))
+    hi = max(lo + 1, n // 2)
+    energy = float(np.sum(flat * flat)) / n
+    if energy <= 0.0:
+        return lo
+    ac = np.array([float(np.sum(flat[: n - k] * flat[k:])) / (n - k) for k in range(lo, hi)])
+    return int(lo + int(np.argmax(ac)))
+
+
+def _perturbed(
+    body: FloatArray, rest: FloatArray, fps: float, hold: int, rng: np.random.Generator,
+    scrambled: bool = False,
+) -> list[tuple[FloatArray, FloatArray]]:
+    """Robust None motions from one cycle take in body coordinates (see the module docstring)."""
+    n = body.shape[0]
+    period = estimate_period(body, fps)
+    out: list[tuple[FloatArray, FloatArray]] = []
+    # Static holds: a few frames of the cycle, each held for twice the summary window.
+    length = max(2 * hold, round(0.5 * fps))
+    for k in rng.choice(n, size=min(n, 6), replace=False):
+        out.append((np.repeat(body[k : k + 1], length, axis=0), np.full(length, float(k))))
+    dev = body - rest
+    for group in ("arms", "left", "legs", "head"):
+        idx = list(_GROUPS[group])
+        # Desynchronised: the group plays the cycle shifted by a quarter to three quarters.
+        shift = round(period * rng.uniform(0.25, 0.75))
+        x = body.copy()
+        x[:, idx] = rest[idx] + np.roll(dev[:, idx], shift, axis=0)
+        out.append((x, np.arange(n, dtype=np.float64)))
+        # Partial: the group frozen at rest, or exaggerated.
+        for gain in (0.0, 2.2):
+            x = body.copy()
+            x[:, idx] = rest[idx] + gain * dev[:, idx]
+            out.append((x, np.arange(n, dtype=np.float64)))
+    # Time-scrambled: every body group wanders through the cycle's poses on its own random,
+    # smooth, back-and-forth timeline (gestures made of the cycle's material, no rhythm).
+    parts = [list(_GROUPS["arms"][:2]), list(_GROUPS["arms"][2:]), list(_GROUPS["legs"]),
+             [j for j in range(NUM_JOINTS) if j not in _GROUPS["arms"] + _GROUPS["legs"]]]
+    for _ in range(4 if scrambled else 0):
+        x = np.empty_like(body)
+        for idx in parts:
+            x[:, idx] = rest[idx] + _wander(dev[:, idx], fps, rng)
+        out.append((x, np.arange(n, dtype=np.float64)))
+    return out
+
+
+def _noise_feature_std(
+    ext: FeatureExtractor, rest: FloatArray, jitter_m: float, rng: np.random.Generator
+) -> FloatArray:
+    """Per-dimension std of the features of a still pose under AR(1) jitter of ``jitter_m``."""
+    fps = ext.settings.fps
+    n = round(20.0 * fps)
+    x = rest[None] + jitter_m * _ar1_noise((n, NUM_JOINTS, 3), math.exp(-1.0 / (0.1 * fps)), rng)
+    f = ext.features_of_body(x)[ext.warmup :]
+    return f.std(axis=0)  # type: ignore[no-any-return]
+
+
+def _wander(dev: FloatArray, fps: float, rng: np.random.Generator) -> FloatArray:
+    """``dev`` (T, ...) replayed along a random smooth timeline that drifts back and forth."""
+    from scipy.ndimage import gaussian_filter1d
+
+    n = dev.shape[0]
+    speed = gaussian_filter1d(rng.standard_normal(n), sigma=0.3 * fps)
+    speed *= 1.5 / max(float(np.std(speed)), 1e-9)  # frames per frame: forwards, backwards
+    phase = float(rng.uniform(0, n)) + np.cumsum(speed)
+    i0 = np.floor(phase).astype(np.int64)
+    w = (phase - i0).reshape((-1,) + (1,) * (dev.ndim - 1))
+    amp = float(rng.uniform(0.5, 1.5))
+    return amp * ((1.0 - w) * dev[i0 % n] + w * dev[(i0 + 1) % n])  # type: ignore[no-any-return]
+
+
+def _nn_distance(a: FloatArray, b: FloatArray) -> FloatArray:
+    """For each row of a, the Euclidean distance to its nearest row of b."""
+    d2 = np.einsum("id,id->i", a, a)[:, None] + np.einsum("jd,jd->j", b, b)[None, :] - 2 * a @ b.T
+    return np.sqrt(np.maximum(d2.min(axis=1), 0.0))  # type: ignore[no-any-return]
+
+
+def _balanced_accuracy(y: IntArray, pred: IntArray) -> float:
+    labels = np.unique(y)
+    return float(np.mean([np.mean(pred[y == c] == c) for c in labels]))
+
+
+def train_classifier(
+    cycle_takes: Mapping[str, Any],
+    rest_take: Any,
+    fps: float,
+    config: ClassifierConfig | None = None,
+    rng: np.random.Generator | None = None,
+    none_takes: list[Any] | None = None,
+) -> MotionClassifier:
+    """Train the motion classifier from the designer's takes.
+
+    Args:
+        cycle_takes: class name -> the designer's mimic of that cycle, (T, 15, 3) positions (or
+            a :class:`~puppetry.performance.Performance`); class i is the i-th key.
+        rest_take: the designer standing at rest (T, 15, 3): None data and the reference body
+            scale and rest pose.
+        fps: frame rate of the takes.
+        config: the recipe (default: robust).
+        rng: randomness for background points and augmentation (default: seed 0).
+        none_takes: optional extra takes of the designer doing anything but the cycles
+            (labelled None).
+
+    Returns:
+        the classifier; ``info`` holds the chosen C and gamma, the CV scores, sample counts and
+        the training time.
+    """
+    from sklearn.preprocessing import StandardScaler
+    from sklearn.svm import SVC
+
+    t_start = time.perf_counter()
+    cfg = config if config is not None else ClassifierConfig()
+    gen = rng if rng is not None else np.random.default_rng(0)
+    if not cycle_takes:
+        raise ValueError("need at least one cycle take")
+    names = [str(k) for k in cycle_takes]
+    settings = FeatureSettings.from_config(cfg, fps)
+    rest_pos = _positions(rest_take)
+    ref_scale = body_scale(rest_pos)
+    probe = FeatureExtractor(settings, ref_scale)
+    ref_rest = probe.rest_pose(rest_pos, ref_scale)
+    ext = FeatureExtractor(settings, ref_scale, ref_rest)
+    folds = max(1, cfg.cv_folds)
+    warm = ext.warmup
+    # Rest-relative body coordinates put the rest pose at 0; otherwise it is ref_rest.
+    rest_body = np.zeros((NUM_JOINTS, 3)) if settings.subtract_rest else ref_rest
+
+    samples = _Samples()
+    generated = _Samples()  # robust None motions, filtered against the classes below
+
+    def add(dst: _Samples, body: FloatArray, src: FloatArray, n_src: int, label: int) -> None:
+        feats = ext.features_of_body(body)
+        keep = _keep(body.shape[0], warm, int(cfg.max_frames_per_take))  # type: ignore[arg-type]
+        dst.add(feats[keep], label, _blocks(src[keep], n_src, folds))
+
+    bodies: dict[int, FloatArray] = {}
+    for c, name in enumerate(names):
+        body = ext.body_coordinates(_positions(cycle_takes[name]))
+        bodies[c] = body
+        n = body.shape[0]
+        add(samples, body, np.arange(n, dtype=np.float64), n, c)
+        for _ in range(int(cfg.augment_copies or 0)):
+            x, src = _augment(body, rest_body, cfg, fps, gen)
+            add(samples, x, src, n, c)
+        if cfg.perturbed_none:
+            hold = max(settings.summary_frames, settings.derivative_window)
+            for x, src in _perturbed(body, rest_body, fps, hold, gen, cfg.scrambled_none):
+                add(generated, x, src, n, NONE)
+    rest_body_take = ext.body_coordinates(rest_pos)
+    n = rest_body_take.shape[0]
+    add(samples, rest_body_take, np.arange(n, dtype=np.float64), n, NONE)
+    for _ in range(int(cfg.augment_copies or 0)):
+        x, src = _augment(rest_body_take, rest_body, cfg, fps, gen, tempo=False)
+        add(samples, x, src, n, NONE)
+    for extra in none_takes or []:
+        # Filtered like the generated motions: a stretch of it may well look like a cycle.
+        body = ext.body_coordinates(_positions(extra))
+        n = body.shape[0]
+        add(generated, body, np.arange(n, dtype=np.float64), n, NONE)
+
+    x_all, y_all, b_all = samples.arrays()
+    scaler = StandardScaler().fit(x_all)
+    mean = np.asarray(scaler.mean_, dtype=np.float64)
+    scale = np.asarray(scaler.scale_, dtype=np.float64)
+    if cfg.noise_floor_m:
+        # Noise-floored standardization: a dimension nearly constant in the designer's data
+        # (a still joint's window std, say) must not become a hair trigger for sensor jitter.
+        floor = _noise_feature_std(ext, rest_body, float(cfg.noise_floor_m), gen)
+        scale = np.sqrt(scale * scale + floor * floor)
+    if cfg.pose_floor_m:
+        # Performers differ from the designer by centimetres in where their joints sit and how
+        # far they move; position-like dimensions get at least that much spread.
+        kinds = np.array([n.split(":")[0] for n in settings.names()])
+        pose_like = np.isin(kinds, ["pos", "mean", "std"])  # log-std blocks are unitless
+        scale[pose_like] = np.sqrt(scale[pose_like] ** 2 + float(cfg.pose_floor_m) ** 2)
+    z = (x_all - mean) / scale
+
+    n_dropped = n_generated = 0
+    if generated.x:
+        gx, gy, gb = generated.arrays()
+        gz = (gx - mean) / scale
+        keep = np.ones(gz.shape[0], dtype=bool)
+        for c in range(len(names)):
+            zc = z[y_all == c]
+            # A class's typical spacing: median distance of its samples to their nearest other.
+            d2 = np.einsum("id,id->i", zc, zc)[:, None] + np.einsum("jd,jd->j", zc, zc)[None, :]
+            d2 -= 2 * zc @ zc.T
+            np.fill_diagonal(d2, np.inf)
+            d_self = np.sqrt(np.maximum(d2.min(axis=1), 0.0))
+            keep &= _nn_distance(gz, zc) > cfg.conflict_factor * float(np.median(d_self))
+        n_dropped = int((~keep).sum())
+        n_generated = int(keep.size)
+        idx = np.flatnonzero(keep)
+        budget = round(cfg.generated_ratio * int(np.sum(y_all >= 0)))
+        if idx.size > budget:
+            idx = np.sort(gen.choice(idx, size=budget, replace=False))
+        z = np.concatenate([z, gz[idx]])
+        y_all = np.concatenate([y_all, gy[idx]])
+        b_all = np.concatenate([b_all, gb[idx]])
+
+    # Background points (paper Fig. 4): cycle samples plus noise on every standardized dim.
+    cyc = np.flatnonzero(y_all >= 0)
+    n_bg = round(float(cfg.background_ratio or 0.0) * cyc.size)
+    if n_bg > 0:
+        pick = gen.choice(cyc, size=n_bg, replace=n_bg > cyc.size)
+        bg = z[pick] + float(cfg.background_sigma or 0.0) * gen.standard_normal((n_bg, z.shape[1]))
+        z = np.concatenate([z, bg])
+        y_all = np.concatenate([y_all, np.full(n_bg, NONE, dtype=np.int64)])
+        b_all = np.concatenate([b_all, b_all[pick]])
+
+    dim = z.shape[1]
+    # Balanced class weights: the None class has several times the frames of a cycle class
+    # and would otherwise win every doubtful frame.
+    cw = "balanced" if cfg.balanced else None
+    grid = [(c, g) for c in cfg.c_grid for g in cfg.gamma_grid]
+    scores: dict[str, float] = {}
+    best = grid[0]
+    if len(grid) > 1:
+        best_score = -1.0
+        for c_val, g_val in grid:
+            accs = []
+            for k in range(folds):
+                tr, te = b_all != k, b_all == k
+                if len(np.unique(y_all[tr])) < 2 or not te.any():
+                    continue
+                m = SVC(C=c_val, gamma=g_val / dim, kernel="rbf", class_weight=cw).fit(z[tr], y_all[tr])
+                accs.append(_balanced_accuracy(y_all[te], m.predict(z[te])))
+            score = float(np.mean(accs)) if accs else 0.0
+            scores[f"C={c_val:g},gamma={g_val:g}/D"] = round(score, 4)
+            if score > best_score + 1e-9:
+                best, best_score = (c_val, g_val), score
+    svc = SVC(C=best[0], gamma=best[1] / dim, kernel="rbf", class_weight=cw).fit(z, y_all)
+    arrays = arrays_from_sklearn(svc)
+    svm = SvmDecision(
+        support_vectors=arrays["support_vectors"],
+        dual_coef=arrays["dual_coef"],
+        intercept=arrays["intercept"],
+        n_support=arrays["n_support"],
+        gamma=float(arrays["gamma"]),
+        classes=arrays["classes"],
+        mean=mean,
+        scale=scale,
+    )
+    info = {
+        "C": best[0],
+        "gamma_per_dim": best[1],
+        "cv_scores": scores,
+        "n_samples": int(z.shape[0]),
+        "n_none": int(np.sum(y_all == NONE)),
+        "n_generated_dropped": n_dropped,
+        "n_generated": n_generated,
+        "n_support": int(svm.support_vectors.shape[0]),
+        "train_s": round(time.perf_counter() - t_start, 3),
+        "config": {k: (list(v) if isinstance(v, tuple) else v)
+                   for k, v in dataclasses.asdict(cfg).items()},
+    }
+    return MotionClassifier(
+        classes=names,
+        settings=settings,
+        recipe=cfg.recipe,
+        reference_scale=ref_scale,
+        reference_rest=ref_rest,
+        svm=svm,
+        info=info,
+        sklearn_model=svc,
+    )
