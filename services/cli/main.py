@@ -21,6 +21,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "services.cli.creature_cmd",
     "services.cli.synth_cmd",
     "services.cli.rest_cmd",
+    "services.cli.design_cmd",
 )
 
 

@@ -1,0 +1,307 @@
+"""``puppet design``: the design phase (paper section 4) from the command line.
+
+- ``puppet design fit DESIGN.toml -o PROFILE [--report DIR] [--recipe paper|robust]``: fit the
+  direct mapping and the motion classifier from the designer's takes, write the puppet profile
+  and (with ``--report``) a Markdown report with PNG plots;
+- ``puppet design evaluate PROFILE --performance REC.mcap --labels LABELS [--rest REC.mcap]
+  [--json] [--rule paper|fast]``: the profile's classifier on a labelled performance: per-class
+  frame accuracy (paper Table 5 style) and onset/offset latency per class;
+- ``puppet design example CREATURE -o DIR [--seed N]``: synthetic designer takes, a ready
+  DESIGN.toml and a labelled naive-user test recording, to try the two commands above.
+
+The DESIGN.toml and labels formats are documented in ``docs/design-toml.md``. Errors print
+``puppet design: error: ...`` and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+TOPIC = "capture.skeleton"
+EXIT_ERROR = 2
+
+
+class _CliError(Exception):
+    pass
+
+
+def _fail(msg: str) -> int:
+    print(f"puppet design: error: {msg}", file=sys.stderr)
+    return EXIT_ERROR
+
+
+# -- fit ---------------------------------------------------------------------------------------
+
+
+def _cmd_fit(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn
+
+    from puppetry.design.fit import DesignError, fit_profile
+    from puppetry.design.spec import DesignSpecError, load_design
+    from puppetry.profile import ProfileError
+
+    try:
+        spec = load_design(args.design)
+        if args.recipe:
+            spec = spec.with_recipe(args.recipe)
+        console = Console(stderr=True)
+        with Progress(
+            TextColumn("[bold]design fit[/bold] {task.description:<12}"),
+            BarColumn(),
+            TaskProgressColumn(),
+            TimeElapsedColumn(),
+            console=console,
+            transient=False,
+            disable=args.quiet,
+        ) as bar:
+            task = bar.add_task("load", total=1.0)
+
+            def progress(stage: str, fraction: float) -> None:
+                bar.update(task, completed=fraction, description=stage)
+
+            profile, report = fit_profile(spec, progress=progress, cv=not args.no_cv)
+            bar.update(task, completed=1.0, description="done")
+        out = profile.save(args.output)
+        print(f"wrote profile {out} ({report.creature}, {len(profile.dof_names)} DOFs, "
+              f"{len(profile.feature_spec['names'])} features, classes "
+              f"{', '.join(report.classes)}, recipe {report.recipe}) in {report.total_s:.2f} s")
+        print(f"ROM check: median per-DOF correlation {report.median_rom_correlation():.3f}")
+        if args.report:
+            from services.viz.design_report import write_report
+
+            path = write_report(report, args.report, profile_path=out)
+            print(f"wrote report {path}")
+    except (DesignSpecError, DesignError, ProfileError, OSError) as exc:
+        return _fail(str(exc))
+    return 0
+
+
+# -- evaluate ----------------------------------------------------------------------------------
+
+
+def _positions_of(path: str, fps: float) -> np.ndarray:
+    """(T, 15, 3) positions of a recording at ``fps`` (resampled if need be), NaN where a
+    joint is missing."""
+    from puppetry.design.fit import load_take
+
+    perf = load_take(path, TOPIC)
+    if abs(perf.fps - fps) > 1e-3 * fps:
+        perf = perf.resample(fps)
+    return np.where(perf.valid[..., None], perf.positions, np.nan)
+
+
+def evaluate_profile(
+    profile_path: str | Path,
+    performance: str | Path,
+    labels: str | Path,
+    rest: str | Path | None = None,
+    rules: tuple[str, ...] = ("paper",),
+    rest_s: float = 1.0,
+    settle_s: float = 0.0,
+) -> Any:
+    """Evaluate a profile's classifier on a labelled recording (an :class:`Evaluation`).
+
+    The performer is calibrated (rest-pose tuning, paper section 5) on ``rest`` if given, else on
+    the performance's first ``rest_s`` seconds (a session starts standing at rest).
+    """
+    from puppetry.design.classifier import MotionClassifier
+    from puppetry.design.evaluate import evaluate, load_labels
+    from puppetry.profile import load_profile
+
+    profile = load_profile(profile_path)
+    clf = MotionClassifier.from_arrays(profile.classifier)
+    fps = float(clf.settings.fps)
+    # The classifier runs at one rate: a recording at another is resampled (labels are in
+    # seconds, so they still apply).
+    pos = _positions_of(str(performance), fps)
+    if rest is not None:
+        rest_pos = _positions_of(str(rest), fps)
+    else:
+        rest_pos = pos[: max(2, round(rest_s * fps))]
+    try:
+        clf.calibrate(rest_pos)
+    except ValueError as exc:
+        raise _CliError(f"rest-pose calibration failed: {exc}") from None
+    segs = load_labels(labels)
+    ev = evaluate(clf, pos, segs, fps=fps, rules=rules, settle_s=settle_s)
+    ev.meta.update({"profile": str(profile_path), "performance": str(performance),
+                    "labels": str(labels), "rest": str(rest) if rest else f"first {rest_s:g} s"})
+    return ev
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from puppetry.design.fit import DesignError
+    from puppetry.profile import ProfileError
+
+    try:
+        ev = evaluate_profile(args.profile, args.performance, args.labels, args.rest,
+                              rules=(args.rule,), rest_s=args.rest_s, settle_s=args.settle)
+    except (ProfileError, DesignError, _CliError, OSError) as exc:
+        return _fail(str(exc))
+    except ValueError as exc:  # labels file problems
+        return _fail(str(exc))
+    if args.json:
+        print(ev.to_json())
+    else:
+        print(ev.format_text())
+    return 0
+
+
+# -- example -----------------------------------------------------------------------------------
+
+
+def write_example(
+    creature_name: str,
+    out_dir: str | Path,
+    seed: int = 0,
+    cycle_s: float = 10.0,
+    rest_s: float = 10.0,
+    user_body: str = "slim",
+    rest_noise: str = "full",
+) -> dict[str, Path]:
+    """Synthetic designer takes, DESIGN.toml and a labelled naive-user test in ``out_dir``.
+
+    Each cycle take repeats its cycle for about ``cycle_s`` seconds (at least 4 times); the rest
+    take lasts ``rest_s``, with ``rest_noise`` ("full" or "light") sensor noise. The test user (body ``user_body``, never the designer's) performs a
+    labelled session of rest, cycles and free motion, with a separate rest recording.
+
+    Returns the written paths by role (``design``, ``rom``, ``rest``, ``cycle:<name>``,
+    ``user``, ``user_rest``, ``labels``).
+    """
+    from puppetry.creatures import load_creature
+    from puppetry.design.evaluate import naive_session
+    from puppetry.performance import Performance
+    from puppetry.synth import NoiseConfig, designer_takes, preset, rest_take
+    from services.cli.synth_cmd import write_performance
+
+    creature = load_creature(creature_name)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    designer = preset("designer")
+    fps = float(creature.clips[0].fps)
+    takes = designer_takes(creature, designer, rng, repetitions=4)
+    for clip in creature.cycles:
+        reps = max(4, math.ceil(cycle_s * clip.fps / clip.num_frames))
+        if reps > 4:  # a longer take of this cycle (the ROM take above does not depend on cycle_s)
+            takes[clip.name] = designer_takes(creature, designer, rng, repetitions=reps)[clip.name]
+    paths: dict[str, Path] = {}
+    meta = {"synth": "design example", "seed": str(seed)}
+    lines = [
+        f"# Synthetic design of the {creature.name} (puppet design example, seed {seed}).",
+        "# Format: docs/design-toml.md",
+        f'creature = "{creature.name}"',
+        'designer = "synthetic designer"',
+        f"seed = {seed}",
+        "",
+    ]
+    for clip in creature.clips:
+        fname = "rom.mcap" if clip.role == "rom" else f"cycle-{clip.name}.mcap"
+        write_performance(out / fname, takes[clip.name], meta)
+        mimics = "rom" if clip.role == "rom" else f"cycle:{clip.name}"
+        paths[mimics] = out / fname
+        lines += ["[[take]]", f'file = "{fname}"', f'mimics = "{mimics}"', ""]
+    noise = NoiseConfig.light() if rest_noise == "light" else NoiseConfig.full()
+    rest = rest_take(designer, rest_s, rng, fps=fps, noise=noise)
+    write_performance(out / "rest.mcap", rest, meta)
+    paths["rest"] = out / "rest.mcap"
+    lines += ["[[take]]", 'file = "rest.mcap"', 'mimics = "rest"', ""]
+    lines += ["[classifier]", 'recipe = "robust"', ""]
+    (out / "DESIGN.toml").write_text("\n".join(lines))
+    paths["design"] = out / "DESIGN.toml"
+
+    session = naive_session(creature, user_body, rng)
+
+    def perf(p: np.ndarray, source: str) -> Performance:
+        ok = np.all(np.isfinite(p), axis=-1)
+        return Performance(np.arange(p.shape[0]) / session.fps, p, ok.astype(np.float64),
+                           source=source, fps=session.fps)
+
+    write_performance(out / "test-user.mcap", perf(session.positions, "synth:user-session"),
+                      {**meta, "body": user_body})
+    write_performance(out / "test-user-rest.mcap", perf(session.rest, "synth:user-rest"),
+                      {**meta, "body": user_body})
+    rows = ["# labels of test-user.mcap: seconds from its first frame (docs/design-toml.md)",
+            "start_s,end_s,label"]
+    rows += [f"{a:.4f},{b:.4f},{lab}" for a, b, lab in session.segments]
+    (out / "test-user.labels.csv").write_text("\n".join(rows) + "\n")
+    paths["user"] = out / "test-user.mcap"
+    paths["user_rest"] = out / "test-user-rest.mcap"
+    paths["labels"] = out / "test-user.labels.csv"
+    return paths
+
+
+def _cmd_example(args: argparse.Namespace) -> int:
+    try:
+        paths = write_example(args.creature, args.output, seed=args.seed)
+    except KeyError as exc:
+        return _fail(str(exc.args[0]) if exc.args else str(exc))
+    except OSError as exc:
+        return _fail(str(exc))
+    d = Path(args.output)
+    print(f"wrote {len(paths)} files to {d}; try:")
+    print(f"  puppet design fit {d / 'DESIGN.toml'} -o {d / 'profile.puppet'} --report {d / 'report'}")
+    print(f"  puppet design evaluate {d / 'profile.puppet'} --performance {paths['user']} "
+          f"--labels {paths['labels']} --rest {paths['user_rest']}")
+    return 0
+
+
+# -- registration ------------------------------------------------------------------------------
+
+
+def register(subparsers: Any) -> None:
+    """Add ``puppet design {fit,evaluate,example}``."""
+    p = subparsers.add_parser("design", help="design phase: fit and evaluate puppet profiles",
+                              description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="design_command", metavar="ACTION", required=True)
+
+    f = sub.add_parser("fit", help="fit a puppet profile from a DESIGN.toml")
+    f.add_argument("design", help="DESIGN.toml (docs/design-toml.md)")
+    f.add_argument("-o", "--output", required=True, help="profile file to write")
+    f.add_argument("--report", default=None, metavar="DIR", help="write report.md and plots here")
+    f.add_argument("--recipe", choices=("paper", "robust"), default=None,
+                   help="classifier recipe (default: the file's, else robust)")
+    f.add_argument("--no-cv", action="store_true",
+                   help="skip the cross-validated confusion matrix (faster)")
+    f.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    f.set_defaults(func=_cmd_fit)
+
+    e = sub.add_parser("evaluate", help="score a profile's classifier on a labelled recording")
+    e.add_argument("profile")
+    e.add_argument("--performance", required=True, help="recording (.mcap) to classify")
+    e.add_argument("--labels", required=True, help="labels file (CSV or TOML)")
+    e.add_argument("--rest", default=None, help="the performer's rest recording (calibration)")
+    e.add_argument("--rest-s", type=float, default=1.0,
+                   help="without --rest: calibrate on the performance's first seconds (default 1)")
+    e.add_argument("--rule", choices=("paper", "fast"), default="paper", help="queue rule")
+    e.add_argument("--settle", type=float, default=0.0,
+                   help="leave the first seconds of each segment out of the tables")
+    e.add_argument("--json", action="store_true", help="JSON output")
+    e.set_defaults(func=_cmd_evaluate)
+
+    x = sub.add_parser("example", help="write a synthetic design example to try fit/evaluate")
+    x.add_argument("creature")
+    x.add_argument("-o", "--output", required=True, help="output directory")
+    x.add_argument("--seed", type=int, default=0)
+    x.set_defaults(func=_cmd_example)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m services.cli.design_cmd ...`` (same as ``puppet design ...``)."""
+    parser = argparse.ArgumentParser(prog="puppet")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["design", *(sys.argv[1:] if argv is None else argv)])
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+

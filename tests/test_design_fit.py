@@ -1,0 +1,379 @@
+"""The design phase end to end: DESIGN.toml -> fit -> profile file -> runtime services, the CLI.
+
+Heavy pieces (the example recordings and one robust fit) are module fixtures, so the file stays
+well under a minute on two cores.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from puppetry.coupling import Coupler
+from puppetry.design.classifier import MotionClassifier
+from puppetry.design.evaluate import evaluate, naive_session
+from puppetry.design.fit import DesignError, FitReport, condition_positions, fit_profile
+from puppetry.design.spec import DesignSpecError, load_design
+from puppetry.direct_mapper import DirectMapper
+from puppetry.features.pool import FeaturePool
+from puppetry.performance import Performance
+from puppetry.profile import Profile, ProfileError, load_profile
+from puppetry.rig.rom import dof_groups
+from services.cli.design_cmd import main as design_main
+from services.cli.design_cmd import write_example
+from services.cli.synth_cmd import write_performance
+
+CREATURE = "dinosaur"
+
+
+@pytest.fixture(scope="module")
+def example(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    return write_example(CREATURE, tmp_path_factory.mktemp("example"), seed=0)
+
+
+@pytest.fixture(scope="module")
+def fitted(example: dict[str, Path]) -> tuple[Profile, FitReport, Path]:
+    spec = load_design(example["design"])
+    stages: list[tuple[str, float]] = []
+    profile, report = fit_profile(spec, progress=lambda s, f: stages.append((s, f)))
+    # Progress: every stage reported, fractions non-decreasing, ending at 1.
+    fr = [f for _, f in stages]
+    assert fr == sorted(fr) and fr[-1] == pytest.approx(1.0)
+    assert {s for s, _ in stages} >= {"load", "warp", "features", "mapping", "classifier", "cv", "profile"}
+    path = profile.save(example["design"].parent / "fixture.puppet")
+    return profile, report, path
+
+
+# -- the fit -------------------------------------------------------------------------------------
+
+
+def test_fit_quality_and_report_data(fitted: tuple[Profile, FitReport, Path]) -> None:
+    profile, report, _ = fitted
+    # Direct mapping: on the designer's own ROM take, y_D follows the clip for every DOF.
+    assert report.median_rom_correlation() > 0.95
+    assert min(report.rom_correlation.values()) > 0.7
+    assert profile.cycle_names() == report.classes == ["walk", "run", "roar"]
+    # Cross-validated confusion: rows = true class, dominated by the diagonal.
+    cm = report.cv_confusion
+    assert cm is not None and cm.shape == (4, 4)
+    assert np.all(np.diag(cm) > 0.8 * cm.sum(axis=1))
+    # Paired clips: the designer's features beside the creature's clip, frame for frame.
+    for c in profile.cycles:
+        assert c.human_features.shape[0] == c.creature_values.shape[0]
+        assert c.human_features.shape[1] == profile.classifier["scaler_mean"].shape[0]
+    assert set(report.timings) >= {"classifier", "mapping", "features"}
+    summary = profile.info["report"]
+    json.dumps(summary)  # JSON-clean (no NaN/numpy left)
+    assert summary["classes"] == report.classes
+
+
+def test_runtime_services_reproduce_the_fit(fitted: tuple[Profile, FitReport, Path]) -> None:
+    profile, report, path = fitted
+    loaded = load_profile(path)
+    # Direct mapping: the runtime mapper (compiled sparse features, per frame) on a designer
+    # take gives the in-memory mapping of the batch pool features.
+    rom = report.aligned_cycles["walk"]
+    spec = loaded.feature_spec
+    pool = FeaturePool(fps=spec["fps"], window=spec["window"], floor_y=spec["floor_y"])
+    want = report.mapping.apply(pool.evaluate(rom))
+    mapper = DirectMapper(loaded)
+    got = np.array([mapper.step(p) for p in rom])
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+    # Classifier: the runtime Coupler's per-frame decisions equal the in-memory classifier's.
+    clf = MotionClassifier.from_arrays(profile.classifier)
+    sess = naive_session(_creature(), "tall", np.random.default_rng(5),
+                         cycle_s=3.0, rest_s=1.5, free_s=2.0)
+    clf.calibrate(sess.rest)
+    batch = clf.predict(sess.positions)
+    coupler = Coupler(loaded, rest_pose=sess.rest)
+    online = np.array([coupler.step(p).decision for p in sess.positions])
+    np.testing.assert_array_equal(online, batch)
+    assert np.mean(batch >= 0) > 0.2  # it does recognise cycles, not a constant None
+
+
+def _creature():  # type: ignore[no-untyped-def]
+    from puppetry.creatures import load_creature
+
+    return load_creature(CREATURE)
+
+
+def test_naive_users_are_recognised(fitted: tuple[Profile, FitReport, Path]) -> None:
+    profile, _, _ = fitted
+    creature = _creature()
+    ev = None
+    for seed, body in ((11, "child"), (12, "broad")):
+        clf = MotionClassifier.from_arrays(profile.classifier)
+        sess = naive_session(creature, body, np.random.default_rng(seed))
+        clf.calibrate(sess.rest)
+        e = evaluate(clf, sess.positions, sess.segments, fps=sess.fps, settle_s=1.0)
+        ev = e if ev is None else ev.merged(e)
+    assert ev is not None
+    # Held-out bodies, tempos, angles and full sensor noise: far above chance (25 %).
+    assert ev.class_accuracy("raw") > 60.0
+
+
+# -- time warping, partial ROM takes, conditioning -----------------------------------------------
+
+
+def test_partial_rom_takes_warped_cycles_and_missing_joints(tmp_path: Path) -> None:
+    from puppetry.creatures import load_creature
+    from puppetry.synth import designer_takes, preset
+
+    c = load_creature("spider")
+    takes = designer_takes(c, preset("designer"), np.random.default_rng(3))
+    rom = takes["rom"]
+    groups = dof_groups(c.dofs)
+    n = c.rom.num_frames // len(groups)
+    half = len(groups) // 2
+
+    def perf(pos: np.ndarray, conf: np.ndarray, dt: float) -> Performance:
+        return Performance(np.arange(len(pos)) * dt, pos, conf, "test", 1.0 / dt)
+
+    # ROM in two takes; the second has a dropped joint for half a second.
+    conf2 = rom.conf[half * n :].copy()
+    conf2[30:45, 7] = 0.0
+    write_performance(tmp_path / "rom1.mcap", perf(rom.positions[: half * n], rom.conf[: half * n], 1 / 30), {})
+    write_performance(tmp_path / "rom2.mcap", perf(rom.positions[half * n :], conf2, 1 / 30), {})
+    walk, wave, bob = (cl.name for cl in c.cycles)
+    # walk: a 0.4 s lead-in and recorded at 25 fps -> automatic DTW
+    w = takes[walk]
+    pos = np.concatenate([np.repeat(w.positions[:1], 12, axis=0), w.positions])
+    conf = np.concatenate([np.repeat(w.conf[:1], 12, axis=0), w.conf])
+    write_performance(tmp_path / "walk.mcap", perf(pos, conf, 1 / 30).resample(25.0), {})
+    # wave: 1.25x slower, with marked peaks at each repetition's start
+    v = takes[wave]
+    m = c.clip(wave).num_frames
+    write_performance(tmp_path / "wave.mcap", perf(v.positions, v.conf, 1.25 / 30), {})
+    peaks = [[k * m / 30 * 1.25, k * m / 30] for k in range(len(v) // m)]
+    write_performance(tmp_path / "bob.mcap", takes[bob], {})
+    first = [c.dofs[i].name for g in groups[:half] for i in g]
+    second = [c.dofs[groups[g][0]].name for g in range(half, len(groups))]
+    (tmp_path / "DESIGN.toml").write_text(
+        f'creature = "spider"\n'
+        f'[[take]]\nfile = "rom1.mcap"\nmimics = "rom"\ndofs = {json.dumps(first)}\n'
+        f'[[take]]\nfile = "rom2.mcap"\nmimics = "rom"\ndofs = {json.dumps(second)}\n'
+        f'[[take]]\nfile = "walk.mcap"\nmimics = "cycle:{walk}"\n'
+        f'[[take]]\nfile = "wave.mcap"\nmimics = "cycle:{wave}"\npeaks = {json.dumps(peaks)}\n'
+        f'[[take]]\nfile = "bob.mcap"\nmimics = "cycle:{bob}"\n'
+        '[classifier]\nrecipe = "paper"\n'
+    )
+    spec = load_design(tmp_path / "DESIGN.toml")
+    profile, report = fit_profile(spec, cv=False)
+    methods = {t.mimics: t.method for t in report.takes}
+    assert methods == {"rom": "as-is", f"cycle:{walk}": "dtw-prior", f"cycle:{wave}": "peaks",
+                       f"cycle:{bob}": "as-is"}
+    assert report.rom_values.shape[0] == c.rom.num_frames
+    assert report.median_rom_correlation() > 0.95
+    assert report.takes[1].missing_pct > 0.0
+    # The warped takes land on the clip's phase: their mean cycle matches the original's.
+    for name in (walk, wave):
+        mm = c.clip(name).num_frames
+        orig = takes[name].filled_positions()
+        al = report.aligned_cycles[name]
+        mean_o = orig.reshape(-1, mm, 15, 3).mean(axis=0)
+        mean_a = al.reshape(-1, mm, 15, 3).mean(axis=0)
+        assert np.sqrt(np.mean((mean_o - mean_a) ** 2)) < 0.03, name
+    assert profile.cycle_names() == [walk, wave, bob]
+
+
+def test_condition_positions_interpolates_gaps() -> None:
+    t = np.arange(10) / 30.0
+    pos = np.zeros((10, 15, 3))
+    pos[:, :, 0] = np.arange(10)[:, None]
+    conf = np.ones((10, 15))
+    conf[3:6, 4] = 0.0
+    pos[3:6, 4] = np.nan
+    conf[:, 9] = 0.0  # never observed: takes its parent's trajectory
+    out, missing = condition_positions(Performance(t, pos, conf, "t", 30.0))
+    np.testing.assert_allclose(out[3:6, 4, 0], [3.0, 4.0, 5.0])
+    from puppetry.human import PARENT_INDEX
+
+    np.testing.assert_allclose(out[:, 9], out[:, PARENT_INDEX[9]])
+    assert missing == pytest.approx(100.0 * (3 + 10) / 150)
+
+
+# -- profile files ----------------------------------------------------------------------------------
+
+
+def _rewrite(src: Path, dst: Path, edit) -> None:  # type: ignore[no-untyped-def]
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w") as zout:
+        for item in zin.infolist():
+            zout.writestr(item.filename, edit(item.filename, zin.read(item.filename)))
+
+
+def test_tampered_profiles_are_refused(fitted: tuple[Profile, FitReport, Path], tmp_path: Path) -> None:
+    _, _, path = fitted
+
+    def flip(name: str, data: bytes) -> bytes:
+        if name == "arrays/b.npy":
+            b = bytearray(data)
+            b[-3] ^= 0x10
+            return bytes(b)
+        return data
+
+    _rewrite(path, tmp_path / "flip.puppet", flip)
+    with pytest.raises(ProfileError, match="checksum"):
+        load_profile(tmp_path / "flip.puppet")
+
+    def shape(name: str, data: bytes) -> bytes:
+        if name == "profile.json":
+            h = json.loads(data)
+            h["arrays"]["b"]["shape"] = [h["arrays"]["b"]["shape"][0] + 1]
+            return json.dumps(h).encode()
+        return data
+
+    _rewrite(path, tmp_path / "shape.puppet", shape)
+    with pytest.raises(ProfileError, match="array b has shape"):
+        load_profile(tmp_path / "shape.puppet")
+
+    # A consistent but wrong array (its digest and header updated too): the cross-checks catch it.
+    def short_b(name: str, data: bytes) -> bytes:
+        if name == "arrays/b.npy":
+            buf = io.BytesIO()
+            np.save(buf, np.zeros(3), allow_pickle=False)
+            return buf.getvalue()
+        if name == "profile.json":
+            h = json.loads(data)
+            buf = io.BytesIO()
+            np.save(buf, np.zeros(3), allow_pickle=False)
+            h["arrays"]["b"].update(shape=[3], sha256=hashlib.sha256(buf.getvalue()).hexdigest())
+            return json.dumps(h).encode()
+        return data
+
+    _rewrite(path, tmp_path / "short.puppet", short_b)
+    with pytest.raises(ProfileError, match=r"b has shape \(3,\)"):
+        load_profile(tmp_path / "short.puppet")
+
+    data = path.read_bytes()
+    (tmp_path / "cut.puppet").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ProfileError, match="cut.puppet"):
+        load_profile(tmp_path / "cut.puppet")
+
+
+# -- DESIGN.toml errors -------------------------------------------------------------------------------
+
+
+def _design(tmp: Path, example: dict[str, Path], body: str) -> Path:
+    p = tmp / "DESIGN.toml"
+    text = body.replace("@", str(example["design"].parent) + "/")
+    p.write_text(text)
+    return p
+
+
+BASE = """creature = "dinosaur"
+[[take]]
+file = "@rom.mcap"
+mimics = "rom"
+[[take]]
+file = "@cycle-walk.mcap"
+mimics = "cycle:walk"
+"""
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        ('[[take]]\nfile = "@nope.mcap"\nmimics = "cycle:run"\n', "does not exist"),
+        ('[[take]]\nfile = "@cycle-run.mcap"\nmimics = "cycle:gallop"\n', "no cycle 'gallop'.*walk, run, roar"),
+        ('[[take]]\nfile = "@cycle-run.mcap"\nmimics = "dance"\n', "mimics must be"),
+        ("[mapping]\nepsilon = 0.2\nepsilom = 1\n", r"\[mapping\]: unknown key 'epsilom'"),
+        ('[classifier]\nrecipe = "fancy"\n', r"\[classifier\]: recipe must be one of"),
+        ("[classifier]\nc_grid = 3\n", "c_grid must be a list"),
+        ("[mapping]\nsolver = \"cvx\"\n", "solver must be one of"),
+        ("colour = 1\n", "unknown key 'colour'"),
+        ('[[take]]\nfile = "@cycle-walk.mcap"\nmimics = "cycle:walk"\n', "'cycle:walk' already has a take"),
+        ('[[take]]\nfile = "@rom.mcap"\nmimics = "rom"\ndofs = ["jaw_open"]\n', "unknown DOF|already covered"),
+        ('[[take]]\nfile = "@rest.mcap"\nmimics = "rest"\npeaks = [[0, 0]]\n', "peaks make no sense"),
+        ('[[take]]\nfile = "@cycle-run.mcap"\nmimics = "cycle:run"\nstart_s = 2\nend_s = 1\n', "must exceed start_s"),
+        ('[[take]]\nfile = "@cycle-run.mcap"\nmimics = "cycle:run"\npeaks = [[1, 2, 3]]\n', "pair"),
+    ],
+)
+def test_design_errors(tmp_path: Path, example: dict[str, Path], extra: str, message: str) -> None:
+    # A table header must follow the [[take]] entries: keys go at the top level first.
+    top, rest = (extra, "") if not extra.startswith("[") else ("", extra)
+    path = _design(tmp_path, example, top + BASE + rest)
+    with pytest.raises(DesignSpecError, match=message):
+        load_design(path)
+
+
+def test_design_coverage_and_creature_errors(tmp_path: Path, example: dict[str, Path]) -> None:
+    c = _creature()
+    g0 = c.dofs[dof_groups(c.dofs)[0][0]].name
+    partial = BASE.replace('mimics = "rom"', f'mimics = "rom"\ndofs = ["{g0}"]')
+    with pytest.raises(DesignSpecError, match="not covered by any ROM take"):
+        load_design(_design(tmp_path, example, partial))
+    with pytest.raises(DesignSpecError, match="neither a built-in creature"):
+        load_design(_design(tmp_path, example, BASE.replace('"dinosaur"', '"unicorn"')))
+    no_cycle = BASE.split("[[take]]\nfile = \"@cycle-walk")[0]
+    with pytest.raises(DesignSpecError, match="no cycle take"):
+        load_design(_design(tmp_path, example, no_cycle))
+    with pytest.raises(DesignSpecError, match="no such design file"):
+        load_design(tmp_path / "missing.toml")
+    (tmp_path / "bad.toml").write_text("creature = ")
+    with pytest.raises(DesignSpecError, match="not valid TOML"):
+        load_design(tmp_path / "bad.toml")
+    # A recipe switch keeps the file's explicit overrides and resets the rest to the recipe's.
+    spec = load_design(_design(tmp_path, example, BASE + "[classifier]\nc_grid = [5.0]\n"))
+    assert spec.classifier.recipe == "robust" and spec.classifier.c_grid == (5.0,)
+    paper = spec.with_recipe("paper")
+    assert paper.classifier.recipe == "paper" and paper.classifier.c_grid == (5.0,)
+    assert paper.classifier.summary_s == 0.0 and spec.classifier.summary_s > 0
+
+
+def test_unreadable_take_is_a_design_error(tmp_path: Path, example: dict[str, Path]) -> None:
+    (tmp_path / "junk.mcap").write_bytes(b"not an mcap file at all")
+    body = BASE + '[[take]]\nfile = "' + str(tmp_path / "junk.mcap") + '"\nmimics = "cycle:run"\n'
+    spec = load_design(_design(tmp_path, example, body))
+    with pytest.raises(DesignError, match="junk.mcap"):
+        fit_profile(spec, cv=False)
+
+
+# -- the CLI --------------------------------------------------------------------------------------
+
+
+def test_cli_fit_report_and_evaluate(
+    example: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    prof = tmp_path / "p.puppet"
+    rep = tmp_path / "report"
+    assert design_main(["fit", str(example["design"]), "-o", str(prof), "--report", str(rep),
+                        "--recipe", "paper", "-q"]) == 0
+    out = capsys.readouterr().out
+    assert "wrote profile" in out and "recipe paper" in out
+    assert load_profile(prof).classifier["recipe"] == "paper"
+    md = (rep / "report.md").read_text()
+    for piece in ("Table 4", "Table 3", "confusion.png", "table3.png", "E_MM", "E_AO", "E_SD", "E_ST"):
+        assert piece in md
+    pngs = sorted(p.name for p in (rep / "rom").glob("*.png"))
+    assert len(pngs) == _creature().num_dofs
+    for png in [rep / "confusion.png", rep / "table3.png", rep / "rom" / pngs[0]]:
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"]({png.relative_to(rep)})" in md
+    args = ["evaluate", str(prof), "--performance", str(example["user"]), "--labels",
+            str(example["labels"]), "--rest", str(example["user_rest"])]
+    assert design_main(args) == 0
+    text = capsys.readouterr().out
+    assert "true \\ predicted" in text and "walk (" in text and "onset" in text
+    assert design_main([*args, "--json", "--rule", "fast"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["classes"] == ["walk", "run", "roar", "none"]
+    assert set(doc["frame_accuracy_pct"]) == {"raw", "fast"}
+    assert set(doc["latency"]["fast"]) == {"walk", "run", "roar"}
+    assert 0 <= doc["frame_accuracy_pct"]["raw"] <= 100
+
+
+def test_cli_errors_exit_2(example: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert design_main(["fit", str(tmp_path / "none.toml"), "-o", str(tmp_path / "x")]) == 2
+    assert "puppet design: error:" in capsys.readouterr().err
+    (tmp_path / "broken.puppet").write_bytes(b"PK\x03\x04 nope")
+    assert design_main(["evaluate", str(tmp_path / "broken.puppet"), "--performance",
+                        str(example["user"]), "--labels", str(example["labels"])]) == 2
+    assert "puppet design: error:" in capsys.readouterr().err
+    assert design_main(["example", "unicorn", "-o", str(tmp_path / "u")]) == 2
+    assert "unknown creature" in capsys.readouterr().err
