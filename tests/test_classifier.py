@@ -28,6 +28,8 @@ from puppetry.design.evaluate import (
     naive_session,
     onset_offset_latencies,
 )
+from puppetry.features.kinematics import to_root
+from puppetry.human import INDEX, PARENT_INDEX
 from puppetry.synth import NoiseConfig, designer_takes, naive_user_take, preset, rest_take
 
 FPS = 30.0
@@ -98,6 +100,52 @@ def test_robust_features_are_body_size_invariant() -> None:
     paper = FeatureExtractor(FeatureSettings.from_config(ClassifierConfig(recipe="paper"), FPS))
     assert not np.allclose(paper.transform(take * 2.0), paper.transform(take), atol=1e-3)
 
+
+
+def test_pair_corr_features_online_equal_batch_and_see_antiphase() -> None:
+    cr = load_creature("dinosaur")
+    take = naive_user_take(cr, "walk", preset("tall"), np.random.default_rng(11), seconds=4.0)
+    settings = FeatureSettings.from_config(ClassifierConfig(recipe="robust", pair_corr=True), FPS)
+    assert settings.dim == 225 + 18 and len(settings.names()) == settings.dim
+    ext = FeatureExtractor(settings, reference_scale=4.2)
+    ext.calibrate(rest_take(preset("tall"), 2.0, np.random.default_rng(12)).positions)
+    batch = ext.transform(take.positions)
+    ext.reset()
+    online = np.stack([ext.step(p) for p in take.positions])
+    np.testing.assert_allclose(online, batch, rtol=0, atol=1e-9)
+    # A gait swings the feet in antiphase (forward-backward): their z correlation is negative;
+    # standing (sensor jitter, sway) shows no such antiphase.
+    col = settings.names().index("corr:left_foot:z")
+    assert np.median(batch[30:, col]) < -0.3
+    still = ext.transform(rest_take(preset("tall"), 3.0, np.random.default_rng(13)).positions)
+    assert np.median(still[30:, col]) > -0.1
+
+
+def test_gesture_none_motion_keeps_bones_and_moves_arms() -> None:
+    from puppetry.design.classifier import _gestures
+
+    rest = rest_take(preset("designer"), 1.0, np.random.default_rng(14), noise=NoiseConfig.none())
+    r0 = np.median(to_root(rest.positions), axis=0)
+    x = _gestures(r0, 240, FPS, np.random.default_rng(15))
+    for child, parent in enumerate(PARENT_INDEX):
+        if parent >= 0:
+            length = np.linalg.norm(x[:, child] - x[:, parent], axis=-1)
+            np.testing.assert_allclose(length, np.linalg.norm(r0[child] - r0[parent]), atol=1e-9)
+    legs = [INDEX[f"{s}_{j}"] for s in ("left", "right") for j in ("hip", "knee", "foot")]
+    np.testing.assert_allclose(x[:, legs], np.broadcast_to(r0[legs], x[:, legs].shape))
+    hands = [INDEX["left_hand"], INDEX["right_hand"]]
+    assert np.max(np.linalg.norm(x[:, hands] - r0[hands], axis=-1)) > 0.15
+
+
+def test_old_arrays_without_new_keys_still_load() -> None:
+    # Arrays written before the pair features existed have no "pair_corr" key.
+    cr, clf = _trained("dinosaur", "robust")
+    d = clf.to_arrays()
+    d.pop("pair_corr")
+    back = MotionClassifier.from_arrays(d)
+    assert not back.settings.pair_corr
+    take = naive_user_take(cr, "run", preset("child"), np.random.default_rng(16), seconds=2.0)
+    np.testing.assert_array_equal(back.predict(take.positions), clf.predict(take.positions))
 
 # -- SVM from arrays -----------------------------------------------------------------------------
 
@@ -170,9 +218,12 @@ def test_robust_recipe_generalises_to_naive_users(name: str) -> None:
         e = evaluate(clf, s.positions, s.segments)
         ev = e if ev is None else ev.merged(e)
     assert ev is not None
-    # Measured on 5 users (bench): class accuracy 82-92 %; here 2 users, with margin.
+    # Measured on 5 users (bench): raw class accuracy 82-92 %, fast queue rule 81-90 % with
+    # mean onset 0.23-0.30 s and offset 0.35-0.42 s; here 2 users, with margin.
     assert ev.class_accuracy("raw") >= 70.0, ev.format_text()
-    assert ev.class_accuracy("fast") >= 65.0, ev.format_text()
+    assert ev.class_accuracy("fast") >= 70.0, ev.format_text()
+    on, off = ev.mean_latency("fast")
+    assert on <= 0.5 and off <= 0.6, (on, off)
     diag = np.diag(ev.table_pct("raw"))
     assert np.all(diag >= 35.0), ev.format_text()  # no class lost entirely
 
@@ -352,4 +403,5 @@ def test_real_walk_vs_idle() -> None:
     test = _real("cmu-131/131_02.bvh")
     clf.calibrate(test[:30])
     ev = evaluate(clf, test, locomotion_segments(test, FPS, "walk"))
-    assert ev.table_pct("raw")[0, 0] >= 30.0, ev.format_text()
+    # Measured 90 % walk recall, 48 % None (the stopping/starting margins are ignored).
+    assert ev.table_pct("raw")[0, 0] >= 70.0, ev.format_text()

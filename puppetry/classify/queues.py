@@ -28,11 +28,16 @@ ties) and never preempts the current active class. The weight ramps from 0 at ``
 ``off + ramp_fill``: ``w = clamp((fill_* - off) / ramp_fill, 0, 1)``, so it falls continuously
 to 0 at release (onset jumps to ``(on - off) / ramp_fill``: a faster onset is what the rule is
 for). With a classifier that is right a fraction p of the frames, onset takes about
-``tau ln(p / (p - on))`` and offset ``tau ln(p / off)`` seconds; the defaults (tau 0.3 s,
-on 0.55, off 0.3) give about 0.25 s and 0.35 s at p = 0.95, leaving room for the features'
-own delay within the 0.5 s aim, while a None stretch with isolated wrong decisions (each adds
-at most ``a`` = 0.105 to a fill) needs 8 wrong frames in a row to trigger from an empty
-counter.
+``tau ln(p / (p - on))`` and offset ``tau ln(p / off)`` seconds; the defaults (tau 0.2 s,
+on 0.45, off 0.4) give about 0.13 s and 0.17 s at p = 0.95, leaving room for the features'
+own delay (their 0.5-0.8 s windows) within the 0.5 s aim, while a None stretch with isolated
+wrong decisions (each adds at most ``a`` = 0.154 to a fill) needs 4 wrong frames in a row to
+trigger from an empty counter, and one wrong decision every third frame never does (its fill
+peaks at 0.39). Decision: these defaults come from a grid (tau 0.15-0.3 s, on 0.45-0.65, off
+0.3-0.5) on synthetic naive users of seeds other than the benchmark's: mean onset 0.34 s and
+offset 0.41 s (worst creature 0.44/0.45 s) with the highest queue class accuracy save tau
+0.15 s, which triggers on 3 wrong frames; the former defaults (0.3, 0.55, 0.3) measured
+0.52/0.61 s and 1.5 points less accuracy.
 """
 
 from __future__ import annotations
@@ -84,9 +89,9 @@ class CycleQueues:
         threshold_s: float = 1.0,
         ramp_s: float = 0.5,
         rule: str = "paper",
-        tau_s: float = 0.3,
-        on: float = 0.55,
-        off: float = 0.3,
+        tau_s: float = 0.2,
+        on: float = 0.45,
+        off: float = 0.4,
         ramp_fill: float = 0.4,
     ) -> None:
         if n_classes < 1:

@@ -23,8 +23,9 @@ names the cycle classes; :data:`NONE` (-1) is the None decision everywhere (``pr
 5. ``recipe="robust"`` only: a summary of the last ``summary_s`` (0.8) seconds of (3):
    per-dimension mean and standard deviation. The std is what tells a cycle (periodic motion:
    large std) from a static pose that happens to lie on the cycle's path (std near 0).
-   (``log_std`` / ``velocity_std`` add log-std and velocity-std blocks; off by default, they
-   did not help on the synthetic naive users.)
+   (``log_std`` / ``velocity_std`` add log-std and velocity-std blocks; ``pair_corr`` adds 18
+   left-right window correlations, tempo and amplitude invariant; all off by default: none
+   helped on the synthetic naive users.)
 
 So the paper recipe gives the paper's 135 dimensions (45 position + 45 velocity + 45
 acceleration) and the robust recipe 225 (+45 window mean +45 window std).
@@ -50,7 +51,16 @@ built from the designer's own takes, in body coordinates:
 - optionally (``scrambled_none``) time-scrambled ones: every group wanders through the cycle's
   poses on its own random back-and-forth timeline.
 
-These, and any ``none_takes``, are filtered: a sample nearer (standardized) to some cycle
+and optionally (off by default), unfiltered, ``gesture_takes`` synthetic free-motion takes of 8 s: the designer's rest
+pose moved by random smooth rotations of the arms (one, the other or both), the head and the
+upper body (:func:`_gestures`; the legs stay put, stepping in place being too close to a gait).
+They teach the None class a naive user's free motion (gesturing, leaning), which rest frames and
+background points do not cover; measured: shark None 74 -> 87 % on tuning users, but on the
+benchmark's users (another designer seed) they, with ``balanced`` and ``augment_joint_gain``,
+pushed fast cycles (dinosaur run, shark fast_swim) into None, so all three are off by default.
+
+The perturbed motions and any ``none_takes`` (kept per 3 s chunk, up to
+``max_frames_per_take`` frames each) are filtered: a sample nearer (standardized) to some cycle
 sample than ``conflict_factor`` (2) times that cycle's median nearest-neighbour spacing is
 dropped, since it would only teach the SVM that a legitimate variant of a cycle is None; at most
 ``generated_ratio`` (0.5) of them per cycle sample are kept.
@@ -58,7 +68,8 @@ dropped, since it would only teach the SVM that a legitimate variant of a cycle 
 **Augmentation** (robust only). Real performers are not the designer: each cycle take (and the
 rest take) is also replayed as ``augment_copies`` (3) variants with a random tempo
 (``augment_tempo`` 0.7-1.4, by resampling), amplitude about the rest pose (``augment_amplitude``
-0.7-1.3, in body coordinates), extra AR(1) jitter (uniform up to ``augment_jitter_m`` = 5 cm,
+0.7-1.3, in body coordinates; optionally each joint's gain spread by a log-normal factor of sd
+``augment_joint_gain``, as a naive user's limbs do not all exaggerate alike; off by default), extra AR(1) jitter (uniform up to ``augment_jitter_m`` = 5 cm,
 tau 0.1 s) and a few short joint holds (the runtime's fill of sensor dropouts). Body size,
 heading and distance need no augmentation: steps 2-3 normalise them away. Training frames are
 evenly strided down to ``max_frames_per_take`` per source take (paper 240, robust 90) to keep
@@ -68,7 +79,7 @@ training (with the CV) under 3 s for 3 cycles + None.
 standardized data) by a small grid search with *contiguous-segment* folds: every source take is
 cut into ``cv_folds`` contiguous time blocks and fold k holds out block k of every take (and
 every sample generated from it), so neighbouring, nearly identical frames never sit on both
-sides of a split. The score is the mean per-class recall (balanced accuracy). For the robust
+sides of a split. ``balanced`` (off by default) weights the classes by their inverse frequency. The score is the mean per-class recall (balanced accuracy). For the robust
 recipe the held-out blocks contain augmented variants, so the search rewards generalisation to
 other tempos and amplitudes rather than memorising the designer.
 
@@ -109,6 +120,15 @@ _ROOT = INDEX["torso"]
 #: Floors inside the log of window std features (metres, metres per second).
 _LOG_FLOOR_POS = 0.01
 _LOG_FLOOR_VEL = 0.1
+#: Mirror pairs (left, right) of the pair-correlation features.
+_PAIRS: tuple[tuple[int, int], ...] = tuple(
+    (INDEX[f"left_{j}"], INDEX[f"right_{j}"])
+    for j in ("shoulder", "elbow", "hand", "hip", "knee", "foot")
+)
+_PAIR_L = np.array([3 * lj + a for lj, _ in _PAIRS for a in range(3)])
+_PAIR_R = np.array([3 * rj + a for _, rj in _PAIRS for a in range(3)])
+#: Floor (metres) of the pair correlation's denominator: still limbs give about 0.
+_PAIR_FLOOR = 0.02
 _BONES: tuple[tuple[int, int], ...] = tuple((p, c) for c, p in enumerate(PARENT_INDEX) if p >= 0)
 
 #: Body groups of the robust recipe's perturbed None motions (joint indices).
@@ -137,6 +157,10 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         "pose_floor_m": 0.0,
         "log_std": False,
         "velocity_std": False,
+        "pair_corr": False,
+        "gesture_takes": 0,
+        "balanced": False,
+        "augment_joint_gain": 0.0,
         "max_frames_per_take": 240,
     },
     "robust": {
@@ -152,6 +176,13 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         "pose_floor_m": 0.08,
         "log_std": False,
         "velocity_std": False,
+        # The three below helped on tuning users (designer seed 11) but lost 2-8 points on the
+        # benchmark's users (designer seed 1): fast cycles (dinosaur run, shark fast_swim) fell
+        # into None. Off by default; see the module docstring.
+        "pair_corr": False,
+        "gesture_takes": 0,
+        "balanced": False,
+        "augment_joint_gain": 0.0,
         "max_frames_per_take": 90,
     },
 }
@@ -181,6 +212,12 @@ class ClassifierConfig:
     pose_floor_m: float | None = None
     log_std: bool | None = None
     velocity_std: bool | None = None
+    #: Left-right correlation features over the summary window (see FeatureSettings).
+    pair_corr: bool | None = None
+    #: Synthetic free-motion None takes (8 s each) generated from the designer's rest pose.
+    gesture_takes: int | None = None
+    #: Pass the gesture takes through the conflict filter (like the perturbed motions).
+    gesture_filter: bool = False
     #: Training frames kept per source take after warm-up (evenly strided beyond this).
     max_frames_per_take: int | None = None
     #: Generated (perturbed) None samples kept, per cycle-class sample.
@@ -195,6 +232,9 @@ class ClassifierConfig:
     augment_tempo: tuple[float, float] = (0.7, 1.4)
     augment_amplitude: tuple[float, float] = (0.7, 1.3)
     augment_jitter_m: float = 0.05
+    #: Per-joint amplitude spread of the augmentation (sd of the log gain; 0 = one gain for
+    #: the whole body): a naive user's limbs do not all exaggerate alike.
+    augment_joint_gain: float | None = None
     c_grid: tuple[float, ...] = (3.0, 30.0)
     gamma_grid: tuple[float, ...] = (0.5, 1.0, 2.0)
     cv_folds: int = 3
@@ -225,6 +265,11 @@ class FeatureSettings:
     log_std: bool = False
     #: Add the window std of the velocity (with the position std it encodes the tempo).
     velocity_std: bool = False
+    #: Add, per mirror pair of joints (shoulders, elbows, hands, hips, knees, feet) and axis,
+    #: the window covariance of the left and right joint over (sd_l sd_r + 2 cm^2): about +1
+    #: in phase, -1 in antiphase (gaits), 0 when either side is still. Tempo and amplitude
+    #: invariant.
+    pair_corr: bool = False
 
     @classmethod
     def from_config(cls, config: ClassifierConfig, fps: float) -> FeatureSettings:
@@ -238,6 +283,7 @@ class FeatureSettings:
             subtract_rest=bool(config.subtract_rest),
             log_std=bool(config.log_std),
             velocity_std=bool(config.velocity_std),
+            pair_corr=bool(config.pair_corr) and summary >= 2,
         )
 
     def kinds(self) -> list[str]:
@@ -251,14 +297,17 @@ class FeatureSettings:
 
     @property
     def dim(self) -> int:
-        """Feature dimension: 135 (paper), plus 45 per summary block."""
-        return 3 * NUM_JOINTS * len(self.kinds())
+        """Feature dimension: 135 (paper), plus 45 per summary block, plus 18 pair features."""
+        return 3 * NUM_JOINTS * len(self.kinds()) + (3 * len(_PAIRS) if self.pair_corr else 0)
 
     def names(self) -> list[str]:
-        """Name of every feature dimension, e.g. ``"vel:left_hand:y"``."""
+        """Name of every feature dimension, e.g. ``"vel:left_hand:y"``, ``"corr:left_knee:y"``."""
         from puppetry.human import JOINTS
 
-        return [f"{k}:{j}:{a}" for k in self.kinds() for j in JOINTS for a in "xyz"]
+        out = [f"{k}:{j}:{a}" for k in self.kinds() for j in JOINTS for a in "xyz"]
+        if self.pair_corr:
+            out += [f"corr:{JOINTS[lj]}:{a}" for lj, _ in _PAIRS for a in "xyz"]
+        return out
 
 
 # -- body scale, filling ------------------------------------------------------------------------
@@ -396,7 +445,12 @@ class FeatureExtractor:
             else:
                 self._vbuf = np.roll(self._vbuf, -1, axis=0)
                 self._vbuf[-1] = v
-            parts += self._summary(win.mean(axis=0), win.std(axis=0), self._vbuf.std(axis=0))
+            mean, std = win.mean(axis=0), win.std(axis=0)
+            parts += self._summary(mean, std, self._vbuf.std(axis=0))
+            if s.pair_corr:
+                d = win - mean
+                cov = np.mean(d[:, _PAIR_L] * d[:, _PAIR_R], axis=0)
+                parts.append(cov / (std[_PAIR_L] * std[_PAIR_R] + _PAIR_FLOOR**2))
         return np.concatenate(parts)
 
     def _summary(self, mean: FloatArray, std: FloatArray, vstd: FloatArray) -> list[FloatArray]:
@@ -432,7 +486,12 @@ class FeatureExtractor:
             vflat = parts[1]
             vpad = np.concatenate([np.repeat(vflat[:1], m - 1, axis=0), vflat], axis=0)
             vwin = sliding_window_view(vpad, m, axis=0)
-            parts += self._summary(win.mean(axis=-1), win.std(axis=-1), vwin.std(axis=-1))
+            mean, std = win.mean(axis=-1), win.std(axis=-1)
+            parts += self._summary(mean, std, vwin.std(axis=-1))
+            if s.pair_corr:
+                d = win - mean[..., None]
+                cov = np.mean(d[:, _PAIR_L] * d[:, _PAIR_R], axis=-1)
+                parts.append(cov / (std[:, _PAIR_L] * std[:, _PAIR_R] + _PAIR_FLOOR**2))
         return np.concatenate(parts, axis=1)
 
     @property
@@ -514,6 +573,7 @@ class MotionClassifier:
             "subtract_rest": int(s.subtract_rest),
             "log_std": int(s.log_std),
             "velocity_std": int(s.velocity_std),
+            "pair_corr": int(s.pair_corr),
             "reference_scale": float(self.reference_scale),
             "reference_rest": np.asarray(self.reference_rest, dtype=np.float64),
             "scaler_mean": np.asarray(svm.mean, dtype=np.float64),
@@ -542,6 +602,8 @@ class MotionClassifier:
             subtract_rest=bool(int(np.asarray(d["subtract_rest"]))),
             log_std=bool(int(np.asarray(d["log_std"]))),
             velocity_std=bool(int(np.asarray(d["velocity_std"]))),
+            # Added after version 1 shipped: absent in older arrays, which had no such block.
+            pair_corr=bool(int(np.asarray(d.get("pair_corr", 0)))),
         )
         svm = SvmDecision(
             support_vectors=np.asarray(d["support_vectors"], dtype=np.float64),
@@ -637,7 +699,9 @@ def _augment(
     src = np.arange(x.shape[0], dtype=np.float64)
     if tempo:
         x, src = _resample(x, float(rng.uniform(*config.augment_tempo)))
-    amp = float(rng.uniform(*config.augment_amplitude))
+    amp: float | FloatArray = float(rng.uniform(*config.augment_amplitude))
+    if config.augment_joint_gain:
+        amp = amp * np.exp(float(config.augment_joint_gain) * rng.standard_normal((NUM_JOINTS, 1)))
     x = rest + amp * (x - rest)
     if config.augment_jitter_m > 0:
         rho = math.exp(-1.0 / (0.1 * fps))
@@ -702,6 +766,89 @@ def _perturbed(
             x[:, idx] = rest[idx] + _wander(dev[:, idx], fps, rng)
         out.append((x, np.arange(n, dtype=np.float64)))
     return out
+
+
+#: Joints moved with each chain of the synthetic gestures (parent joint first = the pivot).
+_ARM_CHAINS: tuple[tuple[int, tuple[int, ...], tuple[int, ...]], ...] = tuple(
+    (INDEX[f"{s}_shoulder"], (INDEX[f"{s}_elbow"], INDEX[f"{s}_hand"]), (INDEX[f"{s}_hand"],))
+    for s in ("left", "right")
+)
+_UPPER: tuple[int, ...] = tuple(
+    INDEX[j] for j in ("neck", "head", "left_shoulder", "right_shoulder", "left_elbow",
+                       "right_elbow", "left_hand", "right_hand")
+)
+
+
+def _smooth(n: int, fps: float, rng: np.random.Generator, bandwidth_hz: float) -> FloatArray:
+    """Gaussian noise low-passed to about ``bandwidth_hz`` (n,), unit std."""
+    from scipy.ndimage import gaussian_filter1d
+
+    sigma = fps / (2.0 * math.pi * bandwidth_hz)
+    pad = int(4 * sigma) + 1
+    x = gaussian_filter1d(rng.standard_normal(n + 2 * pad), sigma)[pad : pad + n]
+    sd = float(np.std(x))
+    return x / sd if sd > 0 else x  # type: ignore[no-any-return]
+
+
+def _rotate(v: FloatArray, rotvec: FloatArray) -> FloatArray:
+    """Rodrigues: vectors (T, k, 3) rotated by per-frame rotation vectors (T, 3)."""
+    ang = np.linalg.norm(rotvec, axis=-1, keepdims=True)  # (T, 1)
+    axis = rotvec / np.maximum(ang, 1e-12)
+    c, s = np.cos(ang)[:, None], np.sin(ang)[:, None]  # (T, 1, 1)
+    a = axis[:, None, :]
+    cross = np.cross(a, v)
+    dot = np.sum(a * v, axis=-1, keepdims=True)
+    return v * c + cross * s + a * dot * (1.0 - c)  # type: ignore[no-any-return]
+
+
+def _gestures(rest: FloatArray, n: int, fps: float, rng: np.random.Generator) -> FloatArray:
+    """Free-motion-like None data (T, 15, 3) in root coordinates from a rest pose (15, 3).
+
+    Decision (the paper has no None motion beyond rest): a real designer session can record
+    some free motion, but a designer may not; so the designer's own rest pose is moved by
+    random smooth rotations of the body's chains, piecewise in segments of 1.5-4 s with
+    half-second fades: each arm swings about its shoulder (one arm, both, or neither) with the
+    forearm bending about the elbow, at 0.3-1.2 Hz, the head turns and nods, and the upper
+    body leans slowly (a weight shift). The legs stay put: stepping in place is too close to
+    the gait cycles to be safely None.
+    """
+    x = np.repeat(rest[None], n, axis=0)
+    ramp = max(1, round(0.5 * fps))
+    start = 0
+    while start < n:
+        length = round(float(rng.uniform(1.5, 4.0)) * fps)
+        stop = min(n, start + length + ramp)
+        seg = stop - start
+        w = np.ones(seg)
+        r = min(ramp, seg // 2)
+        if r > 0:
+            e = 0.5 - 0.5 * np.cos(np.pi * np.arange(r) / r)
+            w[:r], w[seg - r :] = e, e[::-1]
+        sl = slice(start, stop)
+        mode = int(rng.integers(4))  # 0: left arm, 1: right arm, 2: both, 3: head and lean
+        for side, (pivot, chain, hand) in enumerate(_ARM_CHAINS):
+            if mode == 3 or (mode < 2 and mode != side):
+                continue
+            amp = float(rng.uniform(0.3, 1.0))
+            rv = np.stack([amp * a * _smooth(seg, fps, rng, float(rng.uniform(0.3, 1.2)))
+                           for a in (0.9, 0.5, 0.6)], axis=-1) * w[:, None]
+            idx = list(chain)
+            x[sl, idx] = x[sl, pivot : pivot + 1] + _rotate(x[sl, idx] - x[sl, pivot : pivot + 1], rv)
+            elbow = chain[0]
+            bend = np.zeros((seg, 3))
+            bend[:, 0] = 0.8 * amp * np.abs(_smooth(seg, fps, rng, float(rng.uniform(0.3, 1.2)))) * w
+            hj = list(hand)
+            x[sl, hj] = x[sl, elbow : elbow + 1] + _rotate(x[sl, hj] - x[sl, elbow : elbow + 1], bend)
+        head = [INDEX["head"]]
+        neck = INDEX["neck"]
+        rv = np.stack([a * _smooth(seg, fps, rng, 0.5) for a in (0.15, 0.3, 0.05)], -1) * w[:, None]
+        x[sl, head] = x[sl, neck : neck + 1] + _rotate(x[sl, head] - x[sl, neck : neck + 1], rv)
+        if mode == 3 or rng.uniform() < 0.3:
+            lean = np.stack([a * _smooth(seg, fps, rng, 0.25) for a in (0.08, 0.1, 0.08)], -1)
+            up = list(_UPPER)
+            x[sl, up] = _rotate(x[sl, up], lean * w[:, None])  # about the torso (the origin)
+        start += length
+    return x
 
 
 def _noise_feature_std(
@@ -812,11 +959,24 @@ def train_classifier(
     for _ in range(int(cfg.augment_copies or 0)):
         x, src = _augment(rest_body_take, rest_body, cfg, fps, gen, tempo=False)
         add(samples, x, src, n, NONE)
+    for _ in range(int(cfg.gesture_takes or 0)):
+        n = round(8.0 * fps)
+        x = _gestures(ref_rest, n, fps, gen)
+        x = x - ref_rest if settings.subtract_rest else x
+        x, src = _augment(x, rest_body, cfg, fps, gen, tempo=False)
+        add(generated if cfg.gesture_filter else samples, x, src, n, NONE)
     for extra in none_takes or []:
         # Filtered like the generated motions: a stretch of it may well look like a cycle.
         body = ext.body_coordinates(_positions(extra))
         n = body.shape[0]
-        add(generated, body, np.arange(n, dtype=np.float64), n, NONE)
+        # Features over the whole take (no warm-up per chunk), kept per 3 s chunk: the frame
+        # cap is per source take, and a long free-motion take is worth more than 90 frames.
+        feats = ext.features_of_body(body)
+        chunk = max(1, round(3.0 * fps))
+        cap = int(cfg.max_frames_per_take)  # type: ignore[arg-type]
+        for a in range(0, n, chunk):
+            idx = a + _keep(min(chunk, n - a), warm if a == 0 else 0, cap)
+            generated.add(feats[idx], NONE, _blocks(idx.astype(np.float64), n, folds))
 
     x_all, y_all, b_all = samples.arrays()
     scaler = StandardScaler().fit(x_all)
