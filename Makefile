@@ -6,6 +6,9 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 DEMO_LAUNCH ?= launch/demo.toml
+# The demo's profile and performance are generated, not shipped (a few seconds, first run only).
+DEMO_DIR := build/demo
+PUPPET := $(VENV)/bin/puppet
 
 .PHONY: setup demo test bench lint clean
 
@@ -18,8 +21,18 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-demo: setup
-	$(VENV)/bin/puppet launch $(DEMO_LAUNCH) $(DEMO_ARGS)
+demo: setup $(DEMO_DIR)/profile.puppet
+	$(PUPPET) launch $(DEMO_LAUNCH) $(DEMO_ARGS)
+
+# Synthetic designer takes, DESIGN.toml and a labelled naive-user take (seed 0); the labels
+# file is written last, so it stands for the whole example.
+$(DEMO_DIR)/test-user.labels.csv: | setup
+	OPENBLAS_NUM_THREADS=1 $(PUPPET) design example mammoth -o $(DEMO_DIR) --seed 0
+
+# Written under a temporary name first, so an interrupted fit never leaves a half profile.
+$(DEMO_DIR)/profile.puppet: $(DEMO_DIR)/test-user.labels.csv
+	OPENBLAS_NUM_THREADS=1 $(PUPPET) design fit $(DEMO_DIR)/DESIGN.toml -o $@.tmp --no-cv -q
+	mv $@.tmp $@
 
 test: setup
 	OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 $(PY) -m pytest -q $(TEST_ARGS)
@@ -32,4 +45,4 @@ lint: setup
 	$(VENV)/bin/mypy protocol puppetry
 
 clean:
-	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) build .pytest_cache .mypy_cache .ruff_cache

@@ -37,6 +37,12 @@ class Blender:
         self.upper = np.asarray(upper, dtype=np.float64)
         self.weights = np.asarray(weights, dtype=np.float64) / float(sum(weights))
         self._history: deque[FloatArray] = deque(maxlen=len(weights))
+        # Renormalised weights for each history length (shorter right after a reset).
+        # (A leading zero weight, e.g. (0, 1), leaves the first frame unsmoothed.)
+        self._wn = [np.zeros(0)] + [
+            self.weights[:k] / self.weights[:k].sum() if self.weights[:k].sum() > 0 else np.full(k, 1.0 / k)
+            for k in range(1, len(weights) + 1)
+        ]
 
     def reset(self) -> None:
         """Forget the smoothing history (after a hold or a performer change)."""
@@ -46,6 +52,5 @@ class Blender:
         """The creature pose for one frame."""
         y = np.clip(blend_eq7(y_direct, y_coupled, mask, weight), self.lower, self.upper)
         self._history.appendleft(y)
-        w = self.weights[: len(self._history)]
-        out = np.tensordot(w / w.sum(), np.stack(self._history), axes=1)
+        out = self._wn[len(self._history)] @ np.array(self._history)
         return np.clip(out, self.lower, self.upper)

@@ -33,6 +33,12 @@ class ConditionerConfig:
     max_speed_mps: float = 5.0  # extrapolation velocity is clamped to a plausible speed
 
 
+def _row_norms(v: FloatArray) -> FloatArray:
+    """Euclidean norm of each row of (n, 3) ``v``, as an (n, 1) column (both paths use it, so
+    they agree to the bit)."""
+    return np.sqrt(np.einsum("ij,ij->i", v, v))[:, None]
+
+
 class JointConditioner:
     """Fills missing joints frame by frame; see the module docstring."""
 
@@ -49,12 +55,30 @@ class JointConditioner:
         self.extrapolated = 0
         self.stale_frames = 0
 
+    def _step_all_valid(self, t_s: float, p: FloatArray, c: FloatArray) -> tuple[FloatArray, FloatArray, int]:
+        """The common case (every joint tracked and seen before) without masking: the same
+        arithmetic as :meth:`step`'s general path, a few times faster."""
+        cfg = self.config
+        gap = np.maximum(t_s - self._last_t, 1e-3)
+        v = (p - self._last) / gap[:, None]
+        speed = _row_norms(v)
+        v *= np.minimum(1.0, cfg.max_speed_mps / np.maximum(speed, 1e-9))
+        self._vel = 0.5 * self._vel + 0.5 * v
+        self._last = p.copy()  # never aliased: the general path updates them row by row
+        self._last_t.fill(t_s)
+        self._est = self._last.copy()
+        return self._last.copy(), c.copy(), SKEL_TRACKED
+
     def step(self, t_s: float, positions: FloatArray, conf: FloatArray) -> tuple[FloatArray, FloatArray, int]:
         """Condition one frame: returns (positions (15,3) without NaN, conf (15,), flags)."""
         cfg = self.config
         p = np.asarray(positions, dtype=np.float64).reshape(NUM_JOINTS, 3)
-        c = np.nan_to_num(np.asarray(conf, dtype=np.float64).reshape(NUM_JOINTS), nan=0.0)
-        valid = (c >= cfg.min_conf) & np.all(np.isfinite(p), axis=1)
+        c = np.asarray(conf, dtype=np.float64).reshape(NUM_JOINTS)
+        if not np.isfinite(c).all():
+            c = np.nan_to_num(c, nan=0.0)
+        valid = (c >= cfg.min_conf) & np.isfinite(p).all(axis=1)
+        if valid.all() and np.isfinite(self._last_t).all():
+            return self._step_all_valid(t_s, p, c)
         out = np.where(valid[:, None], p, 0.0)
         out_conf = np.where(valid, c, 0.0)
         flags = 0
@@ -64,7 +88,7 @@ class JointConditioner:
         if np.any(upd):
             gap = np.maximum(t_s - self._last_t[upd], 1e-3)
             v = (p[upd] - self._last[upd]) / gap[:, None]
-            speed = np.linalg.norm(v, axis=1, keepdims=True)
+            speed = _row_norms(v)
             v = v * np.minimum(1.0, cfg.max_speed_mps / np.maximum(speed, 1e-9))
             self._vel[upd] = 0.5 * self._vel[upd] + 0.5 * v  # light smoothing against jitter
         self._vel[valid & ~have_last] = 0.0

@@ -56,7 +56,10 @@ class BlendCore:
         self.late = 0
 
     def _ok(self, frame: f.DirectPose | f.CoupledPose) -> bool:
-        if frame.dof_set != self.dof_set or len(frame.values) != self.n:
+        # A coupled pose without an active cycle carries no values (nothing to blend): it is
+        # still the join partner of its direct pose, so only its DOF set is checked.
+        inactive = isinstance(frame, f.CoupledPose) and frame.active < 0 and not frame.values
+        if frame.dof_set != self.dof_set or (len(frame.values) != self.n and not inactive):
             self.wrong_rig += 1
             if self.wrong_rig in (1, 10, 100) or self.wrong_rig % 1000 == 0:
                 log.warning(
@@ -77,7 +80,7 @@ class BlendCore:
         return self.flush(now_ns)
 
     def add_coupled(self, frame: f.CoupledPose, now_ns: int) -> list[f.CreaturePose]:
-        if frame.mask and len(frame.mask) != self.n:
+        if (frame.mask and len(frame.mask) != self.n) or (frame.active >= 0 and len(frame.mask) != self.n):
             self.wrong_rig += 1
             return []
         if not self._ok(frame):

@@ -93,7 +93,11 @@ class ClassifyNode(Node):
     def declare(cls, config: Any) -> Declaration:
         ns = config.namespace
         return Declaration(
-            inputs={with_namespace(ns, "capture.skeleton"): "latest"},
+            # Every frame, not the latest only: a frame costs well under a millisecond, so a
+            # backlog after a stall drains at once, while dropping one would break the blend's
+            # join by seq (mapping and classify could drop different frames) and the
+            # classifier's derivatives, which assume consecutive frames.
+            inputs={with_namespace(ns, "capture.skeleton"): "all"},
             outputs=[with_namespace(ns, "classify.coupled"), with_namespace(ns, "classify.state")],
         )
 

@@ -113,8 +113,8 @@ class ReplayNode(Node):
         frame = codec.decode_strict(msg.payload)
         shift = now_ns - frame.t_ns
         frame.t_ns = now_ns
-        if frame.src_t_ns:
-            frame.src_t_ns = max(0, frame.src_t_ns + shift)
+        # A frame without a source time (a synthetic take starting at 0) counts as captured now.
+        frame.src_t_ns = max(0, frame.src_t_ns + shift) if frame.src_t_ns else now_ns
         seq = frame.seq + self._seq_offset.get(msg.topic, 0)
         self._seq_max[msg.topic] = max(self._seq_max.get(msg.topic, -1), seq)
         frame.seq = seq

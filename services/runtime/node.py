@@ -317,6 +317,9 @@ class Runner:
                     self.heartbeat(now, lag, (now - last_hb) / 1e9)
                     last_hb = now
                     self.forward_logs(now)
+            if self.stop_requested:
+                # Frames that arrived before the stop signal are still processed once.
+                self.handle_inputs(clock())
             if self.node.exit_code is not None:
                 code = self.node.exit_code
         except Exception:

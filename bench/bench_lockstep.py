@@ -1,0 +1,169 @@
+"""The puppetry algorithm in-process: lockstep frames/s, against a paper-style baseline.
+
+Both run the process-replay input (``tests/data/puppetry/input.mcap``, 930 frames at 30 Hz)
+frame by frame, in one process, in the same run:
+
+- **ours**: the three service cores as the services run them (mapping ``step``, classify
+  ``step``, blend ``add_direct`` + ``add_coupled``, frames included): only the profile's
+  selected features, y_D = A x + b with the small dense A, the SVM from explicit arrays;
+- **baseline** (the paper's runtime as described, section 5): per frame, the *whole* Table 1
+  pool (2805 features) with the project's evaluators, y_D = A x over the full pool (A widened
+  to 2805 columns, zeros where a feature is not selected), the classifier features by the
+  design-phase extractor, then scikit-learn ``StandardScaler.transform`` + ``SVC.predict`` on
+  that one frame, the same queues, nearest frame and blend. Two pool variants: the compiled
+  per-frame evaluator over all 2805 features (``baseline-compiled``, the generous one) and the
+  batch evaluator on the last derivative window (``baseline-batch``: ``FeaturePool.evaluate``
+  on the last W frames, newest row). The SVC is retrained from the profile's support vectors
+  (their class labels, the profile's C and gamma), so it has the profile's size.
+
+Figures: frames/s (best and median of the passes), us/frame, and the speedups.
+
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_lockstep.py [--quick]
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse
+import json
+import statistics
+import time
+from collections.abc import Callable
+
+import common
+import numpy as np
+from common import print_table, write_result
+
+from tests import process_replay as pr
+
+
+def ours(frames: list) -> Callable[[], Callable[[], None]]:
+    def make() -> Callable[[], None]:
+        cores = pr.make_cores()  # profile loading and start-up are not timed
+        return lambda: run(*cores)
+
+    def run(mapping, classify, blend) -> None:
+        for sk in frames:
+            d = mapping.step(sk)
+            c, _ = classify.step(sk)
+            blend.add_direct(d, sk.t_ns)
+            blend.add_coupled(c, sk.t_ns)
+    return make
+
+
+def baseline(frames: list, batch: bool) -> tuple[Callable[[], None], dict]:
+    from sklearn.preprocessing import StandardScaler
+    from sklearn.svm import SVC
+
+    from puppetry.blending import Blender
+    from puppetry.classify.queues import CycleQueues
+    from puppetry.conditioning import JointConditioner
+    from puppetry.design.classifier import MotionClassifier
+    from puppetry.features.pool import FeaturePool
+    from puppetry.profile import load_profile
+
+    prof = load_profile(pr.PROFILE)
+    spec = prof.feature_spec
+    pool = FeaturePool(float(spec["fps"]), int(spec["window"]), float(spec["floor_y"]),
+                       float(spec.get("exp_clip", 20.0)))
+    sel = pool.indices(spec["names"])
+    a_full = np.zeros((prof.num_dofs, pool.size))
+    a_full[:, sel] = prof.a_dense()
+    clf = MotionClassifier.from_arrays(prof.classifier)
+    svm = clf.svm
+    info = json.loads(prof.classifier.get("info_json", "{}"))
+    # The profile's support vectors with their classes (standardized space) retrain an SVC of
+    # the profile's size; a StandardScaler with the profile's statistics goes in front.
+    labels = np.repeat(np.asarray(svm.classes), np.asarray(svm.n_support))
+    svc = SVC(kernel="rbf", C=float(info.get("C", 10.0)), gamma=float(svm.gamma))
+    svc.fit(svm.support_vectors, labels)
+    scaler = StandardScaler()
+    scaler.mean_, scaler.scale_ = np.asarray(svm.mean), np.asarray(svm.scale)
+    scaler.var_ = scaler.scale_ ** 2
+    scaler.n_features_in_ = svm.num_features
+    scaler.n_samples_seen_ = 1
+    w = pool.window
+    full = pool.compile(np.arange(pool.size))
+    mean, scale = np.asarray(svm.mean), np.asarray(svm.scale)
+    clips = [(c.human_features - mean) / scale for c in prof.cycles]
+    meta = {"svc_n_support": int(svc.n_support_.sum()), "pool_size": pool.size,
+            "selected": len(sel), "profile_n_support": int(np.sum(svm.n_support))}
+
+    def run() -> None:
+        cond = JointConditioner()
+        clf.reset()
+        full.reset()
+        queues = CycleQueues(len(prof.cycles), prof.fps, 2.0, 1.0, 0.5, rule="paper")
+        blender = Blender(prof.dof_lower, prof.dof_upper)
+        hist: list[np.ndarray] = []
+        b = prof.b
+        for sk in frames:
+            p, _, _ = cond.step(sk.src_t_ns / 1e9, np.asarray(sk.pos).reshape(15, 3), np.asarray(sk.conf))
+            if batch:
+                hist.append(p)
+                del hist[:-w]
+                x_all = pool.evaluate(np.stack(hist))[-1]
+            else:
+                x_all = full.step(p)
+            y_d = a_full @ x_all + b
+            x = clf.features.step(p)
+            label = svc.predict(scaler.transform(x[None]))[0]
+            st = queues.update(int(label))
+            if st.active >= 0:
+                z = (x - mean) / scale
+                k = int(np.argmin(np.sum((clips[st.active] - z) ** 2, axis=1)))
+                cyc = prof.cycles[st.active]
+                blender.step(y_d, cyc.creature_values[k], cyc.mask, st.weight)
+            else:
+                blender.step(y_d)
+
+    return (lambda: run), meta
+
+
+def timed(make: Callable[[], Callable[[], None]], passes: int, n: int) -> dict[str, float]:
+    """frames/s of ``make()()`` over ``passes`` timed passes after one warm-up pass."""
+    make()()
+    fps = []
+    for _ in range(passes):
+        run = make()
+        t = time.perf_counter()
+        run()
+        fps.append(n / (time.perf_counter() - t))
+    return {"best_fps": round(max(fps), 1), "median_fps": round(statistics.median(fps), 1),
+            "us_per_frame": round(1e6 / statistics.median(fps), 1)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="fewer passes")
+    args = ap.parse_args()
+    frames = pr.load_input()
+    n = len(frames)
+    passes = 3 if args.quick else 7
+    base_c, meta = baseline(frames, batch=False)
+    base_b, _ = baseline(frames, batch=True)
+    figures = {
+        "ours": timed(ours(frames), passes, n),
+        "baseline-compiled": timed(base_c, max(2, passes // 2), n),
+        "baseline-batch": timed(base_b, 2 if not args.quick else 1, n),
+    }
+    ours_fps = figures["ours"]["median_fps"]
+    for k in ("baseline-compiled", "baseline-batch"):
+        figures[k]["speedup_x"] = round(ours_fps / figures[k]["median_fps"], 1)
+    print_table(figures, f"lockstep, {n} frames per pass (frames/s; speedup = ours / baseline)")
+    ratios = {"lockstep_fps": ours_fps,
+              "lockstep_speedup_vs_compiled_pool_x": figures["baseline-compiled"]["speedup_x"],
+              "lockstep_speedup_vs_batch_pool_x": figures["baseline-batch"]["speedup_x"]}
+    write_result("lockstep", {
+        "title": "in-process lockstep (mapping+classify+blend) vs paper-style baseline",
+        "figures": figures, "ratios": ratios,
+        "params": {"input": str(pr.INPUT.relative_to(common.REPO_DIR)), "frames": n,
+                   "passes": passes, **meta},
+    })
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,115 @@
+"""The whole puppetry pipeline under the supervisor: replay -> mapping, classify, blend -> recorder.
+
+Real processes on the real bus: the replay plays a slice of the process-replay input at real
+time (30 Hz, restamped like a live capture), once, and its end shuts the stack down. The
+recorder, started before the replay, keeps everything. Then: no frame is lost on any topic, and
+every output equals what the cores compute in-process, in lockstep, from the very skeleton
+frames the stack received (same values within 1e-9, same seq, flags, classes and frame
+indices; publish times naturally differ), and the blend never had to run without a partner.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from protocol import frames as f
+from protocol.recording import RecordingReader, write_frames
+from tests import process_replay as pr
+from tests.test_supervisor import Stack
+
+#: 16 s of the input: rest, the walk's onset and offset, free motion, the ear flap's onset.
+SLICE_FRAMES = 480
+
+
+@pytest.fixture
+def base(monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
+    """A short private directory (ipc:// paths stay under 100 chars) as PUPPET_RUN_BASE."""
+    d = Path(tempfile.mkdtemp(prefix="pl-", dir="/tmp"))
+    monkeypatch.setenv("PUPPET_RUN_BASE", str(d / "run"))
+    yield d
+    shutil.rmtree(d, ignore_errors=True)
+
+
+def launch_text(profile: Path, take: Path, out: Path) -> str:
+    return f"""
+        [launch]
+        name = "pipeline"
+        heartbeat_s = 0.25
+        heartbeat_timeout_s = 3.0
+        start_timeout_s = 10.0
+        stop_timeout_s = 3.0
+        wait_subscribers_s = 5.0
+
+        [services.recorder]
+        type = "recorder"
+        config = {{ output = "{out}", flush_interval_s = 0.2 }}
+
+        [services.mapping]
+        type = "mapping"
+        config = {{ profile = "{profile}" }}
+
+        [services.classify]
+        type = "classify"
+        config = {{ profile = "{profile}" }}
+
+        [services.blend]
+        type = "blend"
+        config = {{ profile = "{profile}" }}
+
+        # Every consumer is up and subscribed before the first frame leaves.
+        [services.replay]
+        type = "replay"
+        after = ["recorder", "mapping", "classify", "blend"]
+        on_exit = "shutdown"
+        restart = "never"
+        config = {{ file = "{take}", speed = 1.0, loop = false }}
+        """
+
+
+def test_pipeline_under_supervisor_loses_nothing_and_equals_lockstep(base: Path) -> None:
+    frames = pr.load_input()[:SLICE_FRAMES]
+    # The synthetic take starts at time 0, and the replay leaves a zero src_t_ns alone (zero
+    # means "no source time"), so start the slice's clock at 1 s for every frame to carry one.
+    for sk in frames:
+        sk.t_ns += 1_000_000_000
+        sk.src_t_ns += 1_000_000_000
+    take, out = base / "take.mcap", base / "out.mcap"
+    write_frames(take, [("capture.skeleton", sk) for sk in frames])
+    stack = Stack(base, "pipeline", launch_text(pr.PROFILE, take, out))
+    try:
+        # Bounded: 16 s of real-time replay plus start-up and an orderly stop.
+        assert stack.wait_exit(SLICE_FRAMES / 30.0 + 20.0) == 0, stack.stderr()[-4000:]
+    finally:
+        stack.cleanup()
+    got: dict[str, list[Any]] = {t: [] for t in ("capture.skeleton", *pr.OUTPUT_TOPICS)}
+    with RecordingReader(out) as reader:
+        assert not reader.info().truncated
+        for topic, _, fr in reader.frames(list(got)):
+            got[topic].append(fr)
+    seqs = list(range(SLICE_FRAMES))
+    for topic, stream in got.items():
+        # Recorded in arrival order; each topic's publisher sends in seq order.
+        assert [x.seq for x in stream] == seqs, (
+            f"{topic}: {len(stream)} of {SLICE_FRAMES} frames recorded; "
+            f"missing seqs {sorted(set(seqs) - {x.seq for x in stream})[:10]}"
+        )
+    # The replay restamped times only: the skeletons are the input's.
+    m = pr.compare_streams("capture.skeleton", frames, got["capture.skeleton"], tol=0.0,
+                           skip=("t_ns", "src_t_ns"))
+    assert m is None, str(m)
+    assert all(g.src_t_ns > 0 for g in got["capture.skeleton"])
+    # Outputs equal the lockstep run on the received frames (t_ns = publish times, not compared).
+    expected = pr.run_all(got["capture.skeleton"])
+    for topic in pr.OUTPUT_TOPICS:
+        m = pr.compare_streams(topic, expected[topic], got[topic], skip=("t_ns",))
+        assert m is None, str(m)
+    partial = sum(1 for p in got["creature.pose"] if p.flags & f.POSE_PARTIAL)
+    assert partial == 0, f"{partial} creature poses blended without their coupled partner"
+    # The slice really exercises coupling (walk active for a while).
+    assert any(s.active == 0 for s in got["classify.state"])
