@@ -54,6 +54,7 @@ class TickerConfig(msgspec.Struct, forbid_unknown_fields=True):
     count: int = 0  # frames to publish; 0 = no limit
     finish: bool = False  # exit 0 once ``count`` frames are out
     crash_after: int = -1  # raise (exit code 1) once this many frames are out; -1 = never
+    exit_with: int = -1  # with crash_after: exit with this code instead of raising
     hang_after_ticks: int = -1  # block forever in this tick; -1 = never
     events: str = ""  # events file (start/close lines); "" = none
 
@@ -89,6 +90,9 @@ class TickerNode(Node):
             while True:
                 time.sleep(3600)
         self.ticks += 1
+        if cfg.crash_after >= 0 and self.seq >= cfg.crash_after and cfg.exit_with >= 0:
+            self.exit_code = cfg.exit_with
+            return None
         if cfg.crash_after >= 0 and self.seq >= cfg.crash_after:
             raise RuntimeError(f"test crash after {self.seq} frames")
         if cfg.count and self.seq >= cfg.count:

@@ -628,3 +628,26 @@ def test_second_signal_skips_the_stop_grace_period(base: Path, stacks: list[Stac
     assert s.wait_exit(10.0) == 0, s.stderr()
     assert time.monotonic() - t0 < 5.0  # far below stop_timeout_s
     s.assert_all_gone(timeout=1.0)
+
+
+def test_device_unavailable_exit_is_not_restarted(base: Path, stacks: list[Stack]) -> None:
+    s = Stack(
+        base,
+        "nodevice",
+        FAST
+        + """
+        [services.sensor]
+        type = "test.ticker"
+        on_exit = "shutdown"
+        backoff_initial_s = 0.05
+        config = { rate_hz = 100, crash_after = 2, exit_with = 4 }
+        """,
+    )
+    stacks.append(s)
+    assert s.wait_exit(20.0) == 1
+    st = s.status()
+    assert st is not None
+    sensor = st["services"]["sensor"]
+    assert sensor["state"] == "failed" and sensor["spawns"] == 1
+    assert "device or library unavailable" in sensor["reason"]
+    s.assert_all_gone(timeout=2.0)

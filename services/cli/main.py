@@ -22,6 +22,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "services.cli.synth_cmd",
     "services.cli.rest_cmd",
     "services.cli.design_cmd",
+    "services.cli.capture_cmd",
 )
 
 

@@ -37,6 +37,18 @@ from services.runtime.rate import RateKeeper
 log = logging.getLogger("services.node")
 
 InputPolicy = Literal["latest", "all"]
+
+#: Exit codes of a service process (``python -m services.node``): 0 finished, 1 crashed while
+#: running, 3 could not start (bad config or input file: the message says which), 4 its device
+#: or vendor library is unavailable (capture sensor, servo port). The supervisor does not restart
+#: 3 and 4: they do not fix themselves.
+EXIT_CRASHED = 1
+EXIT_CANNOT_START = 3
+EXIT_UNAVAILABLE = 4
+PERMANENT_EXIT_CODES: dict[int, str] = {
+    EXIT_CANNOT_START: "could not start (bad configuration or input)",
+    EXIT_UNAVAILABLE: "device or library unavailable",
+}
 Output = tuple[str, f.Frame | bytes]
 Outputs = Iterable[Output] | None
 
@@ -404,4 +416,4 @@ def main(argv: list[str] | None = None) -> int:
         return run_node(spec)
     except Exception as exc:  # config errors and the like: one clear line, distinct code
         print(f"{spec.name}: error: {exc}", file=sys.stderr)
-        return 3
+        return EXIT_CANNOT_START

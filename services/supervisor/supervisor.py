@@ -60,6 +60,7 @@ from protocol import frames as f
 from protocol.codec import FrameDecoder
 from services.runtime.bus import Bus, read_peers
 from services.runtime.config import NodeSpec
+from services.runtime.node import PERMANENT_EXIT_CODES
 from services.runtime.paths import run_dir as default_run_dir
 from services.supervisor.launch import LaunchFile, ServiceDef
 
@@ -496,6 +497,9 @@ class Supervisor:
             self._end(st, "finished", "exited with code 0")
         elif code == 0:
             self._failure(st, "exited with code 0 (restart = always)", now, crashed=False)
+        elif code in PERMANENT_EXIT_CODES:
+            # A bad config or a missing device does not fix itself: restarting only spams.
+            self._end(st, "failed", f"{_describe_exit(code)}: {PERMANENT_EXIT_CODES[code]}; not restarted")
         else:
             self._failure(st, _describe_exit(code), now)
 

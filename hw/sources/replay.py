@@ -1,0 +1,106 @@
+"""A recording's skeletons as a source, through the replay service's own logic.
+
+:class:`ReplaySource` composes :class:`services.replay.node.ReplayNode` (timing at recorded log
+times, speed, loop, restamping so ``src_t_ns`` becomes live time and seq continues across
+loops) and takes the :class:`~protocol.frames.Skeleton` frames it would publish. They then go
+through the capture service like any live source: a joint with ``conf == 0`` was an estimate of
+the recording's conditioner and is handed on as missing (NaN), and a frame flagged
+``SKEL_LOST`` as a lost user, so a recording replays through the same selection,
+namespacing and conditioning as a sensor. The performer id is the frame's ``performer``.
+"""
+
+from __future__ import annotations
+
+import msgspec
+import numpy as np
+
+from hw.sources.base import RawSkeleton
+from protocol import frames as f
+from protocol.recording import RecordingReader
+from protocol.topics import split_namespace
+from puppetry.human import NUM_JOINTS
+
+
+class ReplayOptions(msgspec.Struct, forbid_unknown_fields=True):
+    """Settings of :class:`ReplaySource` (``[services.<name>.config.replay]``)."""
+
+    path: str = ""
+    topics: list[str] = []  # skeleton topics to take; empty = every */capture.skeleton
+    speed: float = 1.0
+    loop: bool = False
+
+
+def skeleton_topics(path: str) -> list[str]:
+    """The recording's ``capture.skeleton`` topics (any namespace)."""
+    with RecordingReader(path) as reader:
+        return [t.topic for t in reader.info().topics if split_namespace(t.topic)[1] == "capture.skeleton"]
+
+
+class ReplaySource:
+    """Skeleton frames of a recording at their recorded pace."""
+
+    def __init__(self, options: ReplayOptions) -> None:
+        self.options = options
+        self.name = f"replay:{options.path}"
+        self.nominal_hz = 30.0
+        self._node: object | None = None
+        self._started = False
+
+    def open(self) -> None:
+        """Open the recording (errors name the file)."""
+        from services.replay.node import ReplayConfig, ReplayNode  # the replay service's logic
+
+        if not self.options.path:
+            raise ValueError("replay source needs a recording (replay.path or --file)")
+        topics = self.options.topics or skeleton_topics(self.options.path)
+        if not topics:
+            raise ValueError(f"{self.options.path} holds no capture.skeleton topic")
+        cfg = ReplayConfig(
+            file=self.options.path, topics=topics, speed=self.options.speed, loop=self.options.loop, restamp=True
+        )
+        self._node = ReplayNode("capture-replay", cfg)
+        with RecordingReader(self.options.path) as reader:
+            rates = [t.rate_hz for t in reader.info().topics if t.topic in topics and t.rate_hz > 0]
+        if rates:
+            self.nominal_hz = float(max(rates)) * self.options.speed
+
+    @property
+    def node(self):  # type: ignore[no-untyped-def]
+        assert self._node is not None, "open() first"
+        return self._node
+
+    def due_ns(self) -> int | None:
+        if not self._started:
+            return None
+        return self.node.due_ns()
+
+    @property
+    def finished(self) -> bool:
+        return self._started and self.node.exit_code is not None
+
+    def poll(self, now_ns: int) -> list[RawSkeleton]:
+        """Skeleton frames due by ``now_ns``; the first poll starts the clock."""
+        node = self.node
+        if not self._started:
+            node.start(now_ns)
+            self._started = True
+        due = node.due_ns()
+        if due is None or due > now_ns:
+            return []
+        out: list[RawSkeleton] = []
+        for _topic, frame in node.on_tick(now_ns):
+            if not isinstance(frame, f.Skeleton):
+                continue
+            pos = np.asarray(frame.pos, dtype=np.float64).reshape(NUM_JOINTS, 3)
+            conf = np.asarray(frame.conf, dtype=np.float64)
+            pos = np.where((conf > 0)[:, None], pos, np.nan)
+            if frame.flags & f.SKEL_LOST:
+                out.append(RawSkeleton.lost(frame.performer, frame.src_t_ns or now_ns, self.name))
+            else:
+                out.append(RawSkeleton(frame.performer, frame.src_t_ns or now_ns, pos, conf, True, self.name))
+        return out
+
+    def close(self) -> None:
+        """Close the recording."""
+        if self._node is not None:
+            self.node.close(0)

@@ -1,0 +1,1 @@
+"""The capture service (skeleton sources onto the bus)."""
