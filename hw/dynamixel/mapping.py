@@ -1,0 +1,116 @@
+"""DOF values -> servo ticks, with hard limits and a per-step speed and acceleration limit.
+
+Pure numpy: no clock, no device. The servo service calls :meth:`RateLimiter.step` once per
+control cycle with the cycle's nominal period, so the guarantees below hold per written goal:
+
+- every position lies in ``[min_ticks, max_ticks]`` of its servo;
+- ``|pos[k] - pos[k-1]| <= max_speed_tps * dt``; with a lower ``speed_cap`` (the ease to rest)
+  the speed decelerates to the cap at ``max_accel_tps2`` and then stays within it;
+- ``|vel[k] - vel[k-1]| <= max_accel_tps2 * dt`` except when a hard limit or an E-stop hold
+  stops a servo (a stop is always allowed; the servo's own profile acceleration smooths it).
+
+Decision: the limiter uses the nominal period ``1 / rate_hz``, never the measured time since the
+last cycle. A late cycle then moves less than it could, never more: a stall in the process can
+not turn into a jump of the puppet.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hw.dynamixel.puppet_file import Puppet
+
+FloatArray = NDArray[np.float64]
+
+
+class ServoMap:
+    """Per servo: which DOF it follows and how DOF units become ticks."""
+
+    def __init__(self, puppet: Puppet, dof_names: list[str]) -> None:
+        missing = [s.dof for s in puppet.servos if s.dof not in dof_names]
+        if missing:
+            raise ValueError(f"{puppet.path}: DOF(s) {missing} are not among the pose's DOFs")
+        self.ids = [s.id for s in puppet.servos]
+        self.dof_index = np.array([dof_names.index(s.dof) for s in puppet.servos], dtype=np.int64)
+        self.gain = np.array([s.direction * s.scale for s in puppet.servos], dtype=np.float64)
+        self.offset = np.array([s.offset_ticks for s in puppet.servos], dtype=np.float64)
+        self.lo = np.array([s.min_ticks for s in puppet.servos], dtype=np.float64)
+        self.hi = np.array([s.max_ticks for s in puppet.servos], dtype=np.float64)
+        self.rest = np.array([s.rest_ticks for s in puppet.servos], dtype=np.float64)
+        self.vmax = np.array([s.max_speed_tps for s in puppet.servos], dtype=np.float64)
+        self.amax = np.array([s.max_accel_tps2 for s in puppet.servos], dtype=np.float64)
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def targets(self, values: FloatArray) -> FloatArray:
+        """Clamped target ticks for a pose ``values`` (all DOFs of the pose, finite)."""
+        t = self.offset + self.gain * values[self.dof_index]
+        return np.clip(t, self.lo, self.hi)
+
+    def clamp(self, ticks: FloatArray) -> FloatArray:
+        return np.clip(ticks, self.lo, self.hi)
+
+
+class RateLimiter:
+    """Second-order rate limiter: moves ``pos`` toward a target under speed and accel limits.
+
+    The velocity follows a braking curve ``v = sqrt(2 a |e|)`` toward the target, so a servo
+    arrives without overshoot, and changes by at most ``a dt`` per step.
+    """
+
+    def __init__(self, smap: ServoMap, dt: float) -> None:
+        if dt <= 0:
+            raise ValueError("dt must be positive")
+        self.m = smap
+        self.dt = dt
+        self.pos = smap.rest.copy()
+        self.vel = np.zeros(len(smap))
+
+    def reset(self, pos: FloatArray, which: NDArray[np.bool_] | None = None) -> None:
+        """Start from ``pos`` (e.g. present positions), at rest; clamped into the limits."""
+        p = self.m.clamp(np.asarray(pos, dtype=np.float64))
+        if which is None:
+            self.pos = p
+            self.vel[:] = 0.0
+        else:
+            self.pos[which] = p[which]
+            self.vel[which] = 0.0
+
+    def stop(self) -> None:
+        """Freeze where we are (E-stop hold)."""
+        self.vel[:] = 0.0
+
+    def step(self, target: FloatArray, speed_cap: FloatArray | None = None) -> FloatArray:
+        """One control step toward ``target`` (clamped into limits); returns the new positions."""
+        dt = self.dt
+        vmax = self.m.vmax if speed_cap is None else np.minimum(self.m.vmax, speed_cap)
+        a = self.m.amax
+        tgt = self.m.clamp(target)
+        err = tgt - self.pos
+        # Braking curve, discretised: the speed from which we can still stop within |err| when
+        # decelerating by a*dt per step (the v^2 = 2 a d law with a one-step correction).
+        v_brake = np.sqrt(np.maximum(0.0, 2.0 * a * np.abs(err) + (a * dt / 2.0) ** 2)) - a * dt / 2.0
+        v_des = np.sign(err) * np.minimum(vmax, v_brake)
+        v = np.clip(v_des, self.vel - a * dt, self.vel + a * dt)
+        # The hard speed limit, not the cap: a lowered cap (ease to rest) is reached by
+        # decelerating at ``a``, not by a velocity jump.
+        v = np.clip(v, -self.m.vmax, self.m.vmax)
+        new = self.pos + v * dt
+        # Arrive exactly (no limit cycle around the target) when the remaining error is within
+        # one step and slow enough to stop at once.
+        close = (np.abs(err) <= np.abs(v) * dt + 1e-9) & (np.abs(v) <= a * dt + 1e-9)
+        new = np.where(close, tgt, new)
+        v = np.where(close, (tgt - self.pos) / dt, v)
+        clamped = self.m.clamp(new)
+        hit = clamped != new
+        v = np.where(hit, 0.0, v)
+        self.vel = np.where(close, 0.0, v)
+        self.pos = clamped
+        return self.pos.copy()
+
+    def goals(self) -> list[int]:
+        """The current positions as integer goal ticks (always within limits)."""
+        g = np.clip(np.rint(self.pos), self.m.lo, self.m.hi)
+        return [int(x) for x in g]

@@ -1,0 +1,549 @@
+"""The Dynamixel implementation of :class:`~hw.dynamixel.bus.ServoBus` on ``dynamixel-sdk``.
+
+The SDK is imported lazily (only when a bus is opened), so nothing else in the stack needs it.
+What this adapter adds to the SDK, and why:
+
+- **Exclusive port**: the SDK opens with plain ``serial.Serial``; we pass ``exclusive=True``
+  (pyserial's ``flock``) and set ``TIOCEXCL``, and a second process fails naming the holder.
+- **Monotonic packet timeouts**: the SDK times packets on ``time.time()``, which jumps when the
+  wall clock is set; we use ``time.monotonic``. The latency term (the SDK's global
+  ``LATENCY_TIMER``) is per port here (``latency_timer_ms``).
+- **Retries, and no stuck port**: after an interrupted transaction the SDK answers "Port is in
+  use!" forever unless ``is_using`` is cleared; every failed attempt clears it, drops stale
+  input, and is retried ``retries`` times, then counted and reported, never raised.
+- **Group reads that keep partial results**: the SDK's ``GroupSyncRead`` fails the whole read
+  when one servo is silent, and its reading of the servo after a silent one can swallow that
+  servo's reply; we collect status packets by ID, so one absent servo costs only its own data.
+  The fast sync read is tried first (one reply packet); on failure the same cycle falls back to
+  a sync read. The per-servo ERR byte (alert bit = latched hardware error) is kept, which the
+  SDK's group classes discard.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import termios
+import time
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from typing import Any
+
+from hw.dynamixel.bus import (
+    ACCEL_UNIT_TPS2,
+    ADDR_BUS_WATCHDOG,
+    ADDR_HW_ERROR,
+    ADDR_MAX_POSITION,
+    ADDR_MIN_POSITION,
+    ADDR_OPERATING_MODE,
+    ADDR_PRESENT_POSITION,
+    ADDR_PROFILE_ACCEL,
+    ADDR_PROFILE_VELOCITY,
+    ADDR_RETURN_DELAY,
+    ADDR_TORQUE_ENABLE,
+    ADDR_VELOCITY_LIMIT,
+    ERR_ALERT,
+    ERR_CODES,
+    OPERATING_MODE_POSITION,
+    TELEMETRY_LEN,
+    TELEMETRY_START,
+    VELOCITY_UNIT_TPS,
+    BusError,
+    BusStats,
+    ServoBus,
+    ServoReading,
+    Telemetry,
+)
+from hw.dynamixel.portlock import PortBusyError, lock_holder
+from hw.dynamixel.puppet_file import ServoSpec, watchdog_units
+
+log = logging.getLogger("hw.dynamixel")
+
+#: What a vanished device or a torn packet raises from inside the SDK (pyserial's
+#: SerialException is an OSError; a dead pty raises termios.error from tcflush).
+_IO_ERRORS: tuple[type[BaseException], ...] = (OSError, IndexError, TypeError, termios.error)
+
+BROADCAST_ID = 0xFE
+_COMM_SUCCESS = 0
+_COMM_NAMES = {
+    -1000: "port_busy", -1001: "tx_fail", -1002: "rx_fail", -2000: "tx_error",
+    -3000: "rx_waiting", -3001: "rx_timeout", -3002: "rx_corrupt", -9000: "not_available",
+}
+# Status packet layout (Protocol 2.0): FF FF FD 00 ID LEN_L LEN_H 55 ERR params.. CRC_L CRC_H
+_PKT_ID = 4
+_PKT_ERROR = 8
+_PKT_PARAM = 9
+
+
+def _sdk() -> Any:
+    try:
+        import dynamixel_sdk
+    except ModuleNotFoundError as exc:  # pragma: no cover - the dev install has it
+        raise BusError(
+            "the Dynamixel bus needs the dynamixel-sdk package: pip install 'creature-puppetry[servo]'"
+        ) from exc
+    return dynamixel_sdk
+
+
+_PORT_CLASS: type | None = None
+
+
+def _port_class() -> type:
+    """A PortHandler subclass (built on first use, so the SDK import stays lazy)."""
+    global _PORT_CLASS
+    if _PORT_CLASS is not None:
+        return _PORT_CLASS
+    sdk = _sdk()
+    import serial
+
+    class ExclusivePortHandler(sdk.PortHandler):  # type: ignore[misc, name-defined]
+        def __init__(self, port_name: str, latency_timer_ms: float) -> None:
+            super().__init__(port_name)
+            self.latency_timer_ms = latency_timer_ms
+
+        def setupPort(self, cflag_baud: int) -> bool:
+            if self.is_open:  # type: ignore[has-type]
+                self.closePort()
+            try:
+                self.ser = serial.Serial(
+                    port=self.port_name, baudrate=self.baudrate, bytesize=serial.EIGHTBITS,
+                    timeout=0, exclusive=True,
+                )
+            except serial.SerialException as exc:
+                if "exclusively lock" in str(exc):
+                    holder = lock_holder(self.port_name)
+                    who = f"held by {holder}" if holder else "held by another process"
+                    raise PortBusyError(
+                        f"serial port {self.port_name} is in use ({who}); stop that process first "
+                        "(two masters on one Dynamixel bus corrupt each other's packets)"
+                    ) from None
+                raise BusError(f"cannot open serial port {self.port_name}: {exc}") from None
+            try:
+                import fcntl
+                import termios
+
+                fcntl.ioctl(self.ser.fd, termios.TIOCEXCL)
+            except OSError:
+                pass  # not a tty: the flock still guards every user of this adapter
+            self.is_open = True
+            self.ser.reset_input_buffer()
+            self.tx_time_per_byte = (1000.0 / self.baudrate) * 10.0
+            return True
+
+        def setPacketTimeout(self, packet_length: int) -> None:
+            self.packet_start_time = self.getCurrentTime()
+            self.packet_timeout = self.tx_time_per_byte * packet_length + 2.0 * self.latency_timer_ms + 2.0
+
+        def getCurrentTime(self) -> float:
+            return time.monotonic_ns() / 1e6
+
+    _PORT_CLASS = ExclusivePortHandler
+    return ExclusivePortHandler
+
+
+def _le(data: Iterable[int], signed: bool = False) -> int:
+    b = bytes(data)
+    return int.from_bytes(b, "little", signed=signed)
+
+
+def _bytes4(v: int) -> list[int]:
+    return list(int(v).to_bytes(4, "little", signed=v < 0))
+
+
+class DynamixelBus(ServoBus):
+    """X-series servos on one serial port, Protocol 2.0."""
+
+    def __init__(
+        self,
+        port: str,
+        baud: int = 1_000_000,
+        *,
+        latency_timer_ms: float = 16.0,
+        retries: int = 1,
+        fast_read: bool = True,
+    ) -> None:
+        self.port = port
+        self.baud = baud
+        self.latency_timer_ms = latency_timer_ms
+        self.retries = retries
+        self.fast_read = fast_read
+        self.stats = BusStats()
+        self._port: Any = None
+        self._ph: Any = None
+        self._fast_failures_in_row = 0
+
+    # -- port ------------------------------------------------------------------------------------
+
+    def open(self) -> None:
+        sdk = _sdk()
+        port = _port_class()(self.port, self.latency_timer_ms)
+        if not port.setBaudRate(self.baud):
+            raise BusError(f"{self.port}: baud rate {self.baud} is not supported by the SDK")
+        self._port = port
+        self._ph = sdk.PacketHandler(2.0)
+
+    def close(self) -> None:
+        if self._port is not None and self._port.is_open:
+            try:
+                self._port.closePort()
+            except Exception:  # noqa: BLE001 - closing anyway
+                pass
+        self._port = None
+
+    def __enter__(self) -> DynamixelBus:
+        self.open()
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.close()
+
+    @property
+    def is_open(self) -> bool:
+        return self._port is not None and self._port.is_open
+
+    def _need(self) -> tuple[Any, Any]:
+        if self._port is None:
+            raise BusError(f"{self.port}: bus is not open")
+        return self._port, self._ph
+
+    # -- transactions ----------------------------------------------------------------------------
+
+    def _fail(self, comm: int, what: str, err: int = 0) -> None:
+        kind = _COMM_NAMES.get(comm, f"comm_{comm}") if comm != _COMM_SUCCESS else "status_error"
+        self.stats.by_kind[kind] += 1
+        detail = kind if comm != _COMM_SUCCESS else ERR_CODES.get(err & 0x7F, f"error 0x{err:02x}")
+        self.stats.last_error = f"{what}: {detail}"
+
+    def _recover(self) -> None:
+        # An interrupted transaction leaves is_using set and perhaps a late reply on its way:
+        # clear both so the next transaction starts clean.
+        port = self._port
+        if port is None:
+            return
+        port.is_using = False
+        try:
+            port.clearPort()
+        except Exception:  # noqa: BLE001 - a broken port shows up in the next transaction
+            pass
+
+    def _txn(self, what: str, fn: Callable[[], tuple[int, int, Any]], *, check_err: bool = True) -> tuple[bool, int, Any]:
+        """Run ``fn() -> (comm_result, err_byte, value)`` with retries; errors counted."""
+        self._need()
+        comm, err, value = -1001, 0, None
+        for attempt in range(self.retries + 1):
+            self.stats.transactions += 1
+            try:
+                comm, err, value = fn()
+            except _IO_ERRORS as exc:  # a vanished device, a torn packet
+                comm, err, value = -1002, 0, None
+                self.stats.last_error = f"{what}: {exc}"
+            bad_status = check_err and comm == _COMM_SUCCESS and (err & 0x7F) != 0
+            if comm == _COMM_SUCCESS and not bad_status:
+                return True, err, value
+            self._fail(comm, what, err)
+            self._recover()
+            if bad_status:
+                break  # the servo understood and refused: repeating will not help
+            if attempt < self.retries:
+                self.stats.retries += 1
+        self.stats.errors += 1
+        return False, err, value
+
+    def ping(self, servo_id: int) -> int | None:
+        _, ph = self._need()
+        ok, _, model = self._txn(f"ping {servo_id}", lambda: self._swap(ph.ping(self._port, servo_id)),
+                                 check_err=False)
+        return int(model) if ok else None
+
+    @staticmethod
+    def _swap(r: tuple[Any, int, int]) -> tuple[int, int, Any]:
+        value, comm, err = r
+        return comm, err, value
+
+    def scan(self, ids: Iterable[int] | None = None) -> dict[int, int]:
+        port, ph = self._need()
+        if ids is None:
+            # One broadcast ping (about 0.8 s) instead of 253 pings that mostly time out.
+            self.stats.transactions += 1
+            try:
+                found, _comm = ph.broadcastPing(port)
+            except _IO_ERRORS:
+                found, _comm = {}, -1002
+            self._recover()
+            if found:
+                return {int(i): int(v[0]) for i, v in sorted(found.items())}
+            ids = range(253)
+        out: dict[int, int] = {}
+        saved = self.retries
+        self.retries = 0  # silence is the common answer in a scan: don't double its cost
+        try:
+            for i in ids:
+                m = self.ping(i)
+                if m is not None:
+                    out[i] = m
+        finally:
+            self.retries = saved
+        return out
+
+    def read(self, servo_id: int, address: tuple[int, int]) -> int | None:
+        port, ph = self._need()
+        addr, size = address
+
+        def go() -> tuple[int, int, Any]:
+            data, comm, err = ph.readTxRx(port, servo_id, addr, size)
+            if comm == _COMM_SUCCESS and len(data) != size:
+                return -3002, err, None
+            return comm, err, data
+
+        ok, _, data = self._txn(f"read {servo_id}@{addr}", go)
+        return _le(data) if ok and data is not None else None
+
+    def write(self, servo_id: int, address: tuple[int, int], value: int) -> bool:
+        port, ph = self._need()
+        addr, size = address
+        fn = {1: ph.write1ByteTxRx, 2: ph.write2ByteTxRx, 4: ph.write4ByteTxRx}[size]
+        v = value & ((1 << (8 * size)) - 1)  # two's complement for negative values
+
+        def go() -> tuple[int, int, Any]:
+            comm, err = fn(port, servo_id, addr, v)
+            return comm, err, None
+
+        ok, _, _ = self._txn(f"write {servo_id}@{addr}={value}", go)
+        return ok
+
+    def _must_write(self, spec_id: int, address: tuple[int, int], value: int, name: str) -> None:
+        if not self.write(spec_id, address, value):
+            raise BusError(f"servo {spec_id}: writing {name} = {value} failed ({self.stats.last_error})")
+
+    def _write_if_changed(self, sid: int, address: tuple[int, int], value: int, name: str) -> None:
+        # EEPROM cells wear out: only write what differs.
+        if self.read(sid, address) != (value & ((1 << (8 * address[1])) - 1)):
+            self._must_write(sid, address, value, name)
+
+    # -- configuration ---------------------------------------------------------------------------
+
+    @contextlib.contextmanager
+    def _patient(self, retries: int = 3) -> Iterator[None]:
+        """At least ``retries`` retries for what must get through (configuration, torque off)."""
+        saved = self.retries
+        self.retries = max(saved, retries)
+        try:
+            yield
+        finally:
+            self.retries = saved
+
+    def configure(self, spec: ServoSpec) -> None:
+        with self._patient():
+            self._configure(spec)
+
+    def _configure(self, spec: ServoSpec) -> None:
+        sid = spec.id
+        model = self.ping(sid)
+        if model is None:
+            raise BusError(f"servo {sid} ({spec.dof}) does not answer on {self.port} ({self.stats.last_error})")
+        if model != spec.model_number:
+            raise BusError(
+                f"servo {sid} ({spec.dof}) is model {model}, the puppet file says {spec.model} "
+                f"({spec.model_number}); check the ID assignment"
+            )
+        # EEPROM is locked while torque is on.
+        self._must_write(sid, ADDR_TORQUE_ENABLE, 0, "torque enable")
+        self._write_if_changed(sid, ADDR_RETURN_DELAY, 0, "return delay")
+        self._write_if_changed(sid, ADDR_OPERATING_MODE, OPERATING_MODE_POSITION, "operating mode")
+        cur_max = self.read(sid, ADDR_MAX_POSITION)
+        # Keep min <= max at every step so no intermediate state is refused as a limit error.
+        order = [(ADDR_MIN_POSITION, spec.min_ticks, "min position"), (ADDR_MAX_POSITION, spec.max_ticks, "max position")]
+        if cur_max is not None and spec.min_ticks > cur_max:
+            order.reverse()
+        for addr, value, name in order:
+            self._write_if_changed(sid, addr, value, name)
+        vel_units = max(1, math.ceil(spec.max_speed_tps / VELOCITY_UNIT_TPS))
+        self._write_if_changed(sid, ADDR_VELOCITY_LIMIT, vel_units, "velocity limit")
+        # RAM: the servo's own trajectory limits back up the service's rate limiter.
+        self._must_write(sid, ADDR_PROFILE_VELOCITY, vel_units, "profile velocity")
+        acc_units = max(1, math.ceil(spec.max_accel_tps2 / ACCEL_UNIT_TPS2))
+        self._must_write(sid, ADDR_PROFILE_ACCEL, acc_units, "profile acceleration")
+
+    def set_torque(self, ids: Iterable[int], on: bool) -> list[int]:
+        port, ph = self._need()
+        ids = list(ids)
+        if not ids:
+            return []
+        if not on:
+            # Everyone off in one packet first (an E-stop must not wait for acknowledgements),
+            # then confirm one by one.
+            param = [b for i in ids for b in (i, 0)]
+            self.stats.transactions += 1
+            try:
+                comm = ph.syncWriteTxOnly(port, ADDR_TORQUE_ENABLE[0], 1, param, len(param))
+            except _IO_ERRORS:
+                comm = -1001
+            if comm != _COMM_SUCCESS:
+                self._fail(comm, "sync write torque off")
+                self._recover()
+        with self._patient():
+            return [i for i in ids if not self.write(i, ADDR_TORQUE_ENABLE, 1 if on else 0)]
+
+    def write_goals(self, goals: Mapping[int, int]) -> bool:
+        port, ph = self._need()
+        if not goals:
+            return True
+        param: list[int] = []
+        for sid, g in goals.items():
+            param.append(sid)
+            param.extend(_bytes4(g))
+
+        def go() -> tuple[int, int, Any]:
+            return ph.syncWriteTxOnly(port, 116, 4, param, len(param)), 0, None
+
+        ok, _, _ = self._txn("sync write goals", go)
+        return ok
+
+    # -- group reads -----------------------------------------------------------------------------
+
+    def _fast_group_read(self, ids: list[int], start: int, length: int) -> dict[int, tuple[int, bytes]] | None:
+        port, ph = self._need()
+        n = len(ids)
+        self.stats.transactions += 1
+        try:
+            comm = ph.syncReadTx(port, start, length, list(ids), n, True)
+            data: list[int] = []
+            if comm == _COMM_SUCCESS:
+                data, comm, _ = ph.fastSyncReadRx(port, BROADCAST_ID, (length + 4) * n)
+        except _IO_ERRORS as exc:
+            comm, data = -1002, []
+            self.stats.last_error = f"fast sync read: {exc}"
+        if comm != _COMM_SUCCESS or len(data) != (length + 4) * n:
+            self._fail(comm if comm != _COMM_SUCCESS else -3002, "fast sync read")
+            self._recover()
+            return None
+        out: dict[int, tuple[int, bytes]] = {}
+        want = set(ids)
+        for k in range(n):
+            block = data[k * (length + 4): (k + 1) * (length + 4)]
+            err, sid = block[0], block[1]
+            if sid not in want or sid in out:
+                self._fail(-3002, f"fast sync read: unexpected id {sid}")
+                return None
+            out[sid] = (err, bytes(block[2: 2 + length]))
+        return out
+
+    def _sync_group_read(self, ids: list[int], start: int, length: int) -> dict[int, tuple[int, bytes]]:
+        """Sync read collecting every status packet by its ID (see the module docstring)."""
+        port, ph = self._need()
+        self.stats.transactions += 1
+        out: dict[int, tuple[int, bytes]] = {}
+        try:
+            comm = ph.syncReadTx(port, start, length, list(ids), len(ids), False)
+            if comm != _COMM_SUCCESS:
+                self._fail(comm, "sync read")
+                self._recover()
+                return out
+            want = set(ids)
+            # One status per servo; a corrupt one is skipped (its bytes are consumed), silence
+            # (timeout) ends the read. Bounded: a babbling bus cannot keep us here.
+            for _ in range(2 * len(ids) + 2):
+                if len(out) == len(want):
+                    break
+                pkt, comm = ph.rxPacket(port, False)
+                if comm != _COMM_SUCCESS:
+                    self._fail(comm, f"sync read (missing {sorted(want - set(out))})")
+                    if comm == -3002 and not port.isPacketTimeout():
+                        continue
+                    break
+                sid = pkt[_PKT_ID]
+                payload = bytes(pkt[_PKT_PARAM: _PKT_PARAM + length])
+                if sid in want and len(payload) == length:
+                    out[sid] = (pkt[_PKT_ERROR], payload)
+        except _IO_ERRORS as exc:
+            self.stats.last_error = f"sync read: {exc}"
+        finally:
+            self._recover()
+        return out
+
+    def _group_read(self, ids: list[int], start: int, length: int) -> tuple[dict[int, tuple[int, bytes]], str]:
+        if self.fast_read:
+            got = self._fast_group_read(ids, start, length)
+            if got is not None:
+                self._fast_failures_in_row = 0
+                return got, "fast_sync_read"
+            self.stats.fast_read_fallbacks += 1
+            self._fast_failures_in_row += 1
+            if self._fast_failures_in_row == 50:
+                log.warning("%s: fast sync read failed 50 times in a row (%s); still trying it first",
+                            self.port, self.stats.last_error)
+        got = self._sync_group_read(ids, start, length)
+        for _ in range(self.retries):
+            missing = [i for i in ids if i not in got]
+            if not missing:
+                break
+            self.stats.retries += 1
+            got.update(self._sync_group_read(missing, start, length))
+        if len(got) < len(ids):
+            self.stats.errors += 1
+        return got, "sync_read"
+
+    def read_positions(self, ids: Iterable[int]) -> dict[int, int]:
+        ids = list(ids)
+        if not ids:
+            return {}
+        got, _ = self._group_read(ids, *ADDR_PRESENT_POSITION)
+        return {sid: _le(data, signed=True) for sid, (_, data) in got.items()}
+
+    def read_telemetry(self, ids: Iterable[int]) -> Telemetry:
+        ids = list(ids)
+        tel = Telemetry()
+        if not ids:
+            return tel
+        got, tel.method = self._group_read(ids, TELEMETRY_START, TELEMETRY_LEN)
+        o = TELEMETRY_START
+        for sid in ids:
+            if sid not in got:
+                tel.missing.append(sid)
+                continue
+            err, d = got[sid]
+            r = ServoReading(
+                id=sid,
+                load=_le(d[126 - o: 128 - o], signed=True),
+                position=_le(d[132 - o: 136 - o], signed=True),
+                voltage_dv=_le(d[144 - o: 146 - o]),
+                temperature_c=d[146 - o],
+                alert=bool(err & ERR_ALERT),
+            )
+            if r.alert:
+                hw = self.read(sid, ADDR_HW_ERROR)
+                r.hw_error = hw if hw is not None else -1  # -1: latched but unreadable
+            tel.readings[sid] = r
+        return tel
+
+    # -- maintenance -----------------------------------------------------------------------------
+
+    def reboot(self, servo_id: int) -> bool:
+        port, ph = self._need()
+        ok, _, _ = self._txn(f"reboot {servo_id}", lambda: (*ph.reboot(port, servo_id), None), check_err=False)
+        return ok
+
+    def set_bus_watchdog(self, ids: Iterable[int], ms: int) -> list[int]:
+        units = watchdog_units(ms)
+        failed = []
+        with self._patient():
+            for sid in ids:
+                # 0 first: it also clears an expired watchdog (the servo refuses goals until then).
+                if not self.write(sid, ADDR_BUS_WATCHDOG, 0) or (units and not self.write(sid, ADDR_BUS_WATCHDOG, units)):
+                    failed.append(sid)
+        return failed
+
+    def broadcast_watchdog(self, ms: int) -> bool:
+        port, ph = self._need()
+        ok = True
+        for v in (0, watchdog_units(ms)) if ms > 0 else (0,):
+            self.stats.transactions += 1
+            try:
+                comm = ph.write1ByteTxOnly(port, BROADCAST_ID, ADDR_BUS_WATCHDOG[0], v)
+            except _IO_ERRORS:
+                comm = -1001
+            if comm != _COMM_SUCCESS:
+                self._fail(comm, "broadcast watchdog")
+                self._recover()
+                ok = False
+        return ok
