@@ -16,7 +16,12 @@ The same sessions as bench/bench_classifier.py (seeds 100+i), so the figures com
 difference is that these classifiers come out of the whole design pipeline (MCAP takes,
 alignment, profile file). Writes bench/results/design_e2e.json.
 
-    .venv/bin/python bench/bench_design_e2e.py [--quick]
+With ``--compare-none`` each creature also gets a ``robust-nofree`` row: the robust fit with the
+DESIGN.toml's free-motion (``mimics = "none"``) takes left out, the before/after of that data.
+``--free-s S`` sets the example's free-motion seconds (default: ``design example``'s).
+
+    .venv/bin/python bench/bench_design_e2e.py [--quick] [--compare-none] [--free-s S]
+        [--recipes robust,paper]
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUME
     os.environ[_var] = "1"
 
 import argparse
+import dataclasses
 import sys
 import tempfile
 import time
@@ -52,27 +58,41 @@ USERS = ("child", "tall", "short", "broad", "slim")
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="two users, four creatures")
+    ap.add_argument("--compare-none", action="store_true",
+                    help="add a robust row without the free-motion (mimics = none) takes")
+    ap.add_argument("--free-s", type=float, default=None,
+                    help="free-motion take seconds in the example (default: design example's)")
+    ap.add_argument("--recipes", default="robust,paper", help="comma-separated recipes")
+    ap.add_argument("--creatures", default=None, help="comma-separated creatures")
     args = ap.parse_args()
     users = USERS[:2] if args.quick else USERS
     creatures = CREATURES[:4] if args.quick else CREATURES
+    if args.creatures:
+        creatures = tuple(args.creatures.split(","))
+    variants = [(r, True) for r in args.recipes.split(",")]
+    if args.compare_none:
+        variants.insert(1, ("robust", False))
     figures: dict[str, dict[str, float]] = {}
     details: dict[str, object] = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name in creatures:
             try:
-                paths = write_example(name, Path(tmp) / name, seed=0)
+                paths = write_example(name, Path(tmp) / name, seed=0, free_s=args.free_s)
             except CreatureUnavailableError as exc:
                 print(f"skipping {name}: {exc}")
                 continue
             spec0 = load_design(paths["design"])
             sessions = [naive_session(spec0.creature, u, np.random.default_rng(100 + i))
                         for i, u in enumerate(users)]
-            for recipe in ("robust", "paper"):
+            for recipe, free in variants:
                 spec = spec0.with_recipe(recipe)
+                if not free:
+                    spec = dataclasses.replace(spec, takes=[t for t in spec.takes if t.kind != "none"])
                 t0 = time.perf_counter()
                 profile, report = fit_profile(spec)
                 fit_s = time.perf_counter() - t0
-                ppath = profile.save(Path(tmp) / f"{name}-{recipe}.puppet")
+                tag = recipe if free else f"{recipe}-nofree"
+                ppath = profile.save(Path(tmp) / f"{name}-{tag}.puppet")
                 arrays = load_profile(ppath).classifier
                 ev: Evaluation | None = None
                 for s in sessions:
@@ -84,9 +104,10 @@ def main() -> None:
                 r = [v for v in report.rom_correlation.values() if np.isfinite(v)]
                 on_p, off_p = ev.mean_latency("paper")
                 on_f, off_f = ev.mean_latency("fast")
-                row = f"{name}/{recipe}"
+                row = f"{name}/{tag}"
                 figures[row] = {
                     "dofs": float(spec.creature.num_dofs),
+                    "none_take_frames": float(report.classifier_info.get("none_take_frames", 0)),
                     "fit_s": fit_s,
                     "rom_r_median": float(np.median(r)),
                     "rom_r_min": float(np.min(r)),

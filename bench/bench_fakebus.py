@@ -18,14 +18,14 @@ import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from common import percentile, print_table, write_result  # noqa: E402
-from dynamixel_sdk import port_handler as sdk_port_handler  # noqa: E402
+from common import percentile, print_table, write_result
+from dynamixel_sdk import port_handler as sdk_port_handler
 
 sdk_port_handler.LATENCY_TIMER = 200  # hardware.md: avoids spurious timeouts under load
 
-from dynamixel_sdk import COMM_SUCCESS, GroupSyncRead, GroupSyncWrite, PacketHandler, PortHandler  # noqa: E402
+from dynamixel_sdk import COMM_SUCCESS, GroupSyncRead, GroupSyncWrite, PacketHandler, PortHandler
 
-from hw.fakebus.launcher import running_fakebus  # noqa: E402
+from hw.fakebus.launcher import running_fakebus
 
 TELEMETRY_ADDR, TELEMETRY_LEN, GOAL_ADDR = 126, 10, 116
 

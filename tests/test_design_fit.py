@@ -292,6 +292,9 @@ mimics = "cycle:walk"
         ('[[take]]\nfile = "@rest.mcap"\nmimics = "rest"\npeaks = [[0, 0]]\n', "peaks make no sense"),
         ('[[take]]\nfile = "@cycle-run.mcap"\nmimics = "cycle:run"\nstart_s = 2\nend_s = 1\n', "must exceed start_s"),
         ('[[take]]\nfile = "@cycle-run.mcap"\nmimics = "cycle:run"\npeaks = [[1, 2, 3]]\n', "pair"),
+        ('[[take]]\nfile = "@rest.mcap"\nmimics = "none"\npeaks = [[0, 0]]\n', "peaks make no sense for a free-motion"),
+        ('[[take]]\nfile = "@rest.mcap"\nmimics = "none"\ndofs = ["jaw"]\n', "dofs is only for a ROM take"),
+        ('[[take]]\nfile = "@nope.mcap"\nmimics = "none"\n', "does not exist"),
     ],
 )
 def test_design_errors(tmp_path: Path, example: dict[str, Path], extra: str, message: str) -> None:
@@ -324,6 +327,65 @@ def test_design_coverage_and_creature_errors(tmp_path: Path, example: dict[str, 
     paper = spec.with_recipe("paper")
     assert paper.classifier.recipe == "paper" and paper.classifier.c_grid == (5.0,)
     assert paper.classifier.summary_s == 0.0 and spec.classifier.summary_s > 0
+
+
+class _StopAtClassifier(Exception):
+    pass
+
+
+def test_free_motion_takes_reach_the_classifier(
+    tmp_path: Path, example: dict[str, Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from puppetry.synth import NoiseConfig, free_motion_take, preset
+
+    # Two free-motion takes (several are allowed), one at another frame rate and one cropped.
+    rng = np.random.default_rng(5)
+    write_performance(tmp_path / "free-a.mcap",
+                      free_motion_take(preset("designer"), 4.0, rng, fps=30.0, noise=NoiseConfig.light()), {})
+    write_performance(tmp_path / "free-b.mcap",
+                      free_motion_take(preset("designer"), 3.0, rng, fps=60.0, noise=NoiseConfig.light()), {})
+    body = (BASE + f'[[take]]\nfile = "{tmp_path}/free-a.mcap"\nmimics = "none"\n'
+            f'[[take]]\nfile = "{tmp_path}/free-b.mcap"\nmimics = "none"\nend_s = 2.0\n')
+    spec = load_design(_design(tmp_path, example, body))
+    assert [t.file.name for t in spec.none_takes] == ["free-a.mcap", "free-b.mcap"]
+    assert [t.kind for t in spec.none_takes] == ["none", "none"] and spec.none_takes[1].end_s == 2.0
+    assert [t.cycle for t in spec.cycle_takes] == ["walk"]  # not mistaken for a cycle
+
+    seen: dict[str, object] = {}
+
+    def fake_train(cycle_takes, rest_take, fps, config=None, rng=None, none_takes=None):  # type: ignore[no-untyped-def]
+        seen["cycles"] = list(cycle_takes)
+        seen["none"] = none_takes
+        raise _StopAtClassifier
+
+    monkeypatch.setattr("puppetry.design.fit.train_classifier", fake_train)
+    with pytest.raises(_StopAtClassifier):
+        fit_profile(spec, cv=False)
+    assert seen["cycles"] == ["walk"]
+    none = seen["none"]
+    assert isinstance(none, list) and len(none) == 2
+    # At the clip rate (30 fps): 4 s -> 120 frames; the 60 fps take cropped to 2 s -> 61 frames.
+    assert [p.shape for p in none] == [(120, 15, 3), (61, 15, 3)]
+    assert all(np.isfinite(p).all() for p in none)
+
+    # Without free-motion takes the classifier gets none_takes=None (the data it had before).
+    seen.clear()
+    with pytest.raises(_StopAtClassifier):
+        fit_profile(load_design(_design(tmp_path, example, BASE)), cv=False)
+    assert seen["none"] is None
+
+
+def test_example_free_motion_take(tmp_path: Path, example: dict[str, Path]) -> None:
+    from puppetry.design.fit import load_take
+
+    paths = write_example(CREATURE, tmp_path, seed=0, free_s=3.0)
+    spec = load_design(paths["design"])
+    assert [t.file for t in spec.none_takes] == [paths["none"].resolve()]
+    free = load_take(paths["none"])
+    assert len(free) == 90 and np.ptp(free.positions[:, :, 1], axis=0).max() > 0.05  # it moves
+    # Its own random stream: the test user's session is the one written without it.
+    assert np.array_equal(load_take(paths["user"]).positions, load_take(example["user"]).positions)
+    assert "none" not in example and not (example["design"].parent / "free.mcap").exists()
 
 
 def test_unreadable_take_is_a_design_error(tmp_path: Path, example: dict[str, Path]) -> None:

@@ -661,6 +661,6 @@ def test_garbage_on_the_line_does_not_wedge_the_bus(sdk: Sdk) -> None:
     rng = random.Random(9)
     noise = bytes(rng.randrange(256) for _ in range(3000)) + b"\xff\xff\xfd\x00\x01\xf0\x03"
     sdk.port.writePort(noise)  # ends in a header promising 1008 more bytes
-    model, comm, err = sdk.ph.ping(sdk.port, 1)  # swallowed, then found after the stall timeout
+    model, comm, _ = sdk.ph.ping(sdk.port, 1)  # swallowed, then found after the stall timeout
     assert (model, comm) == (1060, COMM_SUCCESS)
     sdk.ok(sdk.ph.ping(sdk.port, 2))

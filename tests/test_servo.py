@@ -388,7 +388,8 @@ def test_injected_faults_are_survived_and_reported(tmp_path: Path, caplog, fault
         stats = node.bus.stats  # type: ignore[union-attr]
         state = node._state_frame(time.monotonic_ns())
         errors_then = stats.errors
-        goals_y = _goal_registers(node).get(2)
+        # With injected drops a single read may lose servo 2's reply: a few reads, bounded.
+        goals_y = next((g for g in (_goal_registers(node).get(2) for _ in range(10)) if g is not None), None)
         node.close(time.monotonic_ns())
     assert ticks > 60  # the loop went on
     assert node._cmd_seq > 0.8 * ticks  # goals were written nearly every cycle
@@ -466,7 +467,10 @@ def test_sigkill_servos_stop_by_bus_watchdog_and_sigterm_leaves_torque_off(tmp_p
             if proc.poll() is None:
                 proc.kill()
         with DynamixelBus(fb.port, latency_timer_ms=8) as bus:
-            time.sleep(max(0.0, 0.25 - (time.monotonic() - t_kill)))  # > watchdog (100 ms)
+            # Wait out the watchdog period without touching the bus: any packet addressed to a
+            # servo restarts its watchdog, so polling would keep it from ever expiring.
+            wd_s = puppet.safety.bus_watchdog_ms / 1000.0
+            time.sleep(max(0.0, wd_s + 0.15 - (time.monotonic() - t_kill)))
             wd = [bus.read(i, ADDR_BUS_WATCHDOG) for i in puppet.ids]
             p1 = bus.read_positions(puppet.ids)
             time.sleep(0.2)

@@ -37,6 +37,13 @@ Decisions (the paper is silent on these):
   take is still) and predicts every frame of block k as online, with the extractor's warm-up
   worth of the frames just before the block as window history (those frames are not scored).
   A short take would otherwise lose most of its blocks to the warm-up.
+- **Free-motion takes** (``mimics = "none"``) are only resampled to the clip rate (there is
+  nothing to warp them onto) and passed whole to
+  :func:`~puppetry.design.classifier.train_classifier` as ``none_takes`` (it filters out the
+  stretches that look like a cycle). Each cross-validation fold trains with them whole too, so
+  the fold models match the fitted one; they are not scored (the None row stays the rest take's,
+  comparable with designs without them). ``classifier_info["none_take_frames"]`` in the report
+  counts their frames.
 """
 
 from __future__ import annotations
@@ -100,7 +107,7 @@ class TakeReport:
     frames: int
     fps: float
     missing_pct: float  # % of joint samples filled
-    method: str  # "as-is", "peaks", "dtw-prior", "dtw-pca", "rest"
+    method: str  # "as-is", "peaks", "dtw-prior", "dtw-pca", "rest", "none"
     aligned_frames: int
     repetitions: int = 1
     cost: float = math.nan  # DTW cost (NaN otherwise)
@@ -460,8 +467,12 @@ def cv_confusion(
     fps: float,
     config: Any,
     rng: np.random.Generator,
+    none_positions: list[FloatArray] | None = None,
 ) -> IntArray:
-    """Cross-validated confusion counts (K+1, K+1) of the designer's data (module docstring)."""
+    """Cross-validated confusion counts (K+1, K+1) of the designer's data (module docstring).
+
+    ``none_positions``: free-motion takes, in every fold's training whole, never scored.
+    """
     folds = max(2, int(config.cv_folds))
     cfg = dataclasses.replace(
         config, c_grid=(float(clf.info["C"]),), gamma_grid=(float(clf.info["gamma_per_dim"]),)
@@ -475,7 +486,7 @@ def cv_confusion(
         for name in names:
             train_c[name], test_c[name] = _cut_block(cycle_positions[name], f, folds, warm)
         rest_train, rest_test = _cut_block(rest_positions, f, folds, warm)
-        model = train_classifier(train_c, rest_train, fps, cfg, rng)
+        model = train_classifier(train_c, rest_train, fps, cfg, rng, none_takes=none_positions)
         tests = [(c, test_c[name]) for c, name in enumerate(names)] + [(NONE, rest_test)]
         for label, block in tests:
             pred = model.predict(block)[warm:]
@@ -593,6 +604,13 @@ def fit_profile(
         rest_pos = _resampled(first, fps)[: max(2, round(ROM_REST_S * fps))]
     if rest_pos.shape[0] < 2:
         raise DesignError("the rest take has fewer than 2 frames")
+    none_pos: list[FloatArray] = []
+    for t in spec.none_takes:
+        lt = loaded[t.index]
+        p = _resampled(lt, fps)
+        none_pos.append(p)
+        reports.append(TakeReport(str(t.file), "none", int(lt.positions.shape[0]), lt.fps,
+                                  round(lt.missing_pct, 3), "none", int(p.shape[0])))
     pg.end()
 
     # 3. features ---------------------------------------------------------------------------
@@ -621,7 +639,8 @@ def fit_profile(
     pg.start("classifier")
     rng = np.random.default_rng(spec.seed)
     try:
-        clf = train_classifier(cycle_pos, rest_pos, fps, spec.classifier, rng)
+        clf = train_classifier(cycle_pos, rest_pos, fps, spec.classifier, rng,
+                               none_takes=none_pos or None)
     except ValueError as exc:
         raise DesignError(f"classifier: {exc}") from None
     pg.end()
@@ -629,7 +648,8 @@ def fit_profile(
     # 6. cross-validated confusion ----------------------------------------------------------
     pg.start("cv")
     conf = (
-        cv_confusion(clf, cycle_pos, rest_pos, fps, spec.classifier, np.random.default_rng(spec.seed + 1))
+        cv_confusion(clf, cycle_pos, rest_pos, fps, spec.classifier,
+                     np.random.default_rng(spec.seed + 1), none_positions=none_pos or None)
         if cv else None
     )
     pg.end()
@@ -669,7 +689,7 @@ def fit_profile(
         designer=spec.designer,
         recipe=clf.recipe,
         mapping=mapping,
-        classifier_info=dict(clf.info),
+        classifier_info={**clf.info, "none_take_frames": int(sum(p.shape[0] for p in none_pos))},
         classes=list(clf.classes),
         takes=reports,
         rom_values=rom_values,

@@ -9,7 +9,7 @@ The format is documented for users in ``docs/design-toml.md``. In short::
 
     [[take]]
     file = "rom.mcap"              # MCAP recording, relative to this DESIGN.toml
-    mimics = "rom"                 # "rom", "rest" or "cycle:<clip name>"
+    mimics = "rom"                 # "rom", "rest", "cycle:<clip name>" or "none"
     # dofs = ["jaw", "neck_pitch"] # ROM take covering only these DOFs' groups
     # start_s = 1.0                # crop (take seconds from its first frame)
     # end_s = 20.0
@@ -29,6 +29,9 @@ Decisions (the paper only says the designer mimics the ROM clip and each cycle):
 - At most one take per cycle; creature cycles without a take are not registered (the
   classifier and coupling know only the cycles the designer mimicked). At least one is needed.
 - At most one rest take; without one the first 0.5 s of the first ROM take is the rest pose.
+- Any number of ``mimics = "none"`` takes: free motion that mimics no cycle, extra None-class
+  data for the classifier (``train_classifier(none_takes=...)``); not time-warped, so
+  ``peaks`` is refused on them (``start_s``/``end_s`` crop them as usual).
 - Unknown keys anywhere are errors (a typo must not silently fall back to a default).
 
 All problems raise :class:`DesignSpecError` naming the file, the table and the key.
@@ -64,7 +67,7 @@ class TakeSpec:
     """One designer take and what it mimics."""
 
     file: Path  # absolute (resolved against the DESIGN.toml's directory)
-    mimics: str  # "rom", "rest" or "cycle:<name>"
+    mimics: str  # "rom", "rest", "cycle:<name>" or "none"
     dofs: tuple[str, ...] | None = None  # ROM only: the DOFs (groups) this take covers
     start_s: float | None = None
     end_s: float | None = None
@@ -74,7 +77,7 @@ class TakeSpec:
 
     @property
     def kind(self) -> str:
-        """``"rom"``, ``"rest"`` or ``"cycle"``."""
+        """``"rom"``, ``"rest"``, ``"cycle"`` or ``"none"``."""
         return self.mimics.split(":", 1)[0]
 
     @property
@@ -109,6 +112,11 @@ class DesignSpec:
     def cycle_takes(self) -> list[TakeSpec]:
         """Cycle takes in file order (the classifier's class order)."""
         return [t for t in self.takes if t.kind == "cycle"]
+
+    @property
+    def none_takes(self) -> list[TakeSpec]:
+        """Free-motion takes (``mimics = "none"``) in file order: extra None-class data."""
+        return [t for t in self.takes if t.kind == "none"]
 
     @property
     def rest_take(self) -> TakeSpec | None:
@@ -262,9 +270,11 @@ def _parse_take(
                 f"mimics {mimics!r}: creature {creature.name!r} has no cycle {name!r} "
                 f"(cycles: {', '.join(cycles) or 'none'})",
             )
-    elif mimics not in ("rom", "rest"):
+    elif mimics not in ("rom", "rest", "none"):
         raise w.err(
-            where, f"mimics must be \"rom\", \"rest\" or \"cycle:<name>\" (cycles: {', '.join(cycles)}), got {mimics!r}"
+            where,
+            f"mimics must be \"rom\", \"rest\", \"cycle:<name>\" (cycles: {', '.join(cycles)}) "
+            f"or \"none\", got {mimics!r}",
         )
     dofs = None
     if "dofs" in t:
@@ -288,6 +298,8 @@ def _parse_take(
     if "peaks" in t:
         if kind == "rest":
             raise w.err(where, "peaks make no sense for a rest take")
+        if kind == "none":
+            raise w.err(where, "peaks make no sense for a free-motion (mimics = \"none\") take")
         raw = t["peaks"]
         if not isinstance(raw, list) or not raw:
             raise w.err(where, "peaks must be a non-empty list of [take_s, clip_s] pairs")
@@ -329,7 +341,7 @@ def _check_coverage(w: _Where, creature: Creature, takes: list[TakeSpec]) -> Non
         raise w.err("", f"DOFs not covered by any ROM take: {', '.join(missing)}")
     seen: dict[str, TakeSpec] = {}
     for t in takes:
-        if t.kind == "rom":
+        if t.kind in ("rom", "none"):  # several free-motion takes are fine
             continue
         if t.mimics in seen:
             raise w.err(t.label(), f"{t.mimics!r} already has a take: {seen[t.mimics].label()}")

@@ -6,8 +6,9 @@
 - ``puppet design evaluate PROFILE --performance REC.mcap --labels LABELS [--rest REC.mcap]
   [--json] [--rule paper|fast]``: the profile's classifier on a labelled performance: per-class
   frame accuracy (paper Table 5 style) and onset/offset latency per class;
-- ``puppet design example CREATURE -o DIR [--seed N]``: synthetic designer takes, a ready
-  DESIGN.toml and a labelled naive-user test recording, to try the two commands above.
+- ``puppet design example CREATURE -o DIR [--seed N] [--free-s S]``: synthetic designer takes, a
+  ready DESIGN.toml and a labelled naive-user test recording, to try the two commands above
+  (``--free-s``: also S seconds of designer free motion as a ``mimics = "none"`` take).
 
 The DESIGN.toml and labels formats are documented in ``docs/design-toml.md``. Errors print
 ``puppet design: error: ...`` and exit with status 2.
@@ -25,6 +26,12 @@ import numpy as np
 
 TOPIC = "capture.skeleton"
 EXIT_ERROR = 2
+#: Seconds of designer free motion (``mimics = "none"``) that ``design example`` writes by
+#: default. Off: measured on bench/bench_design_e2e.py (--compare-none --free-s 30, 5 creatures
+#: x 5 naive users), 30 s of it raised the None row (shark raw 81.6 -> 89.8 %) and frame accuracy
+#: (mean +1.1 points) but not class accuracy (raw +0.2, fast-rule -0.1 points: spider's cycles
+#: lost what the others gained), so the example stays as it was; ``--free-s 30`` adds it.
+EXAMPLE_FREE_S = 0.0
 
 
 class _CliError(Exception):
@@ -165,6 +172,7 @@ def write_example(
     rest_s: float = 10.0,
     user_body: str = "slim",
     rest_noise: str = "full",
+    free_s: float | None = None,
 ) -> dict[str, Path]:
     """Synthetic designer takes, DESIGN.toml and a labelled naive-user test in ``out_dir``.
 
@@ -172,13 +180,19 @@ def write_example(
     take lasts ``rest_s``, with ``rest_noise`` ("full" or "light") sensor noise. The test user (body ``user_body``, never the designer's) performs a
     labelled session of rest, cycles and free motion, with a separate rest recording.
 
+    With ``free_s`` > 0 (default :data:`EXAMPLE_FREE_S`, off) the designer also records that many
+    seconds of free motion mimicking nothing (``free.mcap``, light sensor noise, listed as
+    ``mimics = "none"``: extra None-class data). It is drawn from its own generator (seeded by
+    ``(seed, 1)``), so every other file, the test user's session included, is the same with or
+    without it, and the free motion is never the test user's.
+
     Returns the written paths by role (``design``, ``rom``, ``rest``, ``cycle:<name>``,
-    ``user``, ``user_rest``, ``labels``).
+    ``none`` (with a free-motion take), ``user``, ``user_rest``, ``labels``).
     """
     from puppetry.creatures import load_creature
     from puppetry.design.evaluate import naive_session
     from puppetry.performance import Performance
-    from puppetry.synth import NoiseConfig, designer_takes, preset, rest_take
+    from puppetry.synth import NoiseConfig, designer_takes, free_motion_take, preset, rest_take
     from services.cli.synth_cmd import write_performance
 
     creature = load_creature(creature_name)
@@ -213,6 +227,15 @@ def write_example(
     write_performance(out / "rest.mcap", rest, meta)
     paths["rest"] = out / "rest.mcap"
     lines += ["[[take]]", 'file = "rest.mcap"', 'mimics = "rest"', ""]
+    free = EXAMPLE_FREE_S if free_s is None else float(free_s)
+    if free > 0:
+        # Its own stream: drawing from ``rng`` would change the test user's session.
+        free_rng = np.random.default_rng((seed, 1))
+        take = free_motion_take(designer, free, free_rng, fps=fps, noise=NoiseConfig.light())
+        write_performance(out / "free.mcap", take, meta)
+        paths["none"] = out / "free.mcap"
+        lines += ["# free motion mimicking nothing: extra None-class data",
+                  "[[take]]", 'file = "free.mcap"', 'mimics = "none"', ""]
     lines += ["[classifier]", 'recipe = "robust"', ""]
     (out / "DESIGN.toml").write_text("\n".join(lines))
     paths["design"] = out / "DESIGN.toml"
@@ -240,7 +263,7 @@ def write_example(
 
 def _cmd_example(args: argparse.Namespace) -> int:
     try:
-        paths = write_example(args.creature, args.output, seed=args.seed)
+        paths = write_example(args.creature, args.output, seed=args.seed, free_s=args.free_s)
     except KeyError as exc:
         return _fail(str(exc.args[0]) if exc.args else str(exc))
     except OSError as exc:
@@ -291,6 +314,9 @@ def register(subparsers: Any) -> None:
     x.add_argument("creature")
     x.add_argument("-o", "--output", required=True, help="output directory")
     x.add_argument("--seed", type=int, default=0)
+    x.add_argument("--free-s", type=float, default=EXAMPLE_FREE_S, metavar="S",
+                   help="also write S seconds of designer free motion (free.mcap, mimics = \"none\"; "
+                        "default %(default)g: off)")
     x.set_defaults(func=_cmd_example)
 
 

@@ -23,6 +23,9 @@ COMMAND_MODULES: tuple[str, ...] = (
     "services.cli.rest_cmd",
     "services.cli.design_cmd",
     "services.cli.capture_cmd",
+    "services.cli.servo_cmd",
+    "services.cli.fakebus_cmd",
+    "services.cli.render_cmd",
 )
 
 

@@ -1,0 +1,142 @@
+"""``puppet render RECORDING`` (video/PNG frames) and ``puppet export RECORDING`` (glTF take)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from protocol.recording import RecordingError
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must look like 1280x720, not {text!r}") from None
+    if w < 32 or h < 32 or w % 2 or h % 2:
+        raise argparse.ArgumentTypeError(f"size must be even and at least 32x32, not {text!r}")
+    return w, h
+
+
+def _fps(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"fps must be a number, not {text!r}") from None
+    if not 0 < v <= 1000:
+        raise argparse.ArgumentTypeError(f"fps must lie in (0, 1000], not {text!r}")
+    return v
+
+
+def _load(args: argparse.Namespace, prog: str) -> tuple[Any, Any] | int:
+    from services.render.take import TakeError, read_take, resolve_rig
+
+    try:
+        take = read_take(args.recording, namespace=args.namespace)
+        binding = resolve_rig(take, creature=args.creature, profile=args.profile)
+    except (TakeError, RecordingError, FileNotFoundError) as exc:
+        print(f"puppet {prog}: error: {exc}", file=sys.stderr)
+        return 2
+    return take, binding
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    """Render the take to MP4 and/or PNG frames."""
+    from services.render.gl import RenderUnavailableError
+    from services.render.video import RenderOptions, render_take
+
+    loaded = _load(args, "render")
+    if isinstance(loaded, int):
+        return loaded
+    take, binding = loaded
+    output = args.output
+    if output is None and args.png is None:
+        output = Path(args.recording).with_suffix(".mp4")
+    w, h = args.size
+    opts = RenderOptions(width=w, height=h, fps=args.fps, hud=not args.no_hud, samples=args.samples)
+    try:
+        report = render_take(
+            take, binding, output, opts, png_dir=args.png, progress=not args.no_progress
+        )
+    except RenderUnavailableError as exc:
+        print(f"puppet render: error: {exc}", file=sys.stderr)
+        return 1
+    wrote = [str(p) for p in (report.output, report.png_dir) if p is not None]
+    print(
+        f"{report.frames} frames ({report.take_duration_s:.2f} s of take, {binding.creature.name} "
+        f"via {binding.source}) in {report.seconds:.1f} s ({report.render_fps:.1f} fps) -> "
+        f"{', '.join(wrote)}"
+    )
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    """Write the take as a glTF animation on the creature's rig."""
+    from services.render.export import export_take
+
+    loaded = _load(args, "export")
+    if isinstance(loaded, int):
+        return loaded
+    take, binding = loaded
+    output = args.output or Path(args.recording).with_suffix(".glb")
+    path, clip = export_take(
+        take, binding, output, fps=args.fps, name=args.name, with_clips=args.with_clips
+    )
+    print(
+        f"{path}: animation {clip.name!r}, {clip.num_frames} keyframes at {clip.fps:g} fps "
+        f"({clip.duration_s:.2f} s) on {binding.creature.name} ({binding.creature.num_dofs} DOFs)"
+    )
+    return 0
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("recording", help="a recording (.mcap) holding creature.pose frames")
+    p.add_argument(
+        "--creature",
+        default=None,
+        help="built-in creature name, or a .glb with its sidecar .toml (default: from the "
+        "profile or the recording)",
+    )
+    p.add_argument("--profile", default=None, help="the profile the stack ran with")
+    p.add_argument(
+        "--namespace", default=None, help="topic namespace (needed when several hold poses)"
+    )
+
+
+def register(subparsers: Any) -> None:
+    """Add ``render`` and ``export`` to the ``puppet`` parser."""
+    rp = subparsers.add_parser(
+        "render",
+        help="render a recorded take to video: creature beside the performer, with a HUD",
+        description=(
+            "Render a recording's creature.pose (creature, left) and capture.skeleton "
+            "(performer, right) offscreen with OpenGL (EGL), with the classifier state as a "
+            "HUD. The creature comes from --profile/--creature, else from the recording."
+        ),
+    )
+    _common(rp)
+    rp.add_argument("-o", "--output", default=None, help="MP4 file (default: RECORDING.mp4)")
+    rp.add_argument("--size", type=_size, default=(1280, 720), help="WxH (default 1280x720)")
+    rp.add_argument("--fps", type=_fps, default=30.0, help="video frame rate (default 30)")
+    rp.add_argument("--png", metavar="DIR", default=None, help="also write every frame as PNG")
+    rp.add_argument("--no-hud", action="store_true", help="no heads-up display")
+    rp.add_argument("--samples", type=int, default=4, help="multisampling (0 = off; default 4)")
+    rp.add_argument("--no-progress", action="store_true", help="no progress bar")
+    rp.set_defaults(func=cmd_render)
+
+    ep = subparsers.add_parser(
+        "export",
+        help="write a recorded take as a glTF animation on the creature's rig (for Blender)",
+    )
+    _common(ep)
+    ep.add_argument("-o", "--output", default=None, help=".glb file (default: RECORDING.glb)")
+    ep.add_argument(
+        "--fps", type=_fps, default=None, help="keyframe rate (default: the recording's pose rate)"
+    )
+    ep.add_argument("--name", default=None, help="animation name (default: the file stem)")
+    ep.add_argument(
+        "--with-clips", action="store_true", help="also include the creature's own clips"
+    )
+    ep.set_defaults(func=cmd_export)
