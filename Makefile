@@ -5,6 +5,7 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
+NPM_STAMP := services/stage/web/node_modules/.installed-stamp
 DEMO_LAUNCH ?= launch/demo.toml
 # The demo's profile and performance are generated, not shipped (a few seconds, first run only).
 DEMO_DIR := build/demo
@@ -20,7 +21,12 @@ $(STAMP): pyproject.toml scripts/setup-system.sh
 	$(PY) -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
-setup: $(STAMP)
+# three.js for the browser stage, from the npm registry, pinned by package-lock.json.
+$(NPM_STAMP): services/stage/web/package.json services/stage/web/package-lock.json
+	npm ci --prefix services/stage/web --no-audit --no-fund --loglevel=error
+	touch $(NPM_STAMP)
+
+setup: $(STAMP) $(NPM_STAMP)
 
 demo: setup $(DEMO_DIR)/profile.puppet
 	$(PUPPET) launch $(DEMO_LAUNCH) $(DEMO_ARGS)

@@ -14,6 +14,9 @@ NODE_TYPES: dict[str, str] = {
     "blend": "services.blend.node:BlendNode",
     "mapping": "services.mapping.node:MappingNode",
     "classify": "services.classify.node:ClassifyNode",
+    "servo": "services.servo.node:ServoNode",
+    "capture": "services.capture.node:CaptureNode",
+    "stage": "services.stage.node:StageNode",
     # Test-only node types (supervisor tests); importable wherever the repository is.
     "test.ticker": "tests.nodes_for_tests:TickerNode",
     "test.sink": "tests.nodes_for_tests:SinkNode",

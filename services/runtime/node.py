@@ -73,8 +73,9 @@ class Node:
     """Base class of every service. Subclasses set ``Config`` and override the hooks."""
 
     Config: ClassVar[type[msgspec.Struct]] = EmptyConfig
-    #: The stack (launch) this node runs in; set by :func:`build_node` before ``start``.
+    #: The stack (launch) this node runs in and its run directory; set by :func:`build_node`.
     run_name: str = ""
+    run_dir: str = ""
 
     def __init__(self, name: str, config: Any, launch_text: str = "") -> None:
         self.name = name
@@ -384,6 +385,7 @@ def build_node(spec: NodeSpec) -> Node:
     config = validate_config(spec.name, cls.Config, spec.config)
     node = cls(spec.name, config, spec.launch_text)
     node.run_name = Path(spec.run_dir).name if spec.run_dir else ""
+    node.run_dir = spec.run_dir
     return node
 
 

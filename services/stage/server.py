@@ -1,0 +1,472 @@
+"""The stage's web server: aiohttp in its own thread, fed newest-only from the bus thread.
+
+Threading (the decision the stage service documents): the service's bus loop (the ordinary
+:class:`services.runtime.node.Runner`) stays exactly as every other service's, and aiohttp runs
+in a second thread with its own asyncio loop. The two meet in one place, :meth:`StageServer.offer`:
+
+- the bus thread puts ``(frame, receive time)`` into a per-topic *latest slot* under a lock
+  (a dict assignment: an older frame still waiting there is simply replaced), and, only if no
+  wake-up is pending yet, schedules one on the asyncio loop with ``call_soon_threadsafe`` (one
+  byte into the loop's self-pipe; never blocks: asyncio drops the byte if the pipe is full, and
+  the pending flag makes that moot). Nothing the browsers do can make ``offer`` wait.
+- the asyncio thread takes every slot at once, encodes each frame once per wire format, and hands
+  it to every client's own latest slot (again newest-only per topic) and wakes that client's
+  sender task. A client's sender awaits its own WebSocket; a slow browser therefore only delays
+  itself, and what it misses is overwritten, not queued. A client whose socket has not drained
+  for ``stall_timeout_s`` is disconnected.
+
+Wire messages (``/ws``; JSON text by default, ``/ws?format=msgpack`` for binary msgpack, the
+same maps): see :func:`frame_message` and the module docstring of ``services.stage.node``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import socket
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgspec
+from aiohttp import WSMsgType, web
+
+from protocol import frames as f
+
+log = logging.getLogger("services.stage")
+
+_json = msgspec.json.Encoder()
+_msgpack = msgspec.msgpack.Encoder()
+
+#: Wire formats a client may ask for (``/ws?format=...``).
+FORMATS = ("json", "msgpack")
+#: Control messages kept per client until sent (controls are commands: never superseded).
+_MAX_CONTROLS = 64
+#: Page events (clip started, countdown finished, ...) kept for ``GET /api/events``.
+_MAX_EVENTS = 512
+
+
+def frame_message(topic: str, frame: f.Frame, rx_ns: int, relay_ns: int) -> dict[str, Any]:
+    """The map relayed to browsers for one bus frame.
+
+    ``topic`` is the base topic (namespace stripped); ``rx_ns`` the stage's CLOCK_MONOTONIC time
+    when the bus delivered the frame, ``relay_ns`` when the asyncio thread handed it to the
+    clients; ``lat_ms`` = ``relay_ns - src_t_ns`` (the latency so far, 0 without ``src_t_ns``).
+    """
+    src = frame.src_t_ns
+    return {
+        "type": "frame",
+        "topic": topic,
+        "rx_ns": rx_ns,
+        "relay_ns": relay_ns,
+        "lat_ms": (relay_ns - src) / 1e6 if src else 0.0,
+        "frame": frame,
+    }
+
+
+def _encode(fmt: str, msg: dict[str, Any]) -> str | bytes:
+    return _json.encode(msg).decode() if fmt == "json" else _msgpack.encode(msg)
+
+
+@dataclass
+class _Client:
+    """One connected WebSocket and its newest-only outbox."""
+
+    cid: int
+    ws: web.WebSocketResponse
+    fmt: str
+    peer: str
+    transport: asyncio.Transport | None
+    slots: dict[str, str | bytes] = field(default_factory=dict)
+    controls: deque[str | bytes] = field(default_factory=lambda: deque(maxlen=_MAX_CONTROLS))
+    wake: asyncio.Event = field(default_factory=asyncio.Event)
+    sent: int = 0
+    superseded: int = 0  # frames replaced in this client's slot before it could take them
+    busy_since: float | None = None  # loop time a send started and has not finished yet
+    connected_at: float = field(default_factory=time.monotonic)
+
+    def put(self, key: str, payload: str | bytes) -> None:
+        if key in self.slots:
+            self.superseded += 1
+            del self.slots[key]  # re-insert at the end: slots leave oldest-topic first
+        self.slots[key] = payload
+        self.wake.set()
+
+    def stats(self, now: float) -> dict[str, Any]:
+        return {
+            "id": self.cid,
+            "peer": self.peer,
+            "format": self.fmt,
+            "sent": self.sent,
+            "superseded": self.superseded,
+            "stalled_s": round(now - self.busy_since, 3) if self.busy_since is not None else 0.0,
+            "connected_s": round(time.monotonic() - self.connected_at, 3),
+        }
+
+
+@dataclass
+class StageAssets:
+    """What the server serves besides the relay (prepared by the node before start)."""
+
+    web_dir: Path  # index.html, stage.js, ...
+    three_dir: Path | None  # node_modules/three, or None when not installed
+    glb: bytes
+    description: dict[str, Any]
+    clips: dict[str, dict[str, Any]]
+    hello: dict[str, Any]  # static part of the hello message
+
+
+_MISSING_THREE = """<!doctype html><meta charset="utf-8"><title>stage: three.js missing</title>
+<body style="font-family:sans-serif;background:#222;color:#eee;padding:2em">
+<h1>three.js is not installed</h1><p>The stage page needs three.js from npm. Run</p>
+<pre>npm ci --prefix services/stage/web</pre><p>in the repository (the Makefile does this), then
+reload.</p></body>"""
+
+
+async def _no_content() -> web.Response:
+    return web.Response(status=204)
+
+
+class StageServer:
+    """aiohttp app + relay in a background thread. Thread-safe entry points: :meth:`offer`,
+    :meth:`control`, :meth:`start`, :meth:`stop`, :meth:`stats`."""
+
+    def __init__(
+        self,
+        assets: StageAssets,
+        host: str = "127.0.0.1",
+        port: int = 8470,
+        stall_timeout_s: float = 10.0,
+        sndbuf_bytes: int = 65536,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
+        self.assets = assets
+        self.host = host
+        self.port = port
+        self.stall_timeout_s = stall_timeout_s
+        self.sndbuf_bytes = sndbuf_bytes
+        self.clock_ns = clock_ns
+        self.url = ""
+        self._lock = threading.Lock()
+        self._pending: dict[str, tuple[f.Frame, int]] = {}
+        self._wake_pending = False
+        self._latest: dict[str, dict[str, str | bytes]] = {}  # topic -> fmt -> payload (asyncio)
+        self._clients: dict[int, _Client] = {}
+        self._next_cid = 0
+        self._events: deque[dict[str, Any]] = deque(maxlen=_MAX_EVENTS)
+        self._event_seq = 0
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._runner: web.AppRunner | None = None
+        self._ready = threading.Event()
+        self._error: BaseException | None = None
+        self._stopping: asyncio.Event | None = None
+        # Counters (read by stats(); written on one thread each).
+        self.offered = 0
+        self.replaced = 0  # bus-side slot replacements (the asyncio side fell behind the bus)
+        self.broadcasts = 0
+        self.dropped_clients = 0
+
+    # -- bus-thread side ------------------------------------------------------------------------
+
+    def offer(self, topic: str, frame: f.Frame, rx_ns: int) -> None:
+        """Hand a frame to the relay. Never blocks beyond a dict update under a lock."""
+        loop = self._loop
+        with self._lock:
+            if topic in self._pending:
+                self.replaced += 1
+            self._pending[topic] = (frame, rx_ns)
+            self.offered += 1
+            if self._wake_pending or loop is None:
+                return
+            self._wake_pending = True
+        try:
+            loop.call_soon_threadsafe(self._broadcast)
+        except RuntimeError:  # loop closed: shutting down
+            pass
+
+    def control(self, message: dict[str, Any]) -> None:
+        """Send a control message (``{"op": ...}``) to every page (thread-safe)."""
+        loop = self._loop
+        if loop is not None:
+            loop.call_soon_threadsafe(self._send_control, dict(message))
+
+    # -- life cycle -----------------------------------------------------------------------------
+
+    def start(self, timeout_s: float = 15.0) -> str:
+        """Start the server thread; returns the URL once the port is bound (raises on failure)."""
+        self._thread = threading.Thread(target=self._thread_main, name="stage-http", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(timeout_s):
+            raise RuntimeError(f"stage web server did not start within {timeout_s} s")
+        if self._error is not None:
+            raise self._error
+        return self.url
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Close every client and the server; joins the thread."""
+        loop, stopping = self._loop, self._stopping
+        if loop is not None and stopping is not None and not loop.is_closed():
+            try:
+                loop.call_soon_threadsafe(stopping.set)
+            except RuntimeError:
+                pass
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+
+    def _thread_main(self) -> None:
+        loop = asyncio.new_event_loop()
+        asyncio.set_event_loop(loop)
+        try:
+            loop.run_until_complete(self._serve())
+        except BaseException as exc:
+            if not self._ready.is_set():
+                self._error = exc
+                self._ready.set()
+            else:
+                log.exception("stage web server failed")
+        finally:
+            self._loop = None
+            loop.close()
+
+    async def _serve(self) -> None:
+        app = web.Application()
+        app.router.add_get("/", self._index)
+        app.router.add_get("/index.html", self._index)
+        app.router.add_get("/favicon.ico", lambda r: _no_content())
+        app.router.add_get("/ws", self._ws)
+        app.router.add_get("/clock", self._clock)
+        app.router.add_get("/creature.glb", self._glb)
+        app.router.add_get("/creature.json", self._description)
+        app.router.add_get("/clips/{name}.json", self._clip)
+        app.router.add_get("/api/stats", self._stats)
+        app.router.add_get("/api/events", self._events_get)
+        app.router.add_post("/api/control", self._control_post)
+        app.router.add_static("/app/", self.assets.web_dir, show_index=False)
+        if self.assets.three_dir is not None:
+            app.router.add_static("/vendor/three/", self.assets.three_dir, show_index=False)
+        self._runner = web.AppRunner(app, access_log=None, handle_signals=False)
+        await self._runner.setup()
+        site = web.TCPSite(self._runner, self.host, self.port, reuse_address=True)
+        try:
+            await site.start()
+        except OSError as exc:
+            await self._runner.cleanup()
+            hint = " (another stage running? set port = 0 to pick a free one)" if self.port else ""
+            raise RuntimeError(f"stage cannot listen on {self.host}:{self.port}: {exc.strerror}{hint}") from None
+        port = self._runner.addresses[0][1]
+        shown = "127.0.0.1" if self.host in ("0.0.0.0", "", "::") else self.host
+        self.url = f"http://{shown}:{port}/"
+        self._stopping = asyncio.Event()
+        self._loop = asyncio.get_running_loop()
+        self._ready.set()
+        watchdog = asyncio.create_task(self._watchdog())
+        await self._stopping.wait()
+        watchdog.cancel()
+        for c in list(self._clients.values()):
+            await self._drop(c, "server stopping", code=1001)
+        await self._runner.cleanup()
+
+    # -- relay (asyncio thread) -----------------------------------------------------------------
+
+    def _broadcast(self) -> None:
+        with self._lock:
+            pending, self._pending = self._pending, {}
+            self._wake_pending = False
+        if not pending:
+            return
+        self.broadcasts += 1
+        relay_ns = self.clock_ns()
+        formats = {c.fmt for c in self._clients.values()}
+        for topic, (frame, rx_ns) in pending.items():
+            msg = frame_message(topic, frame, rx_ns, relay_ns)
+            # Encoded once per format and kept: a page connecting later gets the current state.
+            encoded = {fmt: _encode(fmt, msg) for fmt in formats | {"json"}}
+            self._latest[topic] = encoded
+            for c in self._clients.values():
+                c.put(topic, encoded[c.fmt])
+
+    def _send_control(self, message: dict[str, Any]) -> None:
+        msg = {"type": "control", "server_ns": self.clock_ns(), **message}
+        for c in self._clients.values():
+            c.controls.append(_encode(c.fmt, msg))
+            c.wake.set()
+
+    async def _sender(self, c: _Client) -> None:
+        loop = asyncio.get_running_loop()
+        while not c.ws.closed:
+            await c.wake.wait()
+            c.wake.clear()
+            while not c.ws.closed:
+                if c.controls:
+                    payload = c.controls.popleft()
+                elif c.slots:
+                    key = next(iter(c.slots))
+                    payload = c.slots.pop(key)
+                else:
+                    break
+                c.busy_since = loop.time()
+                try:
+                    if isinstance(payload, str):
+                        await c.ws.send_str(payload)
+                    else:
+                        await c.ws.send_bytes(payload)
+                except (ConnectionError, RuntimeError):
+                    return
+                finally:
+                    c.busy_since = None
+                c.sent += 1
+
+    async def _watchdog(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            await asyncio.sleep(min(1.0, self.stall_timeout_s / 4))
+            now = loop.time()
+            for c in list(self._clients.values()):
+                if c.busy_since is not None and now - c.busy_since > self.stall_timeout_s:
+                    log.warning(
+                        "client %d (%s) has not taken data for %.1f s: disconnecting it",
+                        c.cid, c.peer, now - c.busy_since,
+                    )
+                    self.dropped_clients += 1
+                    await self._drop(c, "stalled")
+
+    async def _drop(self, c: _Client, why: str, code: int = 1008) -> None:
+        self._clients.pop(c.cid, None)
+        if c.transport is not None and c.busy_since is not None:
+            c.transport.abort()  # a stalled peer would never take a close frame either
+            return
+        try:
+            await asyncio.wait_for(c.ws.close(code=code, message=why.encode()), 1.0)
+        except (TimeoutError, ConnectionError, RuntimeError):
+            if c.transport is not None:
+                c.transport.abort()
+
+    # -- handlers -------------------------------------------------------------------------------
+
+    async def _ws(self, request: web.Request) -> web.StreamResponse:
+        fmt = request.query.get("format", "json")
+        if fmt not in FORMATS:
+            raise web.HTTPBadRequest(text=f"format must be one of {', '.join(FORMATS)}")
+        ws = web.WebSocketResponse(compress=False, writer_limit=16384, heartbeat=None)
+        await ws.prepare(request)
+        transport = request.transport
+        if transport is not None and self.sndbuf_bytes > 0:
+            sock = transport.get_extra_info("socket")
+            if sock is not None:
+                # A small kernel send buffer bounds how stale a slow client's data can get.
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.sndbuf_bytes)
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        cid = self._next_cid
+        self._next_cid += 1
+        peer = str(request.remote)
+        c = _Client(cid, ws, fmt, peer, transport)  # type: ignore[arg-type]
+        self._clients[cid] = c
+        hello = {"type": "hello", "client": cid, "server_ns": self.clock_ns(), "format": fmt, **self.assets.hello}
+        c.controls.append(_encode(fmt, hello))
+        for topic, encoded in self._latest.items():
+            c.put(topic, encoded.get(fmt) or _encode(fmt, json.loads(encoded["json"])))
+        c.wake.set()
+        sender = asyncio.create_task(self._sender(c))
+        log.info("client %d connected from %s (%s)", cid, peer, fmt)
+        try:
+            async for msg in ws:
+                if msg.type == WSMsgType.TEXT:
+                    self._client_message(c, msg.data)
+                elif msg.type == WSMsgType.BINARY:
+                    try:
+                        self._client_message(c, msgspec.msgpack.decode(msg.data))
+                    except msgspec.DecodeError:
+                        pass
+                elif msg.type == WSMsgType.ERROR:
+                    break
+        finally:
+            sender.cancel()
+            self._clients.pop(cid, None)
+            log.info("client %d disconnected", cid)
+        return ws
+
+    async def _clock(self, request: web.Request) -> web.StreamResponse:
+        """Clock-offset pings only (the page's clock worker): answered at once, in order."""
+        ws = web.WebSocketResponse(compress=False, heartbeat=None)
+        await ws.prepare(request)
+        async for msg in ws:
+            if msg.type != WSMsgType.TEXT:
+                continue
+            try:
+                t = json.loads(msg.data).get("t")
+            except (ValueError, AttributeError):
+                continue
+            await ws.send_str(_json.encode({"type": "pong", "t": t, "server_ns": self.clock_ns()}).decode())
+        return ws
+
+    def _client_message(self, c: _Client, data: str | Any) -> None:
+        """Messages from a page: clock pings and events (anything else is ignored)."""
+        if isinstance(data, str):
+            try:
+                data = json.loads(data)
+            except ValueError:
+                return
+        if not isinstance(data, dict):
+            return
+        kind = data.get("type")
+        if kind == "ping":
+            # Clock-offset handshake: the page sends its performance.now(), we answer with ours.
+            pong = {"type": "pong", "t": data.get("t"), "server_ns": self.clock_ns()}
+            c.controls.append(_encode(c.fmt, pong))
+            c.wake.set()
+        elif kind == "event":
+            self._event_seq += 1
+            self._events.append(
+                {"seq": self._event_seq, "client": c.cid, "rx_ns": self.clock_ns(), **{k: v for k, v in data.items() if k != "type"}}
+            )
+
+    async def _index(self, request: web.Request) -> web.StreamResponse:
+        if self.assets.three_dir is None:
+            return web.Response(text=_MISSING_THREE, content_type="text/html", status=503)
+        return web.FileResponse(self.assets.web_dir / "index.html", headers={"Cache-Control": "no-cache"})
+
+    async def _glb(self, request: web.Request) -> web.StreamResponse:
+        return web.Response(body=self.assets.glb, content_type="model/gltf-binary")
+
+    async def _description(self, request: web.Request) -> web.StreamResponse:
+        return web.json_response(self.assets.description)
+
+    async def _clip(self, request: web.Request) -> web.StreamResponse:
+        clip = self.assets.clips.get(request.match_info["name"])
+        if clip is None:
+            raise web.HTTPNotFound(text=f"no clip {request.match_info['name']!r}; clips: {', '.join(self.assets.clips)}")
+        return web.json_response(clip)
+
+    def stats(self) -> dict[str, Any]:
+        """Relay counters and per-client state (call from the asyncio thread or via /api/stats)."""
+        now = asyncio.get_running_loop().time() if self._loop else 0.0
+        return {
+            "offered": self.offered,
+            "replaced": self.replaced,
+            "broadcasts": self.broadcasts,
+            "dropped_clients": self.dropped_clients,
+            "clients": [c.stats(now) for c in self._clients.values()],
+        }
+
+    async def _stats(self, request: web.Request) -> web.StreamResponse:
+        return web.json_response(self.stats())
+
+    async def _events_get(self, request: web.Request) -> web.StreamResponse:
+        since = int(request.query.get("since", "0"))
+        return web.json_response([e for e in self._events if e["seq"] > since])
+
+    async def _control_post(self, request: web.Request) -> web.StreamResponse:
+        try:
+            body = await request.json()
+        except ValueError:
+            raise web.HTTPBadRequest(text="control body must be a JSON object") from None
+        if not isinstance(body, dict) or not isinstance(body.get("op"), str):
+            raise web.HTTPBadRequest(text='control body must be a JSON object with an "op" string')
+        self._send_control(body)
+        return web.json_response({"ok": True, "clients": len(self._clients)})

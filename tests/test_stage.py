@@ -1,0 +1,387 @@
+"""The stage in a real browser: Debian chromium (SwiftShader WebGL2) driven by Playwright.
+
+One stage service runs as a real process (``python -m services.node``) for the module, fed by a
+:class:`~services.runtime.bus.Bus` publisher in the test process; pages load from it as a
+performer's browser would. Chromium is not optional: without it this file fails and says how to
+install it (``make test`` does).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import numpy as np
+import pytest
+
+from protocol import frames as f
+from puppetry.creatures import load_creature
+from services.runtime.bus import Bus
+from services.runtime.config import NodeSpec
+from services.stage.node import WEB_DIR, dof_set_for
+from tests.helpers import short_run_dir, wait_for
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--headless=new",
+    "--no-sandbox",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+W, H = 640, 360
+BG = np.array([0x1D, 0x21, 0x27])  # the page's opaque background
+CREATURE = "mammoth"
+
+
+def _require_browser() -> Any:
+    if not CHROMIUM.exists():
+        pytest.fail(
+            f"Debian chromium is missing ({CHROMIUM}): install it with "
+            "`apt-get update && apt-get install -y chromium` (make test does this)",
+            pytrace=False,
+        )
+    try:
+        from playwright.sync_api import sync_playwright
+    except ModuleNotFoundError:
+        pytest.fail(
+            "the Python package playwright is missing: `.venv/bin/pip install -e '.[dev]'` "
+            "(never `playwright install`: the tests use Debian's chromium)",
+            pytrace=False,
+        )
+    if not (WEB_DIR / "node_modules" / "three" / "build" / "three.module.js").exists():
+        pytest.fail("three.js is missing: run `npm ci --prefix services/stage/web`", pytrace=False)
+    return sync_playwright
+
+
+class Stage:
+    """The stage service process plus a publisher on its bus."""
+
+    def __init__(self, run_dir: Path) -> None:
+        self.run_dir = run_dir
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.url = ""
+        self.port = 0
+        self.bus = Bus("pub", run_dir, [])
+        self.creature = load_creature(CREATURE)
+        self.dof_set = dof_set_for(self.creature.name, self.creature.dof_names)
+        self.seq = 0
+        self.skel_seq = 0
+
+    def start(self, port: int = 0) -> None:
+        url_file = self.run_dir / "stage.url"
+        url_file.unlink(missing_ok=True)
+        spec = NodeSpec(
+            name="stage",
+            type="stage",
+            run_dir=str(self.run_dir),
+            config={"creature": CREATURE, "port": port, "stall_timeout_s": 2.0, "url_file": str(url_file)},
+        )
+        path = self.run_dir / "stage.spec.json"
+        path.write_bytes(msgspec.json.encode(spec))
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "services.node", str(path)],
+            stdout=subprocess.DEVNULL,
+            stderr=open(self.run_dir / "stage.log", "ab"),  # noqa: SIM115 - the child owns it
+        )
+        wait_for(url_file.exists, timeout_s=20, what="stage.url written")
+        self.url = url_file.read_text().strip()
+        self.port = int(self.url.rsplit(":", 1)[1].strip("/"))
+        missing = self.bus.wait_for_subscribers({"creature.pose": 1, "capture.skeleton": 1}, 10.0)
+        assert not missing, f"stage did not subscribe: {missing}"
+
+    def kill(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait(10)
+        self.proc = None
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        self.proc = None
+
+    def pose(self, values: np.ndarray) -> int:
+        now = time.monotonic_ns()
+        seq = self.seq
+        self.bus.publish(
+            "creature.pose",
+            f.CreaturePose(seq=seq, t_ns=now, src_t_ns=now, dof_set=self.dof_set, values=[float(v) for v in values]),
+        )
+        self.seq += 1
+        return seq
+
+    def skeleton(self, phase: float = 0.0) -> int:
+        now = time.monotonic_ns()
+        pos = np.array(
+            [[0, 1.75, 2.5], [0, 1.5, 2.5], [-0.2, 1.45, 2.5], [0.2, 1.45, 2.5], [-0.25, 1.15, 2.5],
+             [0.25, 1.15, 2.5], [-0.25, 0.9, 2.4], [0.25, 0.9 + 0.3 * np.sin(phase), 2.4],
+             [0, 1.2, 2.5], [-0.1, 0.95, 2.5], [0.1, 0.95, 2.5], [-0.1, 0.5, 2.5], [0.1, 0.5, 2.5],
+             [-0.1, 0.05, 2.5], [0.1, 0.05, 2.5]]
+        )
+        seq = self.skel_seq
+        self.bus.publish(
+            "capture.skeleton",
+            f.Skeleton(seq=seq, t_ns=now, src_t_ns=now, pos=[float(v) for v in pos.reshape(-1)], conf=[1.0] * 15, flags=f.SKEL_TRACKED),
+        )
+        self.skel_seq += 1
+        return seq
+
+    def api(self, path: str, body: dict[str, Any] | None = None) -> Any:
+        data = None if body is None else json.dumps(body).encode()
+        req = urllib.request.Request(self.url + path.lstrip("/"), data=data, headers={"Content-Type": "application/json"})
+        with urllib.request.urlopen(req, timeout=5) as r:
+            return json.loads(r.read())
+
+
+@pytest.fixture(scope="module")
+def stage() -> Iterator[Stage]:
+    with short_run_dir() as d:
+        s = Stage(d)
+        try:
+            s.start()
+            yield s
+        finally:
+            s.stop()
+            s.bus.close()
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    sync_playwright = _require_browser()
+    with sync_playwright() as pw:
+        # launch() gives every browser a fresh temporary profile (user data dir).
+        b = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+def open_page(browser: Any, stage: Stage, query: str = "") -> Any:
+    page = browser.new_page(viewport={"width": W, "height": H})
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(stage.url + query)
+    page.wait_for_function("window.stageStats && (window.stageStats.ready || window.stageStats.error)", timeout=20000)
+    assert page.evaluate("stageStats.error") is None, page.evaluate("stageStats.error")
+    page.wait_for_function("stageStats.connected && stageStats.clockOffsetMs !== null", timeout=10000)
+    assert not errors, errors
+    page.errors = errors  # type: ignore[attr-defined]
+    return page
+
+
+def show(page: Any, stage: Stage, values: np.ndarray) -> None:
+    """Publish ``values`` and wait until the page has drawn it (two frames after applying)."""
+    seq = stage.pose(values)
+    page.wait_for_function(f"stageStats.lastAppliedSeq >= {seq}", timeout=10000)
+    frames = page.evaluate("stageStats.frames")
+    page.wait_for_function(f"stageStats.frames >= {frames + 2}", timeout=10000)
+
+
+def shot(page: Any, **kw: Any) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(page.screenshot(**kw))))
+
+
+def projected_bbox(page: Any, stage: Stage, values: np.ndarray) -> tuple[float, float, float, float]:
+    """Screen bbox (x0, y0, x1, y1) of the creature skinned in Python, through the page's camera."""
+    cam = page.evaluate("stage.cameraInfo()")
+    view = np.array(cam["view"]).reshape(4, 4).T
+    proj = np.array(cam["proj"]).reshape(4, 4).T
+    verts = stage.creature.skin(values)
+    clip = np.c_[verts, np.ones(len(verts))] @ (proj @ view).T
+    ndc = clip[:, :3] / clip[:, 3:4]
+    x = (ndc[:, 0] + 1) / 2 * cam["width"]
+    y = (1 - ndc[:, 1]) / 2 * cam["height"]
+    return float(x.min()), float(y.min()), float(x.max()), float(y.max())
+
+
+def mask_bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
+    ys, xs = np.nonzero(mask)
+    return int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
+
+
+# -- tests -------------------------------------------------------------------------------------
+
+
+def test_page_loads_with_webgl2_and_the_rig(browser: Any, stage: Stage) -> None:
+    page = open_page(browser, stage)
+    st = page.evaluate("({w: stageStats.webgl2, r: stageStats.renderer, c: stageStats.creature, d: stageStats.dofSet})")
+    assert st["w"] is True and st["r"]
+    assert st["c"] == CREATURE and st["d"] == stage.dof_set
+    # Served from node_modules, pinned in package.json: the page's three is that version.
+    pinned = json.loads((WEB_DIR / "package.json").read_text())["dependencies"]["three"]
+    rev = page.evaluate("import('three').then(t => t.REVISION)")
+    assert pinned.split(".")[1] == rev
+    page.close()
+
+
+def test_dof_values_pose_the_bones_as_the_python_rig_does(browser: Any, stage: Stage) -> None:
+    page = open_page(browser, stage, "?hud=0")
+    c = stage.creature
+    rng = np.random.default_rng(3)
+    values = c.lower() + rng.uniform(0.1, 0.9, c.num_dofs) * (c.upper() - c.lower())
+    page.evaluate("v => stage.setLive(false) || stage.applyPose(v)", [float(v) for v in values])
+    got = np.array(page.evaluate("stage.jointGlobals()")).reshape(-1, 4, 4).transpose(0, 2, 1)
+    want = c.global_transforms(values)
+    np.testing.assert_allclose(got, want, atol=2e-5)
+    page.close()
+
+
+def test_poses_arrive_and_are_applied(browser: Any, stage: Stage) -> None:
+    page = open_page(browser, stage)
+    before = page.evaluate("stageStats.posesApplied")
+    rest = stage.creature.rest_values()
+    last = -1
+    for i in range(40):
+        v = rest.copy()
+        v[1] += 0.2 * np.sin(i / 5)
+        last = stage.pose(v)
+        stage.skeleton(i / 5)
+        time.sleep(1 / 60)
+    page.wait_for_function(f"stageStats.lastAppliedSeq === {last}", timeout=10000)
+    st = page.evaluate("({a: stageStats.posesApplied, s: stageStats.lastSeq, k: stageStats.skeletonsApplied, l: stageStats.poseLog.slice(-5)})")
+    assert st["s"] == last
+    assert st["a"] - before >= 5  # newest-only: fewer than sent is fine, but they keep coming
+    assert st["k"] > 0
+    for e in st["l"]:  # stage-clock timestamps in causal order, latency plausible
+        assert e["src"] <= e["rx"] <= e["relay"] and e["arrive"] <= e["apply"] + 0.2
+        assert 0 < e["apply"] - e["src"] < 1000
+    page.close()
+
+
+def test_screenshot_has_the_creature_where_the_rig_puts_it(browser: Any, stage: Stage) -> None:
+    page = open_page(browser, stage, "?hud=0&skeleton=0&grid=0")
+    c = stage.creature
+    rest = c.rest_values()
+    show(page, stage, rest)
+    a = shot(page)[..., :3].astype(int)
+    mask_a = np.abs(a - BG).max(axis=2) > 8
+    pa = projected_bbox(page, stage, rest)
+    assert np.allclose(mask_bbox(mask_a), pa, atol=3), (mask_bbox(mask_a), pa)
+    assert mask_a.mean() > 0.05  # the creature fills a real part of the view
+    # A large DOF change: every DOF near its upper limit.
+    posed = c.lower() + 0.95 * (c.upper() - c.lower())
+    show(page, stage, posed)
+    b = shot(page)[..., :3].astype(int)
+    mask_b = np.abs(b - BG).max(axis=2) > 8
+    pb = projected_bbox(page, stage, posed)
+    assert np.allclose(mask_bbox(mask_b), pb, atol=3), (mask_bbox(mask_b), pb)
+    changed = (np.abs(a - b).max(axis=2) > 8).mean()
+    assert changed > 0.02, changed
+    # Same pose again -> the same picture (rendering is deterministic here).
+    show(page, stage, rest)
+    assert (np.abs(shot(page)[..., :3].astype(int) - a).max(axis=2) > 8).mean() < 0.001
+    page.close()
+
+
+def test_transparent_mode_has_transparent_pixels(browser: Any, stage: Stage) -> None:
+    page = open_page(browser, stage, "?transparent=1&hud=0&grid=0&skeleton=0")
+    rest = stage.creature.rest_values()
+    show(page, stage, rest)
+    img = shot(page, omit_background=True)
+    assert img.shape[2] == 4
+    alpha = img[..., 3]
+    x0, y0, x1, y1 = projected_bbox(page, stage, rest)
+    outside = np.ones_like(alpha, dtype=bool)
+    outside[max(0, int(y0) - 2): int(y1) + 3, max(0, int(x0) - 2): int(x1) + 3] = False
+    assert (alpha[outside] == 0).mean() > 0.99  # the background is see-through
+    assert (alpha == 255).mean() > 0.05  # the creature is opaque
+    page.close()
+
+
+def test_control_messages_reach_the_page_and_events_come_back(browser: Any, stage: Stage) -> None:
+    page = open_page(browser, stage)
+    assert stage.api("/api/control", {"op": "prompt", "text": "walk like a mammoth"})["clients"] >= 1
+    page.wait_for_function("document.getElementById('prompt').textContent === 'walk like a mammoth'", timeout=5000)
+    stage.api("/api/control", {"op": "play_clip", "name": "ear_flap"})
+    page.wait_for_function("stageStats.clip === 'ear_flap'", timeout=5000)
+    wait_for(lambda: any(e["event"] == "clip_start" and e["clip"] == "ear_flap" for e in stage.api("/api/events")), what="clip_start event")
+    page.wait_for_function("stageStats.clip === null", timeout=5000)  # 48 frames at 30 fps
+    page.close()
+
+
+def _stalled_ws_client(port: int) -> socket.socket:
+    """A WebSocket client that handshakes and then never reads."""
+    s = socket.socket()
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    s.connect(("127.0.0.1", port))
+    s.sendall(
+        b"GET /ws HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+        b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n"
+    )
+    return s
+
+
+def test_two_pages_receive_and_a_stalled_client_does_not_slow_them(browser: Any, stage: Stage) -> None:
+    pages = [open_page(browser, stage, "?hud=0"), open_page(browser, stage, "?hud=0")]
+    stalled = _stalled_ws_client(stage.port)
+    try:
+        wait_for(lambda: len(stage.api("/api/stats")["clients"]) >= 3, what="three clients")
+        rest = stage.creature.rest_values()
+        # 3 s at 100 Hz of poses and skeletons: far more than the stalled socket can buffer.
+        t0 = time.monotonic()
+        n = 0
+        stall_seen = False
+        while time.monotonic() - t0 < 3.0:
+            v = rest.copy()
+            v[0] += 0.05 * np.sin(n / 10)
+            last = stage.pose(v)
+            stage.skeleton(n / 10)
+            n += 1
+            time.sleep(0.01)
+            if n % 25 == 0:
+                clients = stage.api("/api/stats")["clients"]
+                stall_seen = stall_seen or any(c["stalled_s"] > 0.3 for c in clients)
+        assert stall_seen, "the raw client never stalled: the test did not test anything"
+        for p in pages:
+            p.wait_for_function(f"stageStats.lastAppliedSeq === {last}", timeout=10000)
+            log = p.evaluate(f"stageStats.poseLog.filter(e => e.seq >= {last - n})")
+            assert len(log) > 30, len(log)  # kept applying poses through the stall
+            relay = sorted(e["relay"] - e["rx"] for e in log)
+            deliver = sorted(e["arrive"] - e["relay"] for e in log)
+            assert relay[len(relay) // 2] < 5.0, relay  # the service side stays fast
+            assert deliver[len(deliver) // 2] < 60.0, deliver  # under a frame or so of a busy page
+        # The stalled client is cut off after stall_timeout_s (2 s here); the pages stay.
+        wait_for(lambda: stage.api("/api/stats")["dropped_clients"] >= 1, timeout_s=6, what="stalled client dropped")
+        assert len(stage.api("/api/stats")["clients"]) == 2
+    finally:
+        stalled.close()
+        for p in pages:
+            p.close()
+
+
+def test_page_reconnects_after_the_stage_restarts(browser: Any, stage: Stage) -> None:
+    page = open_page(browser, stage)
+    rest = stage.creature.rest_values()
+    show(page, stage, rest)
+    applied = page.evaluate("stageStats.posesApplied")
+    stage.kill()
+    page.wait_for_function("!stageStats.connected", timeout=5000)
+    stage.start(port=stage.port)  # the same URL, as a restarted launch would serve
+    page.wait_for_function("stageStats.connected && stageStats.reconnects >= 1", timeout=10000)
+    t0 = time.monotonic()
+    while page.evaluate("stageStats.posesApplied") <= applied:
+        assert time.monotonic() - t0 < 10, "no poses applied after the restart"
+        stage.pose(rest)
+        time.sleep(0.03)
+    assert not page.errors  # type: ignore[attr-defined]
+    page.close()
