@@ -26,6 +26,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "services.cli.servo_cmd",
     "services.cli.fakebus_cmd",
     "services.cli.render_cmd",
+    "services.cli.keys_cmd",
 )
 
 

@@ -18,6 +18,32 @@ class ConfigError(ValueError):
     """A launch file or service configuration that cannot be used; the message says why."""
 
 
+class CurveSpec(msgspec.Struct, forbid_unknown_fields=True):
+    """Where a process finds its CurveZMQ keys (paths, never key material; see docs/network.md).
+
+    Built by the launch loader from ``[bus] curve = {...}`` with every path made absolute, and
+    passed to each service in its :class:`NodeSpec`; :meth:`services.runtime.bus.CurveKeys.load`
+    reads the files. The scheme is one keypair per machine:
+
+    - ``server_secret``: this machine's secret certificate (``puppet keys generate``). Every
+      publisher on this machine that must be secured is a CURVE server with it.
+    - ``authorized_dir``: public certificates (``*.key``) of the clients allowed to subscribe to
+      this machine's secured publishers; this machine's own client key is always allowed.
+    - ``client_secret``: the key subscribers on this machine present (default: ``server_secret``).
+    - ``server_public``: public certificate of the publishers at the ``static_peers`` and
+      ``connect`` endpoints (the other machine's stack key).
+    - ``peer_public``: per-endpoint overrides of ``server_public`` (several other machines).
+    - ``force``: secure loopback endpoints too (``[bus] force_curve``; tests).
+    """
+
+    server_secret: str = ""
+    client_secret: str = ""
+    authorized_dir: str = ""
+    server_public: str = ""
+    peer_public: dict[str, str] = {}
+    force: bool = False
+
+
 class NodeSpec(msgspec.Struct, forbid_unknown_fields=True):
     """Everything a service process needs to start: written by the supervisor or the CLI."""
 
@@ -35,6 +61,7 @@ class NodeSpec(msgspec.Struct, forbid_unknown_fields=True):
     log_level: str = "info"
     launch_text: str = ""
     supervisor_pid: int = 0
+    curve: CurveSpec | None = None  # None: plain ZeroMQ (loopback only)
 
 
 _FIELD = re.compile(r"`\$(?:\.(\w+))?")

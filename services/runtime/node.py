@@ -29,7 +29,7 @@ import msgspec
 from protocol import frames as f
 from protocol.codec import FrameDecoder
 from protocol.version import PROTOCOL_VERSION
-from services.runtime.bus import Bus
+from services.runtime.bus import Bus, CurveKeys
 from services.runtime.config import NodeSpec, validate_config
 from services.runtime.logsetup import setup_logging
 from services.runtime.rate import RateKeeper
@@ -172,6 +172,7 @@ class Runner:
             static_peers=spec.static_peers,
             recv_hwm=self.decl.recv_hwm,
             nodrop=self.decl.nodrop,
+            curve=CurveKeys.load(spec.curve) if spec.curve is not None else None,
         )
         self.decoder = FrameDecoder(logging.getLogger(f"{spec.name}.decode"))
         self.stop_requested = False

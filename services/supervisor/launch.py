@@ -15,6 +15,14 @@ A launch file is TOML with three tables (every key optional unless marked)::
     transport = "ipc"           # ipc | tcp
     host = "127.0.0.1"          # tcp bind address
     static_peers = []           # extra endpoints to subscribe to (other machines)
+    force_curve = false         # secure loopback endpoints too (tests); needs curve
+    [bus.curve]                 # CurveZMQ keys (docs/network.md); required for any endpoint
+                                # that is not loopback. Paths are relative to this file.
+    server_secret = "~/.config/creature-puppetry/keys/pc.key_secret"   # this machine's key
+    authorized_dir = "~/.config/creature-puppetry/keys/authorized"     # who may subscribe
+    client_secret = ""          # key presented to other publishers (default: server_secret)
+    server_public = "~/.config/creature-puppetry/keys/authorized/pi.key"  # their publishers' key
+    peer_public = {}            # endpoint -> public cert, when several machines have keys
 
     [services.NAME]
     type = "replay"             # required: a services.registry.NODE_TYPES name
@@ -28,6 +36,9 @@ A launch file is TOML with three tables (every key optional unless marked)::
     on_exit = "ignore"          # ignore | shutdown: stop the stack when this one ends for good
     critical = false            # true: if it fails for good, the whole stack stops
     enabled = true
+    host = "0.0.0.0"            # bind this service's publisher on tcp://HOST:PORT (default: [bus])
+    port = 5601                 # fixed tcp port (required when host is not loopback)
+    connect = []                # extra publisher endpoints for this service (other machines)
 
     [services.NAME.config]      # the node's Config, validated against its Config struct
     file = "take1.mcap"
@@ -40,6 +51,10 @@ Relative paths inside service configs are passed through unchanged; services ope
 to their working directory, which is the supervisor's working directory (children inherit it).
 Run ``puppet launch`` from the directory the paths are written for (usually the repository
 root); :attr:`LaunchFile.launch_dir` is available to tools that want the file's own directory.
+
+Network security (docs/network.md): a service whose bind host is not loopback, and a static peer
+or ``connect`` endpoint that is not loopback, need ``[bus] curve`` keys; without them the file is
+refused here, naming the service and the endpoint.
 
 A dependency on a disabled service is dropped (disabling a recorder must not force edits to every
 ``after`` list); the dependency cycle check still covers disabled services.
@@ -59,7 +74,8 @@ import msgspec
 from msgspec import Meta
 
 from services.registry import node_class
-from services.runtime.config import ConfigError, validate_config
+from services.runtime.bus import CurveKeys, is_loopback_endpoint, is_loopback_host
+from services.runtime.config import ConfigError, CurveSpec, validate_config
 from services.runtime.node import Declaration, Node
 
 log = logging.getLogger("services.supervisor.launch")
@@ -84,10 +100,20 @@ class _LaunchTable(msgspec.Struct, forbid_unknown_fields=True):
     log_level: Literal["debug", "info", "warning", "error"] = "info"
 
 
+class _CurveTable(msgspec.Struct, forbid_unknown_fields=True):
+    server_secret: str = ""
+    client_secret: str = ""
+    authorized_dir: str = ""
+    server_public: str = ""
+    peer_public: dict[str, str] = {}
+
+
 class _BusTable(msgspec.Struct, forbid_unknown_fields=True):
     transport: Literal["ipc", "tcp"] = "ipc"
     host: str = "127.0.0.1"
     static_peers: list[str] = []
+    curve: _CurveTable | None = None
+    force_curve: bool = False
 
 
 class _ServiceTable(msgspec.Struct, forbid_unknown_fields=True):
@@ -102,6 +128,9 @@ class _ServiceTable(msgspec.Struct, forbid_unknown_fields=True):
     on_exit: OnExit = "ignore"
     critical: bool = False
     enabled: bool = True
+    host: str | None = None
+    port: Annotated[int, Meta(ge=0, le=65535)] = 0
+    connect: list[str] = []
     config: dict[str, Any] = {}
 
 
@@ -124,6 +153,9 @@ class ServiceDef:
     config: dict[str, Any]  # the raw table, passed to the process in its NodeSpec
     node_class: builtins.type[Node]  # (the ``type`` field shadows the builtin in this body)
     declaration: Declaration
+    host: str | None = None  # own bind address (tcp); None: the [bus] settings
+    port: int = 0  # own tcp port; 0: any free port
+    connect: tuple[str, ...] = ()  # publisher endpoints on top of [bus] static_peers
 
 
 @dataclass(frozen=True)
@@ -144,6 +176,7 @@ class LaunchFile:
     static_peers: tuple[str, ...]
     services: dict[str, ServiceDef]  # every service, in file order
     order: tuple[str, ...]  # enabled services in start order (dependencies first)
+    curve: CurveSpec | None = None  # CurveZMQ key paths (absolute), or None: plain loopback only
 
     @property
     def launch_dir(self) -> Path:
@@ -153,6 +186,103 @@ class LaunchFile:
     def enabled(self) -> list[ServiceDef]:
         """Enabled services in start order."""
         return [self.services[n] for n in self.order]
+
+    def bind_of(self, name: str) -> tuple[str, str, int]:
+        """(transport, host, port) the publisher of service ``name`` binds.
+
+        A service with its own ``host`` or ``port`` binds tcp (an ipc socket has neither);
+        the others use the ``[bus]`` settings.
+        """
+        svc = self.services[name]
+        if svc.host is None and not svc.port:
+            return self.transport, self.host, 0
+        return "tcp", svc.host if svc.host is not None else self.host, svc.port
+
+    def peers_of(self, name: str) -> list[str]:
+        """Static publisher endpoints service ``name`` subscribes to: [bus] then its own."""
+        out = list(self.static_peers)
+        out.extend(ep for ep in self.services[name].connect if ep not in out)
+        return out
+
+
+_CURVE_HINT = (
+    'add [bus] curve = { server_secret = "...", authorized_dir = "..." } '
+    "(keys from `puppet keys generate`; see docs/network.md)"
+)
+
+
+def _curve_spec(bt: _BusTable, launch_dir: Path) -> CurveSpec | None:
+    """The [bus] curve table with its paths made absolute (relative to the launch file)."""
+    if bt.curve is None:
+        if bt.force_curve:
+            raise ConfigError(f"[bus]: force_curve needs curve keys: {_CURVE_HINT}")
+        return None
+    c = bt.curve
+
+    def resolve(path: str) -> str:
+        if not path:
+            return ""
+        return str((launch_dir / Path(path).expanduser()).absolute())
+
+    return CurveSpec(
+        server_secret=resolve(c.server_secret),
+        client_secret=resolve(c.client_secret),
+        authorized_dir=resolve(c.authorized_dir),
+        server_public=resolve(c.server_public),
+        peer_public={ep: resolve(path) for ep, path in c.peer_public.items()},
+        force=bt.force_curve,
+    )
+
+
+def _check_network(launch: LaunchFile, keys: CurveKeys | None) -> None:
+    """Refuse endpoints reachable from other machines unless CurveZMQ keys cover them."""
+    if keys is not None and keys.force and keys.server_secret is None:
+        raise ConfigError("[bus]: force_curve secures every publisher: set curve.server_secret")
+    ports: dict[int, str] = {}
+    all_peers: set[str] = set(launch.static_peers)
+    for svc in launch.enabled():
+        where = f"[services.{svc.name}]" if svc.host is not None else "[bus]"
+        transport, host, port = launch.bind_of(svc.name)
+        if not is_loopback_host(host):
+            if keys is None or keys.server_secret is None:
+                raise ConfigError(
+                    f"{where}: host {host!r} (service {svc.name!r}) is not loopback: an endpoint "
+                    f"reachable from other machines requires CurveZMQ: {_CURVE_HINT}"
+                )
+            if transport == "tcp" and not port:
+                raise ConfigError(
+                    f"[services.{svc.name}]: host {host!r} is not loopback: give it a fixed port "
+                    "so the other machines can list tcp://THIS-MACHINE:PORT as a static peer"
+                )
+        if port:
+            if port in ports:
+                raise ConfigError(
+                    f"[services.{svc.name}]: port {port} is already used by service {ports[port]!r}"
+                )
+            ports[port] = svc.name
+        for ep in launch.peers_of(svc.name):
+            all_peers.add(ep)
+            place = "[bus] static_peers" if ep in launch.static_peers else f"[services.{svc.name}] connect"
+            secure = keys.needs_curve(ep) if keys is not None else not is_loopback_endpoint(ep)
+            if not secure:
+                continue
+            if keys is None or keys.client_secret is None:
+                raise ConfigError(
+                    f"{place}: {ep!r} is not loopback: subscribing to another machine requires "
+                    f"CurveZMQ (or anyone on the network could inject frames): {_CURVE_HINT}"
+                )
+            if keys.server_key_for(ep) is None:
+                raise ConfigError(
+                    f"{place}: {ep!r} needs the publisher's public key: set [bus] "
+                    "curve.server_public (or curve.peer_public for this endpoint)"
+                )
+    if keys is not None:
+        for ep in keys.peer_keys:
+            if ep not in all_peers:
+                raise ConfigError(
+                    f"[bus] curve.peer_public: {ep!r} is neither a static peer nor a service's "
+                    "connect endpoint"
+                )
 
 
 def _convert(table: Any, cls: type[msgspec.Struct], where: str) -> Any:
@@ -302,6 +432,8 @@ def parse_launch(text: str, path: Path) -> LaunchFile:
         for d in st.after:
             if not tables[d].enabled:
                 log.info("%s: dependency %s is disabled; not waiting for it", sname, d)
+        if st.host is not None and not st.host.strip():
+            raise ConfigError(f"{where}: host is empty (use \"127.0.0.1\" for this machine only)")
         services[sname] = ServiceDef(
             name=sname,
             type=st.type,
@@ -318,11 +450,19 @@ def parse_launch(text: str, path: Path) -> LaunchFile:
             config=dict(st.config),
             node_class=cls,
             declaration=decl,
+            host=st.host,
+            port=st.port,
+            connect=tuple(st.connect),
         )
     order = start_order(services)
     if not order:
         raise ConfigError(f"{where_file}: every service is disabled")
-    return LaunchFile(
+    curve = _curve_spec(bt, path.parent)
+    try:
+        keys = CurveKeys.load(curve) if curve is not None else None
+    except ConfigError as exc:
+        raise ConfigError(f"[bus] {exc}") from None
+    launch = LaunchFile(
         path=path,
         text=text,
         name=name,
@@ -337,7 +477,10 @@ def parse_launch(text: str, path: Path) -> LaunchFile:
         static_peers=tuple(bt.static_peers),
         services=services,
         order=order,
+        curve=curve,
     )
+    _check_network(launch, keys)
+    return launch
 
 
 def load_launch(path: str | Path) -> LaunchFile:

@@ -58,7 +58,7 @@ import zmq
 import services
 from protocol import frames as f
 from protocol.codec import FrameDecoder
-from services.runtime.bus import Bus, read_peers
+from services.runtime.bus import Bus, CurveKeys, read_peers
 from services.runtime.config import NodeSpec
 from services.runtime.node import PERMANENT_EXIT_CODES
 from services.runtime.paths import run_dir as default_run_dir
@@ -178,20 +178,23 @@ def build_spec(
 ) -> NodeSpec:
     """The NodeSpec the supervisor hands to service ``name``."""
     svc = launch.services[name]
+    transport, host, port = launch.bind_of(name)
     return NodeSpec(
         name=name,
         type=svc.type,
         run_dir=str(run_dir),
         config=dict(svc.config),
-        transport=launch.transport,
-        host=launch.host,
-        static_peers=list(launch.static_peers),
+        transport=transport,
+        host=host,
+        port=port,
+        static_peers=launch.peers_of(name),
         expect_subscribers=expected_subscribers(launch, name, not_subscribing),
         wait_subscribers_s=launch.wait_subscribers_s,
         heartbeat_s=launch.heartbeat_s,
         log_level=launch.log_level,
         launch_text=launch.text,
         supervisor_pid=supervisor_pid,
+        curve=launch.curve,
     )
 
 
@@ -414,6 +417,7 @@ class Supervisor:
             transport=self.launch.transport,
             host=self.launch.host,
             static_peers=self.launch.static_peers,
+            curve=CurveKeys.load(self.launch.curve) if self.launch.curve is not None else None,
         )
         self._poller.register(self._bus.sub, zmq.POLLIN)
         self._flush_status()
