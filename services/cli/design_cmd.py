@@ -319,6 +319,10 @@ def register(subparsers: Any) -> None:
                         "default %(default)g: off)")
     x.set_defaults(func=_cmd_example)
 
+    from services.cli.design_record import register_record  # puppet design record
+
+    register_record(sub)
+
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m services.cli.design_cmd ...`` (same as ``puppet design ...``)."""
