@@ -5,6 +5,13 @@ most ``join_timeout_ms`` for its coupled partner; then it is blended with what t
 last coupled state, or direct only) and the frame is flagged ``POSE_PARTIAL`` and counted.
 Poses leave in ``seq`` order with ``src_t_ns`` carried through. A pose for another rig (its
 ``dof_set`` differs from the profile's) is rejected and counted.
+
+A restarted capture (or replay) starts its ``seq`` over. A frame whose ``seq`` is not above the
+last emitted one is *late* (discarded, counted) unless its ``src_t_ns`` (capture time, shared by
+both inputs) is later than the last emitted pose's: then the source has restarted, the join
+starts over (``restarts`` counted) and frames from before the restart are discarded as late.
+Without this the blend would drop every frame until the new ``seq`` caught up with the old one.
+Frames without a source time (``src_t_ns`` 0) are never taken for a restart.
 """
 
 from __future__ import annotations
@@ -54,6 +61,9 @@ class BlendCore:
         self.partial = 0
         self.wrong_rig = 0
         self.late = 0
+        self.restarts = 0  # upstream restarts seen (seq started over with later source times)
+        self.last_src_ns = 0  # src_t_ns of the last emitted pose
+        self.epoch_src_ns = 0  # src_t_ns of the first frame since the last restart
 
     def _ok(self, frame: f.DirectPose | f.CoupledPose) -> bool:
         # A coupled pose without an active cycle carries no values (nothing to blend): it is
@@ -70,11 +80,32 @@ class BlendCore:
             return False
         return True
 
+    def _late(self, frame: f.DirectPose | f.CoupledPose) -> bool:
+        """True if ``frame`` comes too late (counted); starts the join over on a source restart."""
+        src = frame.src_t_ns
+        if src and src < self.epoch_src_ns:
+            self.late += 1  # in flight from before the source restarted
+            return True
+        if frame.seq > self.last_seq:
+            return False
+        if src and self.last_src_ns and src > self.last_src_ns:
+            self.restarts += 1
+            log.warning(
+                "seq went back from %d to %d with a later source time: the source restarted; "
+                "the join starts over (%d restarts so far)", self.last_seq, frame.seq, self.restarts,
+            )
+            self.direct.clear()
+            self.coupled.clear()
+            self.last_seq = -1
+            self.epoch_src_ns = src
+            return False
+        self.late += 1
+        return True
+
     def add_direct(self, frame: f.DirectPose, now_ns: int) -> list[f.CreaturePose]:
         if not self._ok(frame):
             return []
-        if frame.seq <= self.last_seq:
-            self.late += 1
+        if self._late(frame):
             return []
         self.direct[frame.seq] = (now_ns, frame)
         return self.flush(now_ns)
@@ -85,8 +116,7 @@ class BlendCore:
             return []
         if not self._ok(frame):
             return []
-        if frame.seq <= self.last_seq:
-            self.late += 1
+        if self._late(frame):
             return []
         self.coupled[frame.seq] = frame
         while len(self.coupled) > self.max_pending:
@@ -128,6 +158,7 @@ class BlendCore:
         if d.flags & _HOLD_FLAGS:
             flags |= f.POSE_HOLD
         self.last_seq = d.seq
+        self.last_src_ns = d.src_t_ns or self.last_src_ns
         return f.CreaturePose(seq=d.seq, src_t_ns=d.src_t_ns, dof_set=self.dof_set, values=y.tolist(), flags=flags)
 
 

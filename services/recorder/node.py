@@ -43,6 +43,21 @@ def output_path(template: str, launch: str) -> Path:
     return Path(template.format(time=time.strftime("%Y%m%d-%H%M%S"), launch=launch or "puppet"))
 
 
+def unused_path(path: Path) -> Path:
+    """``path``, or ``path`` with ``-1``, ``-2``, ... before its suffix if that file exists.
+
+    A recorder restarted by the supervisor (within a second, so ``{time}`` expands to the same
+    name; or a template without ``{time}``) must not truncate the file its killed predecessor
+    left: that file is the recording up to the crash.
+    """
+    candidate = path
+    n = 0
+    while candidate.exists():
+        n += 1
+        candidate = path.with_name(f"{path.stem}-{n}{path.suffix}")
+    return candidate
+
+
 class RecorderNode(Node):
     """Writes every frame it receives, as received."""
 
@@ -54,7 +69,7 @@ class RecorderNode(Node):
         self.writer: RecordingWriter | None = None
 
     def start(self, now_ns: int) -> None:
-        self.path = output_path(self.config.output, self.run_name or self.name)
+        self.path = unused_path(output_path(self.config.output, self.run_name or self.name))
         self.path.parent.mkdir(parents=True, exist_ok=True)
         meta = {"recorder": self.name}
         if self.launch_text:
