@@ -156,3 +156,26 @@ def test_recorder_skips_invalid_frames_and_counts_them(tmp_path: Path) -> None:
     with RecordingReader(out) as r:
         assert [m.payload for m in r.messages()] == [burst[0][1], burst[2][1]]
         assert isinstance(codec.decode_strict(burst[0][1]), f.Skeleton)
+
+
+def test_recorder_splits_long_recordings_into_complete_files(tmp_path: Path) -> None:
+    from services.recorder.node import RecorderConfig, RecorderNode
+
+    out = tmp_path / "long-{time}.mcap"
+    node = RecorderNode("rec", RecorderConfig(output=str(out), split_s=1.0))
+    node.start(0)
+    payloads = [codec.encode(skeleton(i, 10 + i)) for i in range(30)]
+    for i, p in enumerate(payloads):
+        t = i * 100_000_000  # 10 Hz for 3 s
+        node.on_raw("capture.skeleton", p, codec.decode_strict(p), t)
+        node.on_tick(t)
+    node.close(3_000_000_000)
+    assert len(node.files) == 3
+    got: list[bytes] = []
+    for i, path in enumerate(node.files):
+        with RecordingReader(path) as r:
+            assert not r.truncated
+            if i:
+                assert r.metadata.get("continues") == node.files[i - 1].name
+            got += [m.payload for m in r.messages(["capture.skeleton"])]
+    assert got == payloads  # nothing lost or repeated across the split

@@ -30,6 +30,10 @@ class RecorderConfig(msgspec.Struct, forbid_unknown_fields=True):
     topics: list[str] = []  # empty: every topic the table marks as recorded
     namespaces: list[str] = msgspec.field(default_factory=lambda: [""])  # e.g. ["", "p2"]
     flush_interval_s: float = 0.5
+    # Start a new file after this long (0 = never). Bounds a long show's recorder memory (the
+    # MCAP writer keeps one index entry per chunk until the file is closed) and the size of
+    # any one file; each file is complete and indexed on its own.
+    split_s: float = 600.0
 
 
 def recorded_topics(config: RecorderConfig) -> list[str]:
@@ -67,14 +71,23 @@ class RecorderNode(Node):
         super().__init__(name, config, launch_text)
         self.path = output_path(config.output, self.run_name or name)
         self.writer: RecordingWriter | None = None
+        self.files: list[Path] = []
+        self.opened_ns = 0
 
     def start(self, now_ns: int) -> None:
+        self._open(now_ns)
+
+    def _open(self, now_ns: int) -> None:
         self.path = unused_path(output_path(self.config.output, self.run_name or self.name))
         self.path.parent.mkdir(parents=True, exist_ok=True)
         meta = {"recorder": self.name}
         if self.launch_text:
             meta["launch"] = self.launch_text
+        if self.files:
+            meta["continues"] = self.files[-1].name
         self.writer = RecordingWriter(self.path, meta, flush_interval_s=self.config.flush_interval_s)
+        self.opened_ns = now_ns
+        self.files.append(self.path)
         log.info("recording to %s", self.path)
 
     @classmethod
@@ -91,9 +104,14 @@ class RecorderNode(Node):
         self.writer.write(topic, payload, log_time_ns=now_ns, publish_time_ns=frame.t_ns, sequence=frame.seq)
 
     def on_tick(self, now_ns: int) -> None:
-        flush = getattr(self.writer, "flush", None) if self.writer is not None else None
-        if flush is not None:
-            flush()
+        if self.writer is None:
+            return
+        if self.config.split_s > 0 and now_ns - self.opened_ns >= self.config.split_s * 1e9:
+            self.writer.close()
+            log.info("wrote %s (%d messages); continuing in a new file", self.path, self.writer.messages_written)
+            self._open(now_ns)
+            return
+        self.writer.flush()
 
     def status(self) -> str:
         return "recording"
