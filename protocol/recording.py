@@ -781,7 +781,12 @@ class RecordingReader:
                 if name == METADATA_NAME:
                     record = self._record_at(offset, Opcode.METADATA)
                     if record is not None:
-                        return dict(_parse(Metadata, record).metadata)
+                        # The data section is not covered by the summary CRC: a damaged record
+                        # must surface as RecordingError, never as the internal _Damaged.
+                        try:
+                            return dict(_parse(Metadata, record).metadata)
+                        except _Damaged as exc:
+                            raise self._damaged(offset, str(exc)) from exc
         # Sequential: our writer puts the metadata right after the header, before any data.
         first = True
         reached_data = False
@@ -933,10 +938,13 @@ class RecordingReader:
             ids: set[int] = set()
             lo, hi = _U64, 0
             for rec in records:
+                # The first definition of an id wins (MCAP requires repeats to be identical): a
+                # repeat from a summary section whose footer is lost has no CRC, and a damaged
+                # one must not rename a channel read from a CRC-checked chunk.
                 if isinstance(rec, Schema):
-                    self._schemas[rec.id] = rec
+                    self._schemas.setdefault(rec.id, rec)
                 elif isinstance(rec, Channel):
-                    self._channels[rec.id] = rec
+                    self._channels.setdefault(rec.id, rec)
                 elif isinstance(rec, Message):
                     ids.add(rec.channel_id)
                     lo, hi = min(lo, rec.log_time), max(hi, rec.log_time)

@@ -22,6 +22,7 @@ import hashlib
 import io
 import json
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -98,7 +99,10 @@ class Profile:
     def validate(self, where: str = "profile") -> None:
         """Check shapes and finiteness; :class:`ProfileError` says what is wrong."""
         n = self.num_dofs
-        k = len(self.feature_spec.get("names", []))
+        names = self.feature_spec.get("names", [])
+        if not isinstance(names, list):
+            raise ProfileError(f"{where}: feature_spec names must be a list, got {type(names).__name__}")
+        k = len(names)
 
         def need(cond: bool, msg: str) -> None:
             if not cond:
@@ -109,8 +113,11 @@ class Profile:
             arr = getattr(self, name)
             need(arr.shape == (n,), f"{name} has shape {arr.shape}, expected ({n},)")
         need(bool(np.all(self.dof_lower <= self.dof_upper)), "a DOF's lower limit exceeds its upper")
-        need(self.a_indptr.shape == (n + 1,), f"A has {self.a_indptr.shape[0] - 1} rows, expected {n}")
-        need(int(self.a_indptr[-1]) == self.a_data.shape[0] == self.a_indices.shape[0], "A's CSR arrays disagree")
+        # Messages and checks never index a shape before its rank is known (a 0-d array from a
+        # damaged file must be refused, not raise IndexError).
+        need(self.a_indptr.shape == (n + 1,), f"A's row pointers have shape {self.a_indptr.shape}, expected ({n + 1},)")
+        need(self.a_data.ndim == 1 and self.a_indices.ndim == 1
+             and int(self.a_indptr[-1]) == self.a_data.shape[0] == self.a_indices.shape[0], "A's CSR arrays disagree")
         need(bool(np.all(np.diff(self.a_indptr) >= 0)), "A's row pointers decrease")
         if self.a_indices.size:
             need(int(self.a_indices.min()) >= 0 and int(self.a_indices.max()) < k, "A refers to a feature that is not selected")
@@ -118,7 +125,8 @@ class Profile:
         for c in self.cycles:
             need(c.mask.shape == (n,), f"cycle {c.name!r}: mask shape {c.mask.shape}, expected ({n},)")
             need(c.creature_values.ndim == 2 and c.creature_values.shape[1] == n, f"cycle {c.name!r}: creature values need {n} columns")
-            need(c.human_features.shape[0] == c.creature_values.shape[0], f"cycle {c.name!r}: human and creature frame counts differ")
+            need(c.human_features.ndim == 2 and c.human_features.shape[0] == c.creature_values.shape[0],
+                 f"cycle {c.name!r}: human and creature frame counts differ")
             need(c.fps > 0, f"cycle {c.name!r}: fps must be positive")
         for name, arr in self._arrays().items():
             if np.issubdtype(arr.dtype, np.floating):
@@ -192,7 +200,11 @@ def _read_array(zf: zipfile.ZipFile, where: str, name: str, meta: dict[str, Any]
         raise ProfileError(f"{where}: array {name} is missing from the file") from None
     if info.file_size > _MAX_ARRAY_BYTES:
         raise ProfileError(f"{where}: array {name} is implausibly large ({info.file_size} bytes)")
-    data = zf.read(info)
+    try:
+        data = zf.read(info)
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, NotImplementedError, RuntimeError) as exc:
+        # A damaged archive member (bad CRC, bad deflate stream, unsupported or encrypted entry).
+        raise ProfileError(f"{where}: array {name} is unreadable, the file is corrupt ({exc})") from None
     if hashlib.sha256(data).hexdigest() != meta.get("sha256"):
         raise ProfileError(
             f"{where}: array {name} does not match its checksum: the file is corrupted or was "
@@ -202,6 +214,10 @@ def _read_array(zf: zipfile.ZipFile, where: str, name: str, meta: dict[str, Any]
         arr = np.load(io.BytesIO(data), allow_pickle=False)
     except ValueError as exc:
         raise ProfileError(f"{where}: array {name} is not a plain numeric array ({exc})") from None
+    if arr.dtype.kind not in "fiu":
+        # bool, complex, strings, dates...: np.load reads them without pickle, but no service can
+        # use them (a complex A would put complex numbers into every pose).
+        raise ProfileError(f"{where}: array {name} is not a plain numeric array (dtype {arr.dtype})")
     if list(arr.shape) != list(meta.get("shape", [])) or str(arr.dtype) != meta.get("dtype"):
         raise ProfileError(f"{where}: array {name} has shape/dtype {arr.shape}/{arr.dtype}, header says {meta.get('shape')}/{meta.get('dtype')}")
     return arr
@@ -222,7 +238,7 @@ def load_profile(path: str | Path) -> Profile:
             header = json.loads(zf.read("profile.json"))
         except KeyError:
             raise ProfileError(f"{where}: not a profile file (no profile.json inside)") from None
-        except (ValueError, zipfile.BadZipFile, OSError) as exc:
+        except (ValueError, zipfile.BadZipFile, zlib.error, EOFError, OSError, NotImplementedError, RuntimeError) as exc:
             raise ProfileError(f"{where}: profile header unreadable ({exc})") from None
         if not isinstance(header, dict) or header.get("format") != FORMAT:
             raise ProfileError(f"{where}: not a creature-puppetry profile")
@@ -267,7 +283,7 @@ def load_profile(path: str | Path) -> Profile:
                 info=dict(header.get("info", {})),
                 version=version,
             )
-        except (KeyError, TypeError, ValueError) as exc:
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:  # e.g. "arrays" not a table
             if isinstance(exc, ProfileError):
                 raise
             raise ProfileError(f"{where}: profile is incomplete or malformed ({type(exc).__name__}: {exc})") from None

@@ -252,7 +252,7 @@ def parse_puppet(data: dict[str, Any], path: str = "<puppet>", dof_names: list[s
         if sid in seen:
             raise c.fail(w, f"duplicate id {sid} (also servo #{seen[sid] + 1})")
         seen[sid] = i
-        if s["model"] not in MODELS:
+        if not isinstance(s["model"], str) or s["model"] not in MODELS:  # a list/table is unhashable
             raise c.fail(w, f"unknown model {s['model']!r} (supported: {', '.join(MODELS)})")
         if s["dof"] not in dof_names:
             raise c.fail(w, f"unknown DOF {s['dof']!r} for creature {creature!r} (DOFs: {', '.join(dof_names)})")
@@ -317,6 +317,8 @@ def load_puppet(path: str | Path, dof_names: list[str] | None = None) -> Puppet:
         data = tomllib.loads(p.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise PuppetFileError(f"{p}: no such puppet file") from None
+    except UnicodeDecodeError as exc:
+        raise PuppetFileError(f"{p}: not UTF-8 text (TOML files are UTF-8): {exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise PuppetFileError(f"{p}: not valid TOML: {exc}") from None
     return parse_puppet(data, str(p), dof_names)

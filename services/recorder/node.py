@@ -33,7 +33,7 @@ class RecorderConfig(msgspec.Struct, forbid_unknown_fields=True):
     # Start a new file after this long (0 = never). Bounds a long show's recorder memory (the
     # MCAP writer keeps one index entry per chunk until the file is closed) and the size of
     # any one file; each file is complete and indexed on its own.
-    split_s: float = 600.0
+    split_s: float = 300.0
 
 
 def recorded_topics(config: RecorderConfig) -> list[str]:
