@@ -231,7 +231,8 @@ def load_profile(path: str | Path) -> Profile:
         raise ProfileError(f"{where}: no such profile file (make one with `puppet design fit`)")
     try:
         zf = zipfile.ZipFile(path)
-    except (zipfile.BadZipFile, OSError) as exc:
+    except (zipfile.BadZipFile, OSError, NotImplementedError, ValueError, EOFError) as exc:
+        # NotImplementedError: a damaged central directory can claim an unsupported zip version.
         raise ProfileError(f"{where}: not a profile file ({exc})") from None
     with zf:
         try:

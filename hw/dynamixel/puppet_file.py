@@ -278,8 +278,10 @@ def parse_puppet(data: dict[str, Any], path: str = "<puppet>", dof_names: list[s
     sf = c.keys("[safety]", top.get("safety", {}), _SAFETY_KEYS)
     d = SafetyConfig()
     safety = SafetyConfig(
-        hold_after_s=c.num("[safety]", sf, "hold_after_s", d.hold_after_s, lo=0, lo_open=True),
-        rest_after_s=c.num("[safety]", sf, "rest_after_s", d.rest_after_s, lo=0, lo_open=True),
+        # At most a day: the servo core counts these in integer nanoseconds (1e308 s overflowed),
+        # and a day is "never" for a show.
+        hold_after_s=c.num("[safety]", sf, "hold_after_s", d.hold_after_s, lo=0, lo_open=True, hi=86400),
+        rest_after_s=c.num("[safety]", sf, "rest_after_s", d.rest_after_s, lo=0, lo_open=True, hi=86400),
         rest_speed_tps=c.num("[safety]", sf, "rest_speed_tps", d.rest_speed_tps, lo=0, lo_open=True),
         estop=sf.get("estop", d.estop),
         bus_watchdog_ms=c.num("[safety]", sf, "bus_watchdog_ms", d.bus_watchdog_ms, integer=True, lo=0,
