@@ -291,4 +291,33 @@ def load_profile(path: str | Path) -> Profile:
     if header.get("dof_set") not in (None, profile.dof_set):
         raise ProfileError(f"{where}: DOF names do not match the recorded DOF set id")
     profile.validate(where)
+    _check_usable(profile, where)
     return profile
+
+
+def _check_usable(profile: Profile, where: str) -> None:
+    """Build what the services build (feature evaluator, classifier) once, so a profile whose
+    arrays are individually valid but do not fit together is refused here, clearly, instead of
+    failing inside a service at start."""
+    from puppetry.design.classifier import MotionClassifier
+    from puppetry.features.pool import compile_from_spec
+
+    try:
+        features = compile_from_spec(profile.feature_spec)
+        if features.size != len(profile.feature_spec.get("names", [])):
+            raise ValueError("feature spec names do not compile one feature each")
+        classifier = MotionClassifier.from_arrays(profile.classifier)
+        x = classifier.features.step(profile.rest_pose)
+        decision = int(classifier.svm.predict(x))
+        if not -1 <= decision < len(classifier.classes):
+            raise ValueError(f"classifier decides {decision} for {len(classifier.classes)} classes")
+        for c in profile.cycles:
+            if c.human_features.shape[1] != x.shape[0]:
+                raise ValueError(f"cycle {c.name!r} features have {c.human_features.shape[1]} columns, the classifier {x.shape[0]}")
+    except ProfileError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - any inconsistency is a bad file, said clearly
+        raise ProfileError(
+            f"{where}: profile parts do not fit together ({type(exc).__name__}: {exc}); "
+            "re-run `puppet design fit` to make a new profile"
+        ) from None
