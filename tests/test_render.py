@@ -332,6 +332,11 @@ def _skel_bounds(take: object) -> tuple[np.ndarray, np.ndarray, float]:
 
 
 def _profile(c: Creature, names: list[str]) -> Profile:
+    """A loadable profile with the DOF order ``names``: the stored test profile's classifier and
+    features (load_profile checks they fit together), this creature's DOF metadata, A = 0."""
+    from puppetry.profile import load_profile
+
+    base = load_profile(Path(__file__).resolve().parent / "data" / "puppetry" / "mammoth.puppet")
     n = len(names)
     idx = [c.dof_index(k) for k in names]
     return Profile(
@@ -341,14 +346,14 @@ def _profile(c: Creature, names: list[str]) -> Profile:
         dof_lower=c.lower()[idx],
         dof_upper=c.upper()[idx],
         dof_rest=c.rest_values()[idx],
-        feature_spec={"names": []},
+        feature_spec=base.feature_spec,
         a_data=np.zeros(0),
         a_indices=np.zeros(0, dtype=np.int64),
         a_indptr=np.zeros(n + 1, dtype=np.int64),
         b=np.zeros(n),
-        classifier={},
-        cycles=[],
-        rest_pose=np.zeros((15, 3)),
+        classifier=base.classifier,
+        cycles=[cy for cy in base.cycles if cy.mask.shape == (n,)],
+        rest_pose=base.rest_pose,
     )
 
 
