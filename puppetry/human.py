@@ -74,6 +74,6 @@ MIRROR: dict[str, str] = {
 MIRROR_INDEX: tuple[int, ...] = tuple(INDEX[MIRROR[j]] for j in JOINTS)
 
 
-def from_openni(xyz: "list[float] | tuple[float, float, float]") -> tuple[float, float, float]:
+def from_openni(xyz: list[float] | tuple[float, float, float]) -> tuple[float, float, float]:
     """One OpenNI-convention point (metres) into the stack's convention (negate x)."""
     return (-float(xyz[0]), float(xyz[1]), float(xyz[2]))

@@ -15,8 +15,8 @@ import time
 import numpy as np
 import zmq
 
-from protocol.codec import FrameDecoder
 from protocol import frames as f
+from protocol.codec import FrameDecoder
 from protocol.recording import RecordingError, RecordingReader
 from protocol.topics import with_namespace
 from puppetry.performer import PerformerError, performer_path, rest_pose_from_frames, save_performer

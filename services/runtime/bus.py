@@ -626,7 +626,7 @@ class Bus:
         return {t: n - self.sub_counts[t] for t, n in expected.items() if self.sub_counts[t] < n}
 
     def wait_for_subscribers(
-        self, expected: dict[str, int], timeout_s: float, should_stop: "callable[[], bool] | None" = None  # type: ignore[valid-type]
+        self, expected: dict[str, int], timeout_s: float, should_stop: callable[[], bool] | None = None  # type: ignore[valid-type]
     ) -> dict[str, int]:
         """Wait until every topic has its expected subscribers; returns what is still missing."""
         deadline = time.monotonic() + timeout_s

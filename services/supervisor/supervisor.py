@@ -58,7 +58,7 @@ import zmq
 import services
 from protocol import frames as f
 from protocol.codec import FrameDecoder
-from services.runtime.bus import Bus, CurveKeys, read_peers
+from services.runtime.bus import Bus, CurveKeys
 from services.runtime.config import NodeSpec
 from services.runtime.node import PERMANENT_EXIT_CODES
 from services.runtime.paths import run_dir as default_run_dir
