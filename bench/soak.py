@@ -231,8 +231,13 @@ def run_soak(
                     assert isinstance(beat, f.Heartbeat)
                     final_hb[beat.service] = beat  # the last one of each service: at its close
             truncated = truncated or reader.truncated
-    if len(files) != 1:
-        failures.append(f"{len(files)} recordings (expected one: the recorder never restarted)")
+    # The recorder splits its output every split_s (default 300 s), so a long run leaves
+    # several complete files; more than that would mean a recorder restart.
+    from services.recorder.node import RecorderConfig
+
+    expected_files = 1 + int(minutes * 60 // RecorderConfig().split_s)
+    if not 1 <= len(files) <= expected_files + 1:
+        failures.append(f"{len(files)} recordings (expected about {expected_files}: a recorder restarted?)")
     if truncated:
         failures.append("the recording is truncated")
     restarts = {n: v["restarts"] for n, v in final_status.get("services", {}).items() if v["restarts"]}
