@@ -218,6 +218,16 @@ def _overrides(w: _Where, table_name: str, cls: type, table: Any) -> dict[str, A
     return out
 
 
+def load_design_creature(design_path: str, base: Path, ref: str, sidecar: str | None) -> Creature:
+    """The creature a DESIGN.toml names: a built-in name, or a .glb with its TOML sidecar.
+
+    ``ref`` and ``sidecar`` are the file's ``creature`` and ``sidecar`` values, relative paths
+    resolved against ``base`` (the file's directory). Errors are :class:`DesignSpecError`
+    prefixed with ``design_path``.
+    """
+    return _load_creature(_Where(design_path), base, ref, sidecar)
+
+
 def _load_creature(w: _Where, base: Path, ref: str, sidecar: str | None) -> Creature:
     from puppetry.creatures import NAMES, load_creature
 

@@ -750,10 +750,10 @@ def _creature_for(design: Path, name: str | None) -> tuple[Creature, str]:
     ref = ref or name
     if not ref:
         raise SessionError(f"{design} does not exist yet: pass --creature NAME to create it")
-    from puppetry.design.spec import DesignSpecError, _load_creature, _Where
+    from puppetry.design.spec import DesignSpecError, load_design_creature
 
     try:
-        return _load_creature(_Where(str(design)), design.parent, ref, sidecar), ref
+        return load_design_creature(str(design), design.parent, ref, sidecar), ref
     except DesignSpecError as exc:
         raise SessionError(str(exc)) from None
 
