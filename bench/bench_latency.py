@@ -30,31 +30,7 @@ import common
 from common import print_table, short_run_dir, summarize, write_result
 
 from tests import process_replay as pr
-
-LAUNCH = """
-[launch]
-name = "lat"
-heartbeat_s = 0.5
-wait_subscribers_s = 5.0
-
-[services.mapping]
-type = "mapping"
-config = {{ profile = "{profile}" }}
-
-[services.classify]
-type = "classify"
-config = {{ profile = "{profile}" }}
-
-[services.blend]
-type = "blend"
-config = {{ profile = "{profile}" }}
-
-[services.replay]
-type = "replay"
-after = ["mapping", "classify", "blend"]
-config = {{ file = "{take}", speed = {speed}, loop = true, start_delay_s = 1.0 }}
-"""
-
+from tests.faultstack import pipeline_launch
 
 def run_rate(rate_hz: float, seconds: float) -> dict[str, float]:
     """Latency (us) and counts for one input rate."""
@@ -75,7 +51,11 @@ def run_rate(rate_hz: float, seconds: float) -> dict[str, float]:
         sk.src_t_ns += 1_000_000_000
     write_frames(take, [("capture.skeleton", sk) for sk in frames])
     launch = base / "lat.toml"
-    launch.write_text(LAUNCH.format(profile=pr.PROFILE, take=take, speed=rate_hz / 30.0))
+    # mapping/classify/blend fed by the looping replay (no recorder: only the pipeline's hops).
+    launch.write_text(pipeline_launch(
+        None, name="lat", heartbeat_s=0.5, heartbeat_timeout_s=3.0, wait_subscribers_s=5.0,
+        take=take, replay={"speed": rate_hz / 30.0, "loop": True, "start_delay_s": 1.0},
+    ))
     proc = subprocess.Popen([sys.executable, "-m", "services.supervisor", str(launch), "--no-table"],
                             cwd=common.REPO_DIR, env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE)

@@ -56,38 +56,50 @@ def service_table(
 
 
 def pipeline_launch(
-    out_dir: Path,
+    out_dir: Path | None,
     *,
     name: str = "faults",
     heartbeat_s: float = 0.2,
     heartbeat_timeout_s: float = 1.0,
+    start_timeout_s: float = 15.0,
+    stop_timeout_s: float = 6.0,
+    wait_subscribers_s: float = 3.0,
     servos: dict[str, dict[str, Any]] | None = None,
     stage: bool = False,
     service_extra: str = "",
     recorder_flush_s: float = 0.2,
+    recording: Path | None = None,
+    take: Path = TAKE,
+    replay: dict[str, Any] | None = None,
+    replay_extra: str | None = None,
 ) -> str:
     """The launch text of the full pipeline; recordings go to ``out_dir/rec-{time}.mcap``.
 
+    ``out_dir`` None leaves the recorder out; ``recording`` names its file exactly instead.
     ``servos`` maps servo service names to their ``fakebus_options`` (each gets its own fake bus
     with the default mammoth puppet's 12 servos). ``service_extra`` is added to every service
-    table (restart policy keys). ``recorder_flush_s`` bounds what a killed recorder loses (the
-    demo runs the default, 0.5 s).
+    table (restart policy keys), ``replay_extra`` (default: ``service_extra``) to the replay's.
+    ``recorder_flush_s`` bounds what a killed recorder loses (the demo runs the default, 0.5 s).
+    The replay plays ``take`` in a loop unless ``replay`` (extra replay config) says otherwise.
     """
     text = f"""
 [launch]
 name = "{name}"
 heartbeat_s = {heartbeat_s}
 heartbeat_timeout_s = {heartbeat_timeout_s}
-start_timeout_s = 15.0
-stop_timeout_s = 6.0
-wait_subscribers_s = 3.0
+start_timeout_s = {start_timeout_s}
+stop_timeout_s = {stop_timeout_s}
+wait_subscribers_s = {wait_subscribers_s}
 
 """
-    consumers = ["recorder", "mapping", "classify", "blend"]
-    text += service_table(
-        "recorder", "recorder", {"output": str(out_dir / "rec-{time}.mcap"), "flush_interval_s": recorder_flush_s},
-        extra=service_extra,
-    )
+    consumers = ["mapping", "classify", "blend"]
+    if out_dir is not None or recording is not None:
+        output = recording if recording is not None else out_dir / "rec-{time}.mcap"  # type: ignore[operator]
+        text += service_table(
+            "recorder", "recorder", {"output": str(output), "flush_interval_s": recorder_flush_s},
+            extra=service_extra,
+        )
+        consumers.insert(0, "recorder")
     for svc in ("mapping", "classify", "blend"):
         text += service_table(svc, svc, {"profile": str(PROFILE)}, extra=service_extra)
     for svc, opts in (servos or {}).items():
@@ -101,7 +113,8 @@ wait_subscribers_s = 3.0
         consumers.append("stage")
     # The replay starts once every consumer is up, so its first frame reaches all of them.
     text += service_table(
-        "replay", "replay", {"file": str(TAKE), "loop": True}, after=consumers, extra=service_extra
+        "replay", "replay", {"file": str(take), "loop": True, **(replay or {})}, after=consumers,
+        extra=service_extra if replay_extra is None else replay_extra,
     )
     return text
 

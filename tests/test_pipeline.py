@@ -21,6 +21,7 @@ import pytest
 from protocol import frames as f
 from protocol.recording import RecordingReader, write_frames
 from tests import process_replay as pr
+from tests.faultstack import pipeline_launch
 from tests.test_supervisor import Stack
 
 #: 16 s of the input: rest, the walk's onset and offset, free motion, the ear flap's onset.
@@ -36,42 +37,6 @@ def base(monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
     shutil.rmtree(d, ignore_errors=True)
 
 
-def launch_text(profile: Path, take: Path, out: Path) -> str:
-    return f"""
-        [launch]
-        name = "pipeline"
-        heartbeat_s = 0.25
-        heartbeat_timeout_s = 3.0
-        start_timeout_s = 10.0
-        stop_timeout_s = 3.0
-        wait_subscribers_s = 5.0
-
-        [services.recorder]
-        type = "recorder"
-        config = {{ output = "{out}", flush_interval_s = 0.2 }}
-
-        [services.mapping]
-        type = "mapping"
-        config = {{ profile = "{profile}" }}
-
-        [services.classify]
-        type = "classify"
-        config = {{ profile = "{profile}" }}
-
-        [services.blend]
-        type = "blend"
-        config = {{ profile = "{profile}" }}
-
-        # Every consumer is up and subscribed before the first frame leaves.
-        [services.replay]
-        type = "replay"
-        after = ["recorder", "mapping", "classify", "blend"]
-        on_exit = "shutdown"
-        restart = "never"
-        config = {{ file = "{take}", speed = 1.0, loop = false }}
-        """
-
-
 def test_pipeline_under_supervisor_loses_nothing_and_equals_lockstep(base: Path) -> None:
     frames = pr.load_input()[:SLICE_FRAMES]
     # The synthetic take starts at time 0, and the replay leaves a zero src_t_ns alone (zero
@@ -81,7 +46,15 @@ def test_pipeline_under_supervisor_loses_nothing_and_equals_lockstep(base: Path)
         sk.src_t_ns += 1_000_000_000
     take, out = base / "take.mcap", base / "out.mcap"
     write_frames(take, [("capture.skeleton", sk) for sk in frames])
-    stack = Stack(base, "pipeline", launch_text(pr.PROFILE, take, out))
+    # Every consumer is up and subscribed before the first frame leaves; the replay's end
+    # (no loop) shuts the stack down.
+    launch = pipeline_launch(
+        None, recording=out, take=take, name="pipeline", heartbeat_s=0.25,
+        heartbeat_timeout_s=3.0, start_timeout_s=10.0, stop_timeout_s=3.0,
+        wait_subscribers_s=5.0, replay={"speed": 1.0, "loop": False},
+        replay_extra='on_exit = "shutdown"\nrestart = "never"',
+    )
+    stack = Stack(base, "pipeline", launch)
     try:
         # Bounded: 16 s of real-time replay plus start-up and an orderly stop.
         assert stack.wait_exit(SLICE_FRAMES / 30.0 + 20.0) == 0, stack.stderr()[-4000:]
