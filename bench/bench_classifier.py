@@ -1,15 +1,23 @@
 """Motion classifier benchmark: accuracy on unseen naive users and real mocap, queue latencies.
 
 For each built-in creature (dinosaur, mammoth, shark, spider) and each recipe (``paper``,
-``robust``): train on the synthetic designer (body preset "designer"), then test on five naive
-users it never saw (child, tall, short, broad, slim), each a session [rest, cycle, free, cycle,
-rest, cycle, free] with per-segment tempo 0.7-1.4 and amplitude 0.7-1.3, one spot per session
-(yaw within +-30 degrees, 2-3.5 m), full sensor noise; rest and free motion are labelled None.
-Prints a Table-5-like confusion table per creature and recipe (raw SVM decision and both queue
-rules), onset/offset latencies, training time, and the SvmDecision's per-frame cost.
+``robust``): train on a synthetic designer (body preset "designer"; three designers, i.e. takes
+drawn with seeds 1, 2, 3), then test on five naive users none of them is (child, tall, short,
+broad, slim; one spot per user: yaw within +-30 degrees, 2-3.5 m; per take a tempo 0.7-1.4 and
+an amplitude 0.7-1.3; full sensor noise), in two protocols:
+
+- **Table 5** (the paper's): every cycle and the None state as a separate 5 s take, the None
+  take being free motion (gestures, weight shifts, turns, walking in place);
+- **session** (harder): one take per user [rest, cycle, free, cycle, rest, cycle, free] with
+  the transitions scored too; rest and free motion are None.
+
+Prints per creature and recipe the confusion tables (raw SVM decision and both queue rules,
+designers merged), onset/offset latencies (session protocol), training time, and the
+SvmDecision's per-frame cost; figures are means over the designers.
 
 Real data: a 2-class (walk vs None) classifier trained on CMU 131_01's walking frames and a
-ReActIdle idle clip, tested on CMU 131_02 and four other ReActIdle takes.
+ReActIdle idle clip, tested on CMU 131_02 (walk), four other ReActIdle takes (None) and CMU 131_03
+(hopping: not a registered cycle, so None).
 
     OPENBLAS_NUM_THREADS=1 python bench/bench_classifier.py [--quick]
 """
@@ -38,11 +46,14 @@ from puppetry.design.evaluate import (
     evaluate,
     locomotion_segments,
     naive_session,
+    table5_takes,
 )
 from puppetry.synth import designer_takes, preset, rest_take
 
 CREATURES = ("dinosaur", "mammoth", "shark", "spider")
 USERS = ("child", "tall", "short", "broad", "slim")
+#: Designers (synthetic takes' random seeds) every figure is averaged over.
+DESIGNER_SEEDS = (1, 2, 3)
 DATA = REPO_DIR.parent / "shared" / "data"
 
 
@@ -68,46 +79,90 @@ def frame_cost_us(clf, n: int = 2000) -> float:
     return (time.perf_counter() - t) / n * 1e6
 
 
+def _evaluate_all(clf, sessions) -> Evaluation:
+    ev: Evaluation | None = None
+    for s in sessions:
+        clf.calibrate(s.rest)
+        e = evaluate(clf, s.positions, s.segments)
+        ev = e if ev is None else ev.merged(e)
+    assert ev is not None
+    return ev
+
+
 def synthetic(quick: bool) -> tuple[dict, dict]:
+    """Both protocols, every creature and recipe, averaged over the designer seeds.
+
+    - ``t5``: the paper's Table 5 protocol: each user performs every cycle and the None state
+      (free motion) as separate 5 s takes (:func:`table5_takes`), scored per frame;
+    - ``session``: harder, one continuous session per user with transitions between cycles,
+      rest and free motion (:func:`naive_session`).
+
+    A designer's takes decide a lot (one designer seed against another moves a creature's
+    figure by up to 5 points), so every figure is the mean over ``DESIGNER_SEEDS`` designers,
+    each tested on the same five users; ``t5_min``/``t5_max`` give the spread.
+    """
     figures: dict[str, dict] = {}
     details: dict[str, dict] = {}
     users = USERS[:2] if quick else USERS
+    seeds = DESIGNER_SEEDS[:1] if quick else DESIGNER_SEEDS
     for name in CREATURES:
-        cr, takes, rest = designer_data(name, seed=1)
+        cr = load_creature(name)
         sessions = [naive_session(cr, u, np.random.default_rng(100 + i)) for i, u in enumerate(users)]
+        t5 = [s for i, u in enumerate(users) for s in table5_takes(cr, u, np.random.default_rng(100 + i))]
         for recipe in ("paper", "robust"):
-            t0 = time.perf_counter()
-            clf = train_classifier(takes, rest, 30.0, ClassifierConfig(recipe=recipe),
-                                   np.random.default_rng(2))
-            train_s = time.perf_counter() - t0
-            ev: Evaluation | None = None
-            for s in sessions:
-                clf.calibrate(s.rest)
-                e = evaluate(clf, s.positions, s.segments)
-                ev = e if ev is None else ev.merged(e)
-            assert ev is not None
-            on_p, off_p = ev.mean_latency("paper")
-            on_f, off_f = ev.mean_latency("fast")
+            per_seed: list[dict[str, float]] = []
+            ev_t5: Evaluation | None = None
+            ev_ses: Evaluation | None = None
+            clf = None
+            for seed in seeds:
+                _, takes, rest = designer_data(name, seed=seed)
+                t0 = time.perf_counter()
+                clf = train_classifier(takes, rest, 30.0, ClassifierConfig(recipe=recipe),
+                                       np.random.default_rng(2))
+                train_s = time.perf_counter() - t0
+                e5 = _evaluate_all(clf, t5)
+                es = _evaluate_all(clf, sessions)
+                per_seed.append({"t5": e5.class_accuracy("raw"), "t5_fast": e5.class_accuracy("fast"),
+                                 "ses": es.class_accuracy("raw"), "ses_fast": es.class_accuracy("fast"),
+                                 "train_s": train_s, "n_sv": float(clf.info["n_support"])})
+                ev_t5 = e5 if ev_t5 is None else ev_t5.merged(e5)
+                ev_ses = es if ev_ses is None else ev_ses.merged(es)
+                print(f"== {name}/{recipe} designer seed {seed}: C={clf.info['C']:g} "
+                      f"gamma={clf.info['gamma_per_dim']:g}/D, {clf.info['n_samples']} samples, "
+                      f"{clf.info['n_support']} SVs, train {train_s:.2f} s; class accuracy (raw) "
+                      f"Table-5 protocol {per_seed[-1]['t5']:.1f} %, session {per_seed[-1]['ses']:.1f} %",
+                      flush=True)
+            assert ev_t5 is not None and ev_ses is not None and clf is not None
+
+            def mean(key: str) -> float:
+                return float(np.mean([r[key] for r in per_seed]))
+
+            on_p, off_p = ev_ses.mean_latency("paper")
+            on_f, off_f = ev_ses.mean_latency("fast")
             row = f"{name}/{recipe}"
             figures[row] = {
-                "raw_frame_pct": ev.frame_accuracy("raw"),
-                "raw_class_pct": ev.class_accuracy("raw"),
-                "paperQ_class_pct": ev.class_accuracy("paper"),
-                "fastQ_class_pct": ev.class_accuracy("fast"),
+                "t5_class_pct": mean("t5"),
+                "t5_min": min(r["t5"] for r in per_seed),
+                "t5_max": max(r["t5"] for r in per_seed),
+                "t5_fastQ_class_pct": mean("t5_fast"),
+                "session_class_pct": mean("ses"),
+                "session_fastQ_class_pct": mean("ses_fast"),
+                "session_paperQ_class_pct": ev_ses.class_accuracy("paper"),
                 "paperQ_on_s": on_p,
                 "paperQ_off_s": off_p,
                 "fastQ_on_s": on_f,
                 "fastQ_off_s": off_f,
-                "train_s": train_s,
-                "n_sv": float(clf.info["n_support"]),
+                "train_s": mean("train_s"),
+                "n_sv": mean("n_sv"),
                 "frame_us": frame_cost_us(clf),
             }
-            print(f"== {row}: C={clf.info['C']:g} gamma={clf.info['gamma_per_dim']:g}/D, "
-                  f"{clf.info['n_samples']} samples, {clf.info['n_support']} SVs, "
-                  f"train {train_s:.2f} s")
-            print(ev.format_text())
+            print(f"-- {row}, Table-5 protocol, {len(seeds)} designers merged:")
+            print(ev_t5.format_text())
+            print(f"-- {row}, sessions with transitions, {len(seeds)} designers merged:")
+            print(ev_ses.format_text())
             print()
-            details[row] = {"evaluation": ev.to_dict(), "train_info": clf.info}
+            details[row] = {"table5": ev_t5.to_dict(), "session": ev_ses.to_dict(),
+                            "per_seed": per_seed, "train_info_last": clf.info}
     return figures, details
 
 
@@ -117,6 +172,7 @@ def real_data() -> tuple[dict, dict]:
     files = {
         "walk_train": DATA / "cmu-131" / "131_01.bvh",
         "walk_test": DATA / "cmu-131" / "131_02.bvh",
+        "hop_test": DATA / "cmu-131" / "131_03.bvh",
         "idle_train": DATA / "reactidle" / "000_genuine.bvh",
     }
     idle_tests = [DATA / "reactidle" / f for f in
@@ -155,6 +211,17 @@ def real_data() -> tuple[dict, dict]:
             accs.append(100.0 * float(np.mean(d == -1)))
             row[f"idle_{p.stem}_pct"] = accs[-1]
         row["idle_mean_pct"] = float(np.mean(accs))
+        # Hopping (131_03, same performer) is not a registered cycle: its hopping stretch should
+        # be None, though it travels like the walk does.
+        hop = load_performance(files["hop_test"], rate=30).positions
+        clf.calibrate(hop[:30])
+        d = clf.predict(hop)
+        hopping = np.zeros(hop.shape[0], dtype=bool)
+        th = np.arange(hop.shape[0]) / 30.0
+        for a, b, lab in locomotion_segments(hop, 30.0, "hop"):
+            if lab == "hop":
+                hopping |= (th >= a + 0.5) & (th < b - 0.5)
+        row["cmu_131_03_hop_none_pct"] = 100.0 * float(np.mean(d[hopping] == -1))
         out[f"real/{recipe}"] = row
     return out, det
 
@@ -173,7 +240,8 @@ def main() -> None:
     real, real_det = real_data()
     print_table(real, "real data (walk vs None), raw per-frame decision, % of frames")
     write_result("classifier", {"figures": {**figures, **real}, "details": {**details, **real_det},
-                                "params": {"users": list(USERS), "quick": args.quick}})
+                                "params": {"users": list(USERS), "designer_seeds": list(DESIGNER_SEEDS),
+                                           "quick": args.quick}})
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ from puppetry.design.evaluate import (
     frame_labels,
     load_labels,
     naive_session,
+    table5_takes,
     onset_offset_latencies,
 )
 from puppetry.features.kinematics import to_root
@@ -226,6 +227,28 @@ def test_robust_recipe_generalises_to_naive_users(name: str) -> None:
     assert on <= 0.5 and off <= 0.6, (on, off)
     diag = np.diag(ev.table_pct("raw"))
     assert np.all(diag >= 35.0), ev.format_text()  # no class lost entirely
+
+
+def test_table5_protocol_takes_and_score() -> None:
+    cr, clf = _trained("spider", "robust")
+    takes = table5_takes(cr, "tall", np.random.default_rng(7), seconds=4.0)
+    # One take per cycle, then the None take; each a single segment covering the whole take.
+    labels = [s.segments[0][2] for s in takes]
+    assert labels == [c.name for c in cr.cycles] + ["none"]
+    for s in takes:
+        assert s.positions.shape == (120, 15, 3) and len(s.segments) == 1
+        assert s.segments[0][:2] == (0.0, 4.0)
+        assert s.rest is takes[0].rest  # one spot, one calibration take
+    ev = None
+    for s in takes:
+        clf.calibrate(s.rest)
+        e = evaluate(clf, s.positions, s.segments)
+        ev = e if ev is None else ev.merged(e)
+    assert ev is not None
+    # Every row of the table has its take's frames only (no transitions in this protocol).
+    assert ev.counts["raw"].sum(axis=1).tolist() == [120] * 4
+    # Measured (bench, 3 designers x 5 users): spider 99 %; one user here, with margin.
+    assert ev.class_accuracy("raw") >= 80.0, ev.format_text()
 
 
 def test_robust_recipe_beats_paper_recipe_on_other_bodies() -> None:

@@ -419,6 +419,58 @@ def naive_session(
                                           "yaw_deg": round(yaw, 2), "cycles": params})
 
 
+def table5_takes(
+    creature: Any,
+    body_name: str,
+    rng: np.random.Generator,
+    seconds: float = 5.0,
+    tempo: tuple[float, float] = (0.7, 1.4),
+    amplitude: tuple[float, float] = (0.7, 1.3),
+    yaw_deg: float = 30.0,
+    distance_m: tuple[float, float] = (2.0, 3.5),
+    calibration_s: float = 2.0,
+) -> list[Session]:
+    """A naive user's takes in the protocol of the paper's Table 5: one take per class.
+
+    The paper's users "performed 5 seconds (150 frames) of motion for three complex cyclical
+    animations and the None state", each on its own and scored per frame; so here every cycle
+    is its own ``seconds`` take and the None state is a take of free motion (gestures, weight
+    shifts, turns, walking in place: harder than standing still, which is what rest-pose data
+    covers). Body, spot, tempo and amplitude ranges and sensor noise are those of
+    :func:`naive_session`; each take is scored from its first frame (the classifier starts
+    afresh, so its window warm-up counts against it). Every session carries the same rest take
+    (the user's calibration at that spot).
+    """
+    from puppetry.synth import free_motion_take, naive_user_take, preset, rest_take
+
+    body = preset(body_name)
+    dist = float(rng.uniform(*distance_m))
+    yaw = float(rng.uniform(-yaw_deg, yaw_deg))
+    fps = float(creature.cycles[0].fps)
+    c, s = np.cos(np.deg2rad(yaw)), np.sin(np.deg2rad(yaw))
+    rot = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    centre = np.array([0.0, 0.0, dist])
+
+    def turned(p: FloatArray) -> FloatArray:
+        return (p - centre) @ rot.T + centre
+
+    rest = turned(rest_take(body, calibration_s, rng, fps=fps, distance_m=dist).positions)
+    info = {"body": body_name, "distance_m": round(dist, 3), "yaw_deg": round(yaw, 2)}
+    out: list[Session] = []
+    for clip in creature.cycles:
+        tmp, amp = float(rng.uniform(*tempo)), float(rng.uniform(*amplitude))
+        take = naive_user_take(creature, clip.name, body, rng, tempo=tmp, amplitude=amp,
+                               seconds=seconds, distance_m=dist, yaw_deg=yaw)
+        pos, segs = concat_segments([(take.positions, clip.name)], fps)
+        out.append(Session(pos, segs, rest, fps, {**info, "cycle": clip.name,
+                                                  "tempo": round(tmp, 3),
+                                                  "amplitude": round(amp, 3)}))
+    free = turned(free_motion_take(body, seconds, rng, fps=fps, distance_m=dist).positions)
+    pos, segs = concat_segments([(free, NONE_LABEL)], fps)
+    out.append(Session(pos, segs, rest, fps, {**info, "cycle": NONE_LABEL}))
+    return out
+
+
 def locomotion_segments(
     positions: FloatArray,
     fps: float,
