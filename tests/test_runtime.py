@@ -59,6 +59,33 @@ def test_bus_waits_for_subscribers_and_filters_exact_topics() -> None:
         assert read_peers(d) == []
 
 
+def test_bus_waits_for_named_subscribers_not_just_a_count() -> None:
+    # A watching tool's subscription must not stand in for a service that has not connected
+    # yet (the soak found the recorder missing a replay's first frames that way).
+    with short_run_dir() as d:
+        pub = Bus("pub", d, [])
+        watcher = Bus("_watch", d, ["capture.skeleton"], publish=False)
+        wait_for(lambda: not pub.missing_subscribers({"capture.skeleton": 1}), what="the watcher")
+        # The count is met, the named subscriber is not: still missing, and a short wait says so.
+        assert pub.missing_subscribers({"capture.skeleton": 1}, ["recorder"]) == {
+            "subscriber recorder": 1
+        }
+        assert pub.wait_for_subscribers({"capture.skeleton": 1}, 0.2, names=["recorder"]) == {
+            "subscriber recorder": 1
+        }
+        recorder = Bus("recorder", d, ["capture.skeleton", "sys.heartbeat"], publish=False)
+        assert pub.wait_for_subscribers({"capture.skeleton": 2}, 5.0, names=["recorder"]) == {}
+        assert pub.subscriber_names["recorder"] == 1 and pub.subscriber_names["_watch"] == 1
+        # The marker is not a topic: nothing arrives on it, the real topic still does.
+        pub.publish("capture.skeleton", skeleton(seq=3))
+        got = wait_for(recorder.recv_all, what="a frame")
+        assert [t for t, _ in got] == ["capture.skeleton"]  # type: ignore[union-attr]
+        recorder.close()
+        wait_for(lambda: pub.missing_subscribers({}, ["recorder"]) != {}, what="the recorder gone")
+        watcher.close()
+        pub.close()
+
+
 class Relay(Node):
     """Republishes skeletons as direct poses; optionally crashes."""
 

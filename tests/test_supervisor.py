@@ -26,7 +26,12 @@ import pytest
 from services.runtime.config import ConfigError
 from services.runtime.paths import pid_alive
 from services.supervisor.launch import parse_launch
-from services.supervisor.supervisor import RestartTracker, build_spec, expected_subscribers
+from services.supervisor.supervisor import (
+    RestartTracker,
+    build_spec,
+    expected_subscriber_names,
+    expected_subscribers,
+)
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -269,8 +274,11 @@ def test_expected_subscribers() -> None:
     spec = build_spec(sink_first, "tick", Path("/tmp/r"), 1234)
     assert spec.supervisor_pid == 1234 and spec.run_dir == "/tmp/r"
     assert spec.expect_subscribers == {"capture.skeleton": 1, "sys.heartbeat": 1}
+    # ... and by name: the enabled sink, not the disabled one.
+    assert spec.expect_subscriber_names == ["sink"]
     # A subscriber that has ended (or cannot start yet) is not waited for.
     assert expected_subscribers(sink_first, "tick", {"sink"}) == {"sys.heartbeat": 1}
+    assert expected_subscriber_names(sink_first, "tick", {"sink"}) == []
 
 
 def test_restart_tracker_backoff_and_window() -> None:

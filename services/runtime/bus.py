@@ -12,7 +12,11 @@ Design (documented in the README):
   ZeroMQ, so the exact topic is checked after receive.
 - Slow joiners: the XPUB sees each subscription (XPUB_VERBOSE), so a publisher can wait until the
   subscribers its launch file expects for each topic are really subscribed before it sends the
-  first data frame (:meth:`Bus.wait_for_subscribers`).
+  first data frame (:meth:`Bus.wait_for_subscribers`). Counts alone are not enough: a tool
+  watching the bus (``puppet topic echo``, a test's subscriber) would stand in for a service
+  that has not connected yet, and that service would miss the first frames. So every SUB also
+  subscribes to a marker topic naming its bus (``"\x00sub/<name>"``; nothing is ever published
+  on it) and a publisher can wait for the named subscribers as well.
 - Latest-value semantics live in the node loop (drain, keep newest); sockets keep a bounded HWM
   and never block a publisher on a slow subscriber, unless ``nodrop`` is asked for (replay
   ``--max``: as fast as consumers take it).
@@ -163,6 +167,10 @@ def _load_cert(path: str, what: str, *, secret: bool) -> tuple[bytes, bytes | No
                 f"run `chmod 600 {p}`"
             )
     return public, secret_key
+
+
+#: Prefix of the marker topic each SUB subscribes to with its bus name (never published).
+SUBSCRIBER_MARKER = "\x00sub/"
 
 
 @dataclass(frozen=True)
@@ -344,6 +352,8 @@ class Bus:
         self.connected: set[str] = set()
         self._peer_pids: dict[str, int] = {}
         self.sub_counts: Counter[str] = Counter()
+        #: Subscriber bus names seen connected (their marker subscriptions), with counts.
+        self.subscriber_names: Counter[str] = Counter()
         self.sent = 0
         self.send_dropped = 0
         self._peer_file: Path | None = None
@@ -383,6 +393,8 @@ class Bus:
         self.sub.setsockopt(zmq.RECONNECT_IVL_MAX, 500)
         for topic in self.inputs:
             self.sub.setsockopt(zmq.SUBSCRIBE, topic.encode())
+        if self.inputs:
+            self.sub.setsockopt(zmq.SUBSCRIBE, (SUBSCRIBER_MARKER + name).encode())
         try:
             for ep in static_peers:
                 self.connect(ep)
@@ -615,29 +627,48 @@ class Bus:
             if not msg:
                 continue
             topic = msg[1:].decode(errors="replace")
+            counts = self.sub_counts
+            if topic.startswith(SUBSCRIBER_MARKER):
+                counts, topic = self.subscriber_names, topic[len(SUBSCRIBER_MARKER):]
             if msg[0] == 1:
-                self.sub_counts[topic] += 1
-            elif msg[0] == 0 and self.sub_counts[topic] > 0:
-                self.sub_counts[topic] -= 1
+                counts[topic] += 1
+            elif msg[0] == 0 and counts[topic] > 0:
+                counts[topic] -= 1
 
-    def missing_subscribers(self, expected: dict[str, int]) -> dict[str, int]:
-        """Topics still short of their expected subscriber count -> how many are missing."""
+    def missing_subscribers(
+        self, expected: dict[str, int], names: Iterable[str] = ()
+    ) -> dict[str, int]:
+        """What is still missing: topics short of their expected subscriber count -> how many,
+        and ``"subscriber NAME"`` -> 1 for each named subscriber not connected yet."""
         self.poll_subscriptions()
-        return {t: n - self.sub_counts[t] for t, n in expected.items() if self.sub_counts[t] < n}
+        out = {t: n - self.sub_counts[t] for t, n in expected.items() if self.sub_counts[t] < n}
+        out.update({f"subscriber {n}": 1 for n in names if self.subscriber_names[n] <= 0})
+        return out
 
     def wait_for_subscribers(
-        self, expected: dict[str, int], timeout_s: float, should_stop: callable[[], bool] | None = None  # type: ignore[valid-type]
+        self,
+        expected: dict[str, int],
+        timeout_s: float,
+        should_stop: callable[[], bool] | None = None,  # type: ignore[valid-type]
+        names: Iterable[str] = (),
     ) -> dict[str, int]:
-        """Wait until every topic has its expected subscribers; returns what is still missing."""
+        """Wait until every topic has its expected subscribers and every one of ``names`` is
+        connected; returns what is still missing (empty when all are there)."""
+        wanted = list(names)
         deadline = time.monotonic() + timeout_s
-        missing = self.missing_subscribers(expected)
+        missing = self.missing_subscribers(expected, wanted)
         while missing and time.monotonic() < deadline:
             if should_stop is not None and should_stop():
                 break
             assert self.pub is not None
             self.pub.poll(50, zmq.POLLIN)
             self.refresh_peers()  # our own inputs' publishers may be waiting on us in turn
-            missing = self.missing_subscribers(expected)
+            missing = self.missing_subscribers(expected, wanted)
+        if not missing and wanted and self.pub is not None:
+            # A SUB sends all its subscriptions together when it connects, marker and topics in
+            # no set order: read whatever of that batch is still queued behind the marker.
+            self.pub.poll(5, zmq.POLLIN)
+            missing = self.missing_subscribers(expected, wanted)
         return missing
 
     # -- receiving ------------------------------------------------------------------------------

@@ -56,6 +56,8 @@ class NodeSpec(msgspec.Struct, forbid_unknown_fields=True):
     port: int = 0
     static_peers: list[str] = []
     expect_subscribers: dict[str, int] = {}
+    #: Services (bus names) that must be connected before the first frame (see runtime.bus).
+    expect_subscriber_names: list[str] = []
     wait_subscribers_s: float = 5.0
     heartbeat_s: float = 1.0
     log_level: str = "info"

@@ -282,9 +282,10 @@ class Runner:
         expected = dict(self.spec.expect_subscribers)
         code = 0
         try:
-            if expected:
+            names = list(self.spec.expect_subscriber_names)
+            if expected or names:
                 missing = self.bus.wait_for_subscribers(
-                    expected, self.spec.wait_subscribers_s, lambda: self.stop_requested
+                    expected, self.spec.wait_subscribers_s, lambda: self.stop_requested, names
                 )
                 if missing:
                     log.warning(

@@ -169,6 +169,22 @@ def expected_subscribers(
     return counts
 
 
+def expected_subscriber_names(
+    launch: LaunchFile, name: str, not_subscribing: Collection[str] = ()
+) -> list[str]:
+    """The other enabled services that subscribe to any of ``name``'s declared outputs (skipping
+    ``not_subscribing``): ``name`` waits for each of them by name, not only by count, so a
+    watching tool cannot stand in for a service that has not connected yet."""
+    outputs = set(launch.services[name].declaration.outputs)
+    return sorted(
+        other.name
+        for other in launch.enabled()
+        if other.name != name
+        and other.name not in not_subscribing
+        and outputs & set(other.declaration.inputs)
+    )
+
+
 def build_spec(
     launch: LaunchFile,
     name: str,
@@ -189,6 +205,7 @@ def build_spec(
         port=port,
         static_peers=launch.peers_of(name),
         expect_subscribers=expected_subscribers(launch, name, not_subscribing),
+        expect_subscriber_names=expected_subscriber_names(launch, name, not_subscribing),
         wait_subscribers_s=launch.wait_subscribers_s,
         heartbeat_s=launch.heartbeat_s,
         log_level=launch.log_level,
