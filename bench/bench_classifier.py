@@ -2,9 +2,10 @@
 
 For each built-in creature (dinosaur, mammoth, shark, spider) and each recipe (``paper``,
 ``robust``): train on a synthetic designer (body preset "designer"; three designers, i.e. takes
-drawn with seeds 1, 2, 3), then test on five naive users none of them is (child, tall, short,
-broad, slim; one spot per user: yaw within +-30 degrees, 2-3.5 m; per take a tempo 0.7-1.4 and
-an amplitude 0.7-1.3; full sensor noise), in two protocols:
+drawn with seeds 1, 2, 3), then test on a panel of ten naive users none of them is (the
+bodies child, tall, short, broad, slim, twice each; one spot per user: yaw within +-30
+degrees, 2-3.5 m; per take a tempo 0.7-1.4 and an amplitude 0.7-1.3; full sensor noise), in
+two protocols:
 
 - **Table 5** (the paper's): every cycle and the None state as a separate 5 s take, the None
   take being free motion (gestures, weight shifts, turns, walking in place);
@@ -54,6 +55,12 @@ CREATURES = ("dinosaur", "mammoth", "shark", "spider")
 USERS = ("child", "tall", "short", "broad", "slim")
 #: Designers (synthetic takes' random seeds) every figure is averaged over.
 DESIGNER_SEEDS = (1, 2, 3)
+#: The test panel: every body twice, at two spots with two draws of tempo, amplitude and free
+#: motion (user seeds 100+i and 500+i). One None take per user swings a creature's None row by
+#: tens of points between draws, so five users alone are too few to compare recipes on.
+PANEL: tuple[tuple[str, int], ...] = tuple(
+    (body, base + i) for base in (100, 500) for i, body in enumerate(USERS)
+)
 DATA = REPO_DIR.parent / "shared" / "data"
 
 
@@ -103,12 +110,12 @@ def synthetic(quick: bool) -> tuple[dict, dict]:
     """
     figures: dict[str, dict] = {}
     details: dict[str, dict] = {}
-    users = USERS[:2] if quick else USERS
+    panel = PANEL[:2] if quick else PANEL
     seeds = DESIGNER_SEEDS[:1] if quick else DESIGNER_SEEDS
     for name in CREATURES:
         cr = load_creature(name)
-        sessions = [naive_session(cr, u, np.random.default_rng(100 + i)) for i, u in enumerate(users)]
-        t5 = [s for i, u in enumerate(users) for s in table5_takes(cr, u, np.random.default_rng(100 + i))]
+        sessions = [naive_session(cr, u, np.random.default_rng(k)) for u, k in panel]
+        t5 = [s for u, k in panel for s in table5_takes(cr, u, np.random.default_rng(k))]
         for recipe in ("paper", "robust"):
             per_seed: list[dict[str, float]] = []
             ev_t5: Evaluation | None = None
@@ -134,8 +141,8 @@ def synthetic(quick: bool) -> tuple[dict, dict]:
                       flush=True)
             assert ev_t5 is not None and ev_ses is not None and clf is not None
 
-            def mean(key: str) -> float:
-                return float(np.mean([r[key] for r in per_seed]))
+            def mean(key: str, rows: list[dict[str, float]] = per_seed) -> float:
+                return float(np.mean([r[key] for r in rows]))
 
             on_p, off_p = ev_ses.mean_latency("paper")
             on_f, off_f = ev_ses.mean_latency("fast")
@@ -240,7 +247,7 @@ def main() -> None:
     real, real_det = real_data()
     print_table(real, "real data (walk vs None), raw per-frame decision, % of frames")
     write_result("classifier", {"figures": {**figures, **real}, "details": {**details, **real_det},
-                                "params": {"users": list(USERS), "designer_seeds": list(DESIGNER_SEEDS),
+                                "params": {"panel": [list(p) for p in PANEL], "designer_seeds": list(DESIGNER_SEEDS),
                                            "quick": args.quick}})
 
 

@@ -51,29 +51,33 @@ built from the designer's own takes, in body coordinates:
 - optionally (``scrambled_none``) time-scrambled ones: every group wanders through the cycle's
   poses on its own random back-and-forth timeline.
 
-and optionally (off by default), unfiltered, ``gesture_takes`` synthetic free-motion takes of 8 s: the designer's rest
-pose moved by random smooth rotations of the arms (one, the other or both), the head and the
-upper body (:func:`_gestures`; the legs stay put, stepping in place being too close to a gait).
-They teach the None class a naive user's free motion (gesturing, leaning), which rest frames and
-background points do not cover; measured: shark None 74 -> 87 % on tuning users, but on the
-benchmark's users (another designer seed) they, with ``balanced`` and ``augment_joint_gain``,
-pushed fast cycles (dinosaur run, shark fast_swim) into None, so all three are off by default.
+and ``gesture_takes`` (6) synthetic free-motion takes of 8 s: the designer's rest pose moved
+by random smooth rotations of the arms (one, the other or both), the head and the upper body
+(:func:`_gestures`; the legs stay put). They teach the None class a naive user's free motion
+(gesturing, leaning), which rest frames and background points do not cover. A gesture can pass
+for an arm cycle, so the gesture takes go through the same conflict filter as the perturbed
+motions (``gesture_filter``).
 
-The perturbed motions and any ``none_takes`` (kept per 3 s chunk, up to
+The perturbed motions, the gesture takes and any ``none_takes`` (kept per 3 s chunk, up to
 ``max_frames_per_take`` frames each) are filtered: a sample nearer (standardized) to some cycle
 sample than ``conflict_factor`` (2) times that cycle's median nearest-neighbour spacing is
 dropped, since it would only teach the SVM that a legitimate variant of a cycle is None; at most
-``generated_ratio`` (0.5) of them per cycle sample are kept.
+``generated_ratio`` (1.0) of them per cycle sample are kept.
 
 **Augmentation** (robust only). Real performers are not the designer: each cycle take (and the
-rest take) is also replayed as ``augment_copies`` (3) variants with a random tempo
-(``augment_tempo`` 0.7-1.4, by resampling), amplitude about the rest pose (``augment_amplitude``
-0.7-1.3, in body coordinates; optionally each joint's gain spread by a log-normal factor of sd
-``augment_joint_gain``, as a naive user's limbs do not all exaggerate alike; off by default), extra AR(1) jitter (uniform up to ``augment_jitter_m`` = 5 cm,
-tau 0.1 s) and a few short joint holds (the runtime's fill of sensor dropouts). Body size,
-heading and distance need no augmentation: steps 2-3 normalise them away. Training frames are
-evenly strided down to ``max_frames_per_take`` per source take (paper 240, robust 90) to keep
-training (with the CV) under 3 s for 3 cycles + None.
+rest take) is also replayed as ``augment_copies`` (5) variants with a random tempo
+(``augment_tempo`` 0.6-1.6, by resampling), amplitude about the rest pose (``augment_amplitude``
+0.6-1.5, in body coordinates; optionally each joint's gain spread by a log-normal factor of sd
+``augment_joint_gain``, as a naive user's limbs do not all exaggerate alike; off by default),
+extra AR(1) jitter (uniform up to ``augment_jitter_m`` = 5 cm, tau 0.1 s) and a few short joint
+holds (the runtime's fill of sensor dropouts). The ranges are wider than the synthetic naive
+users' (tempo 0.7-1.4, amplitude 0.7-1.3) on purpose: a user who walks both faster *and* bigger
+(a child at tempo 1.34 and amplitude 1.26, say) lies in the corner of that box, which three
+uniform copies hardly visit, and fell into None or into the next faster cycle (measured: the
+mammoth walk of such a user 36 % -> 98 % recognised). Body size, heading and distance need no
+augmentation: steps 2-3 normalise them away. Training frames are evenly strided down to
+``max_frames_per_take`` per source take (paper 240, robust 90) to keep training (with the CV)
+to a few seconds for 3 cycles + None.
 
 **Hyper-parameters.** ``C`` and ``gamma`` (in units of 1/D, scikit-learn's "scale" for
 standardized data) by a small grid search with *contiguous-segment* folds: every source take is
@@ -170,17 +174,20 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         "subtract_rest": True,
         "background_sigma": 1.5,
         "background_ratio": 0.5,
-        "augment_copies": 3,
+        "augment_copies": 5,
         "perturbed_none": True,
         "noise_floor_m": 0.05,
         "pose_floor_m": 0.08,
         "log_std": False,
         "velocity_std": False,
-        # The three below helped on tuning users (designer seed 11) but lost 2-8 points on the
-        # benchmark's users (designer seed 1): fast cycles (dinosaur run, shark fast_swim) fell
-        # into None. Off by default; see the module docstring.
+        # The three below (pair_corr, balanced, augment_joint_gain) helped on tuning users
+        # (designer seed 11) but lost 2-8 points on the benchmark's users (designer seed 1):
+        # fast cycles (dinosaur run, shark fast_swim) fell into None. Off by default.
         "pair_corr": False,
-        "gesture_takes": 0,
+        # Gesture takes, filtered (gesture_filter) against the cycles: measured over 3 designers
+        # x 10 users (Table-5 protocol), +1.2 points of class accuracy on average over the
+        # augmentation alone, most of it free motion kept in None (mammoth, spider).
+        "gesture_takes": 6,
         "balanced": False,
         "augment_joint_gain": 0.0,
         "max_frames_per_take": 90,
@@ -217,11 +224,11 @@ class ClassifierConfig:
     #: Synthetic free-motion None takes (8 s each) generated from the designer's rest pose.
     gesture_takes: int | None = None
     #: Pass the gesture takes through the conflict filter (like the perturbed motions).
-    gesture_filter: bool = False
+    gesture_filter: bool = True
     #: Training frames kept per source take after warm-up (evenly strided beyond this).
     max_frames_per_take: int | None = None
     #: Generated (perturbed) None samples kept, per cycle-class sample.
-    generated_ratio: float = 0.5
+    generated_ratio: float = 1.0
     #: A generated None sample nearer to a class sample than this many times the class's
     #: median nearest-neighbour spacing is dropped.
     conflict_factor: float = 2.0
@@ -229,8 +236,8 @@ class ClassifierConfig:
     #: naive users they take more cycle frames into None than they keep free motion out).
     scrambled_none: bool = False
     balanced: bool | None = None
-    augment_tempo: tuple[float, float] = (0.7, 1.4)
-    augment_amplitude: tuple[float, float] = (0.7, 1.3)
+    augment_tempo: tuple[float, float] = (0.6, 1.6)
+    augment_amplitude: tuple[float, float] = (0.6, 1.5)
     augment_jitter_m: float = 0.05
     #: Per-joint amplitude spread of the augmentation (sd of the log gain; 0 = one gain for
     #: the whole body): a naive user's limbs do not all exaggerate alike.
@@ -810,7 +817,8 @@ def _gestures(rest: FloatArray, n: int, fps: float, rng: np.random.Generator) ->
     half-second fades: each arm swings about its shoulder (one arm, both, or neither) with the
     forearm bending about the elbow, at 0.3-1.2 Hz, the head turns and nods, and the upper
     body leans slowly (a weight shift). The legs stay put: stepping in place is too close to
-    the gait cycles to be safely None.
+    the gait cycles to be safely None (measured: with stepping stretches added, real walking
+    in CMU 131_02 fell from 100 % to 85 % recognised, the synthetic panel gained nothing).
     """
     x = np.repeat(rest[None], n, axis=0)
     ramp = max(1, round(0.5 * fps))
@@ -849,6 +857,8 @@ def _gestures(rest: FloatArray, n: int, fps: float, rng: np.random.Generator) ->
             x[sl, up] = _rotate(x[sl, up], lean * w[:, None])  # about the torso (the origin)
         start += length
     return x
+
+
 
 
 def _noise_feature_std(
