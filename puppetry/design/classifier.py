@@ -1054,7 +1054,12 @@ def train_classifier(
                 if len(np.unique(y_all[tr])) < 2 or not te.any():
                     continue
                 m = SVC(C=c_val, gamma=g_val / dim, kernel="rbf", class_weight=cw).fit(z[tr], y_all[tr])
-                accs.append(_balanced_accuracy(y_all[te], m.predict(z[te])))
+                # The held-out fold through the numpy decision (the runtime's, one kernel matmul):
+                # libsvm's per-sample predict cost as much as the fits.
+                a = arrays_from_sklearn(m)
+                dec = SvmDecision(a["support_vectors"], a["dual_coef"], a["intercept"],
+                                  a["n_support"], float(a["gamma"]), a["classes"])
+                accs.append(_balanced_accuracy(y_all[te], dec.predict(z[te])))
             score = float(np.mean(accs)) if accs else 0.0
             scores[f"C={c_val:g},gamma={g_val:g}/D"] = round(score, 4)
             if score > best_score + 1e-9:
