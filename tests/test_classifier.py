@@ -219,8 +219,9 @@ def test_robust_recipe_generalises_to_naive_users(name: str) -> None:
         e = evaluate(clf, s.positions, s.segments)
         ev = e if ev is None else ev.merged(e)
     assert ev is not None
-    # Measured on 5 users (bench): raw class accuracy 82-92 %, fast queue rule 81-90 % with
-    # mean onset 0.23-0.30 s and offset 0.35-0.42 s; here 2 users, with margin.
+    # Measured (bench, 3 designers x 10 users, sessions with transitions): raw class accuracy
+    # 86-93 %, fast queue rule 86-91 % with mean onset 0.26-0.37 s and offset 0.34-0.47 s;
+    # here 2 users, with margin.
     assert ev.class_accuracy("raw") >= 70.0, ev.format_text()
     assert ev.class_accuracy("fast") >= 70.0, ev.format_text()
     on, off = ev.mean_latency("fast")
