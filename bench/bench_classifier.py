@@ -116,6 +116,8 @@ def synthetic(quick: bool) -> tuple[dict, dict]:
         cr = load_creature(name)
         sessions = [naive_session(cr, u, np.random.default_rng(k)) for u, k in panel]
         t5 = [s for u, k in panel for s in table5_takes(cr, u, np.random.default_rng(k))]
+        # Table 5's first row: the designer himself, new takes at a new spot.
+        t5_designer = table5_takes(cr, "designer", np.random.default_rng(900))
         for recipe in ("paper", "robust"):
             per_seed: list[dict[str, float]] = []
             ev_t5: Evaluation | None = None
@@ -129,7 +131,9 @@ def synthetic(quick: bool) -> tuple[dict, dict]:
                 train_s = time.perf_counter() - t0
                 e5 = _evaluate_all(clf, t5)
                 es = _evaluate_all(clf, sessions)
+                ed = _evaluate_all(clf, t5_designer)
                 per_seed.append({"t5": e5.class_accuracy("raw"), "t5_fast": e5.class_accuracy("fast"),
+                                 "t5_designer": ed.class_accuracy("raw"),
                                  "ses": es.class_accuracy("raw"), "ses_fast": es.class_accuracy("fast"),
                                  "train_s": train_s, "n_sv": float(clf.info["n_support"])})
                 ev_t5 = e5 if ev_t5 is None else ev_t5.merged(e5)
@@ -152,6 +156,7 @@ def synthetic(quick: bool) -> tuple[dict, dict]:
                 "t5_min": min(r["t5"] for r in per_seed),
                 "t5_max": max(r["t5"] for r in per_seed),
                 "t5_fastQ_class_pct": mean("t5_fast"),
+                "t5_designer_pct": mean("t5_designer"),
                 "session_class_pct": mean("ses"),
                 "session_fastQ_class_pct": mean("ses_fast"),
                 "session_paperQ_class_pct": ev_ses.class_accuracy("paper"),
