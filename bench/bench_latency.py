@@ -32,6 +32,7 @@ from common import print_table, short_run_dir, summarize, write_result
 from tests import process_replay as pr
 from tests.faultstack import pipeline_launch
 
+
 def run_rate(rate_hz: float, seconds: float) -> dict[str, float]:
     """Latency (us) and counts for one input rate."""
     from protocol import codec

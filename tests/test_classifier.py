@@ -26,8 +26,8 @@ from puppetry.design.evaluate import (
     frame_labels,
     load_labels,
     naive_session,
-    table5_takes,
     onset_offset_latencies,
+    table5_takes,
 )
 from puppetry.features.kinematics import to_root
 from puppetry.human import INDEX, PARENT_INDEX
