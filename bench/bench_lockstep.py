@@ -16,7 +16,9 @@ frame by frame, in one process, in the same run:
   on the last W frames, newest row). The SVC is retrained from the profile's support vectors
   (their class labels, the profile's C and gamma), so it has the profile's size.
 
-Figures: frames/s (best and median of the passes), us/frame, and the speedups.
+Figures: frames/s (best and median of the passes), us/frame (wall clock, and process CPU time),
+and the speedups (of the medians, and the median of the per-round ratios). The variants are timed
+in interleaved rounds, so the machine's load (other jobs on 2 cores) weighs on all of them alike.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_lockstep.py [--quick]
 """
@@ -54,7 +56,7 @@ def ours(frames: list) -> Callable[[], Callable[[], None]]:
     return make
 
 
-def baseline(frames: list, batch: bool) -> tuple[Callable[[], None], dict]:
+def baseline(frames: list, batch: bool) -> tuple[Callable[[], Callable[[], None]], dict]:
     from sklearn.preprocessing import StandardScaler
     from sklearn.svm import SVC
 
@@ -123,37 +125,68 @@ def baseline(frames: list, batch: bool) -> tuple[Callable[[], None], dict]:
     return (lambda: run), meta
 
 
-def timed(make: Callable[[], Callable[[], None]], passes: int, n: int) -> dict[str, float]:
-    """frames/s of ``make()()`` over ``passes`` timed passes after one warm-up pass."""
-    make()()
-    fps = []
-    for _ in range(passes):
-        run = make()
-        t = time.perf_counter()
-        run()
-        fps.append(n / (time.perf_counter() - t))
-    return {"best_fps": round(max(fps), 1), "median_fps": round(statistics.median(fps), 1),
-            "us_per_frame": round(1e6 / statistics.median(fps), 1)}
+def timed_rounds(
+    variants: dict[str, tuple[Callable[[], Callable[[], None]], int]], rounds: int, n: int
+) -> tuple[dict[str, dict[str, float]], dict[str, list[float]]]:
+    """frames/s of every variant, measured in interleaved rounds: (figures, per-round fps).
+
+    ``variants``: name -> (make, passes per round); ``make()`` builds a fresh run (untimed),
+    calling it runs the take once (timed). Each variant gets one untimed warm-up pass, then
+    every round times each variant's passes in turn, so a change in the machine's load (other
+    jobs) hits all of them alike instead of whichever ran last. Wall-clock (``perf_counter``)
+    figures, plus the process CPU time (``process_time``: not counting time the scheduler gave
+    to other processes) as ``cpu_us_per_frame``. Per round, the median frames/s of the round's
+    passes (for paired speedups).
+    """
+    for make, _ in variants.values():
+        make()()
+    fps: dict[str, list[float]] = {k: [] for k in variants}
+    cpu: dict[str, list[float]] = {k: [] for k in variants}
+    per_round: dict[str, list[float]] = {k: [] for k in variants}
+    for _ in range(rounds):
+        for name, (make, passes) in variants.items():
+            got = []
+            for _ in range(passes):
+                run = make()
+                t, c = time.perf_counter(), time.process_time()
+                run()
+                t, c = time.perf_counter() - t, time.process_time() - c
+                got.append(n / t)
+                cpu[name].append(c / n * 1e6)
+            fps[name] += got
+            per_round[name].append(statistics.median(got))
+    figures = {
+        name: {"best_fps": round(max(fps[name]), 1), "median_fps": round(statistics.median(fps[name]), 1),
+               "us_per_frame": round(1e6 / statistics.median(fps[name]), 1),
+               "cpu_us_per_frame": round(statistics.median(cpu[name]), 1), "passes": len(fps[name])}
+        for name in variants
+    }
+    return figures, per_round
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="fewer passes")
+    ap.add_argument("--quick", action="store_true", help="fewer rounds")
     args = ap.parse_args()
     frames = pr.load_input()
     n = len(frames)
-    passes = 3 if args.quick else 7
+    rounds = 2 if args.quick else 5
     base_c, meta = baseline(frames, batch=False)
     base_b, _ = baseline(frames, batch=True)
-    figures = {
-        "ours": timed(ours(frames), passes, n),
-        "baseline-compiled": timed(base_c, max(2, passes // 2), n),
-        "baseline-batch": timed(base_b, 2 if not args.quick else 1, n),
-    }
+    load_before = os.getloadavg()
+    figures, per_round = timed_rounds({
+        "ours": (ours(frames), 3),
+        "baseline-compiled": (base_c, 1),
+        "baseline-batch": (base_b, 1),
+    }, rounds, n)
     ours_fps = figures["ours"]["median_fps"]
     for k in ("baseline-compiled", "baseline-batch"):
         figures[k]["speedup_x"] = round(ours_fps / figures[k]["median_fps"], 1)
-    print_table(figures, f"lockstep, {n} frames per pass (frames/s; speedup = ours / baseline)")
+        paired = [a / b for a, b in zip(per_round["ours"], per_round[k])]
+        figures[k]["paired_speedup_x"] = round(statistics.median(paired), 1)
+    load = [round(x, 2) for x in os.getloadavg()]
+    print_table(figures, f"lockstep, {n} frames per pass, {rounds} interleaved rounds (frames/s; "
+                         f"speedup = ours / baseline); loadavg {load}")
     ratios = {"lockstep_fps": ours_fps,
               "lockstep_speedup_vs_compiled_pool_x": figures["baseline-compiled"]["speedup_x"],
               "lockstep_speedup_vs_batch_pool_x": figures["baseline-batch"]["speedup_x"]}
@@ -161,7 +194,8 @@ def main() -> None:
         "title": "in-process lockstep (mapping+classify+blend) vs paper-style baseline",
         "figures": figures, "ratios": ratios,
         "params": {"input": str(pr.INPUT.relative_to(common.REPO_DIR)), "frames": n,
-                   "passes": passes, **meta},
+                   "rounds": rounds, "loadavg_before": [round(x, 2) for x in load_before],
+                   "loadavg_after": load, **meta},
     })
 
 

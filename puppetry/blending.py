@@ -11,19 +11,29 @@ and finally clamped to the DOF ranges, so nothing downstream ever sees an out-of
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 
 
-def blend_eq7(y_direct: FloatArray, y_coupled: FloatArray | None, mask: FloatArray | None, weight: float) -> FloatArray:
-    """Eq. 7; ``y_coupled`` None (no active cycle) returns ``y_direct``."""
+def clip_mask(mask: FloatArray | list[float]) -> FloatArray:
+    """The mask clipped to 0..1 (a new array), as :func:`blend_eq7` applies it."""
+    # maximum then minimum: what np.clip computes, without its Python wrapper
+    return np.minimum(np.maximum(np.asarray(mask, dtype=np.float64), 0.0), 1.0)
+
+
+def blend_eq7(
+    y_direct: FloatArray, y_coupled: FloatArray | None, mask: FloatArray | None, weight: float, mask_clipped: bool = False
+) -> FloatArray:
+    """Eq. 7; ``y_coupled`` None (no active cycle) returns ``y_direct``.
+
+    ``mask_clipped``: the mask is :func:`clip_mask`'s output already (clipping it again would
+    give the same values), so it is used as it is.
+    """
     if y_coupled is None or mask is None or weight <= 0.0:
         return np.asarray(y_direct, dtype=np.float64)
-    mw = np.clip(np.asarray(mask, dtype=np.float64), 0.0, 1.0) * min(max(weight, 0.0), 1.0)
+    mw = (np.asarray(mask, dtype=np.float64) if mask_clipped else clip_mask(mask)) * min(max(weight, 0.0), 1.0)
     return (1.0 - mw) * y_direct + mw * y_coupled
 
 
@@ -36,21 +46,42 @@ class Blender:
         self.lower = np.asarray(lower, dtype=np.float64)
         self.upper = np.asarray(upper, dtype=np.float64)
         self.weights = np.asarray(weights, dtype=np.float64) / float(sum(weights))
-        self._history: deque[FloatArray] = deque(maxlen=len(weights))
         # Renormalised weights for each history length (shorter right after a reset).
         # (A leading zero weight, e.g. (0, 1), leaves the first frame unsmoothed.)
         self._wn = [np.zeros(0)] + [
             self.weights[:k] / self.weights[:k].sum() if self.weights[:k].sum() > 0 else np.full(k, 1.0 / k)
             for k in range(1, len(weights) + 1)
         ]
+        # The history, newest first, in a doubled ring buffer: every pose is written at k and
+        # k + n, so the window _ring[k : k + len] is a contiguous view (no per-frame stacking).
+        self._n = len(weights)
+        self._ring = np.zeros((2 * self._n, len(self.lower)))
+        self.reset()
 
     def reset(self) -> None:
         """Forget the smoothing history (after a hold or a performer change)."""
-        self._history.clear()
+        self._head = 0  # slot of the newest pose
+        self._len = 0
 
-    def step(self, y_direct: FloatArray, y_coupled: FloatArray | None = None, mask: FloatArray | None = None, weight: float = 0.0) -> FloatArray:
-        """The creature pose for one frame."""
-        y = np.clip(blend_eq7(y_direct, y_coupled, mask, weight), self.lower, self.upper)
-        self._history.appendleft(y)
-        out = self._wn[len(self._history)] @ np.array(self._history)
-        return np.clip(out, self.lower, self.upper)
+    def step(
+        self,
+        y_direct: FloatArray,
+        y_coupled: FloatArray | None = None,
+        mask: FloatArray | None = None,
+        weight: float = 0.0,
+        mask_clipped: bool = False,
+    ) -> FloatArray:
+        """The creature pose for one frame (``mask_clipped``: see :func:`blend_eq7`)."""
+        lo, hi = self.lower, self.upper
+        y = np.minimum(np.maximum(blend_eq7(y_direct, y_coupled, mask, weight, mask_clipped), lo), hi)
+        n = self._n
+        k = self._head = (self._head - 1) % n
+        ring = self._ring
+        ring[k] = y
+        ring[k + n] = y
+        if self._len < n:
+            self._len += 1
+        out = self._wn[self._len].dot(ring[k : k + self._len])
+        np.maximum(out, lo, out=out)
+        np.minimum(out, hi, out=out)
+        return out

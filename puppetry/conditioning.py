@@ -12,6 +12,7 @@ Pure: the caller passes frame times; no clock.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,6 +34,14 @@ class ConditionerConfig:
     max_speed_mps: float = 5.0  # extrapolation velocity is clamped to a plausible speed
 
 
+# The reductions without ndarray.min/sum's Python wrappers (a few hundred ns a call at 15 joints).
+_MIN = np.minimum.reduce
+_SUM = np.add.reduce
+#: All-tracked frames whose velocity update is deferred and then applied at once (JointConditioner._settle).
+_PENDING = 32
+_POW2 = 2.0 ** np.arange(_PENDING)  # exact powers of two
+
+
 def _row_norms(v: FloatArray) -> FloatArray:
     """Euclidean norm of each row of (n, 3) ``v``, as an (n, 1) column (both paths use it, so
     they agree to the bit)."""
@@ -51,34 +60,111 @@ class JointConditioner:
         self._last = np.full((NUM_JOINTS, 3), np.nan)
         self._vel = np.zeros((NUM_JOINTS, 3))
         self._last_t = np.full(NUM_JOINTS, np.nan)  # time of the last valid observation
-        self._est = np.full((NUM_JOINTS, 3), np.nan)
+        # When every joint was last observed at the same time (the common case: all tracked),
+        # that time, and ``_last_t`` is not kept up to date (see :meth:`_times`); else None.
+        self._t_all: float | None = None
+        self._seen_all = False  # every joint observed at least once since the reset
+        # All-tracked frames whose velocity update is deferred (see _settle): row 0 is the
+        # settled last position, rows 1.._n_pend the deferred frames, with their times.
+        self._pend = np.zeros((_PENDING + 1, NUM_JOINTS, 3))
+        self._pend_t = np.zeros(_PENDING + 1)
+        self._n_pend = 0
         self.extrapolated = 0
         self.stale_frames = 0
 
-    def _step_all_valid(self, t_s: float, p: FloatArray, c: FloatArray) -> tuple[FloatArray, FloatArray, int]:
-        """The common case (every joint tracked and seen before) without masking: the same
-        arithmetic as :meth:`step`'s general path, a few times faster."""
-        cfg = self.config
-        gap = np.maximum(t_s - self._last_t, 1e-3)
-        v = (p - self._last) / gap[:, None]
-        speed = _row_norms(v)
-        v *= np.minimum(1.0, cfg.max_speed_mps / np.maximum(speed, 1e-9))
-        self._vel = 0.5 * self._vel + 0.5 * v
-        self._last = p.copy()  # never aliased: the general path updates them row by row
-        self._last_t.fill(t_s)
-        self._est = self._last.copy()
-        return self._last.copy(), c.copy(), SKEL_TRACKED
+    def _times(self) -> FloatArray:
+        """``_last_t`` brought up to date (the all-tracked path only records one time)."""
+        if self._t_all is not None:
+            self._last_t.fill(self._t_all)
+        return self._last_t
 
-    def step(self, t_s: float, positions: FloatArray, conf: FloatArray) -> tuple[FloatArray, FloatArray, int]:
+    def _step_all_valid(self, t_s: float, p: FloatArray) -> None:
+        """The common case (every joint tracked now and at the previous observation, all at the
+        same time ``_t_all``): the output is the frame itself; its velocity update is deferred
+        (:meth:`_settle`)."""
+        n = self._n_pend
+        if n == _PENDING:
+            self._settle()
+            n = 0
+        if n == 0:  # the settled state starts the run of deferred frames
+            self._pend[0] = self._last
+            self._pend_t[0] = self._t_all
+        n += 1
+        self._pend[n] = p  # a copy: the caller may change p
+        self._pend_t[n] = t_s
+        self._n_pend = n
+        self._t_all = t_s
+
+    def _settle(self) -> None:
+        """Apply the deferred velocity updates of the all-tracked frames, bit for bit as the
+        general path would have frame by frame.
+
+        Per frame and joint that update is ``vel_k = 0.5 vel_(k-1) + 0.5 v_k``. Halving is exact,
+        so it rounds as ``fl(vel_(k-1) + v_k) / 2``, and with ``W_k = 2^k vel_k`` (exact scaling)
+        it becomes ``W_k = fl(W_(k-1) + 2^(k-1) v_k)``: a plain running sum, which numpy's
+        reduction over the outer axis performs row after row in that order. (Exact while no
+        value is subnormal, i.e. below 1e-308 m/s: below that the per-frame halving would round
+        too; such a velocity moves nothing.) The velocities v_k themselves (gap, clamp) are the
+        general path's formulas applied to all deferred frames at once.
+        """
+        n = self._n_pend
+        if n == 0:
+            return
+        cfg = self.config
+        pend = self._pend[: n + 1]
+        gap = np.maximum(np.diff(self._pend_t[: n + 1]), 1e-3)
+        v = pend[1:] - pend[:-1]
+        v /= gap[:, None, None]
+        sq = np.einsum("kij,kij->ki", v, v)  # _row_norms of each frame, before the square root
+        cap = cfg.max_speed_mps
+        # min(1, cap / max(|v|, 1e-9)) is exactly 1.0 for every joint at or below the cap
+        # (sqrt(fl(cap * cap)) == cap, sqrt is monotone), so the clamp only runs above it.
+        if float(sq.max()) > cap * cap:
+            v *= np.minimum(1.0, cap / np.maximum(np.sqrt(sq)[..., None], 1e-9))
+        v *= _POW2[:n, None, None]
+        w = np.add.reduce(np.concatenate([self._vel[None], v]), axis=0)
+        self._vel = w * (0.5**n)
+        self._last[...] = pend[n]
+        self._n_pend = 0
+
+    def step_positions(self, t_s: float, positions: FloatArray | list[float], conf: FloatArray | list[float]) -> tuple[FloatArray, int]:
+        """:meth:`step` without the conditioned confidences: (positions (15, 3), flags).
+
+        What the mapping and classify cores use: with ``conf`` a list (a frame's field), the
+        all-tracked test runs on it directly and no confidence array is made.
+        """
+        if self._t_all is not None and type(conf) is list and len(conf) == NUM_JOINTS:
+            # A finite sum means every confidence is finite; then min() is the true minimum.
+            total = sum(conf)
+            if math.isfinite(total) and min(conf) >= self.config.min_conf:
+                p = np.array(positions, dtype=np.float64).reshape(NUM_JOINTS, 3)  # returned
+                if math.isfinite(float(_SUM(p, axis=None))):
+                    self._step_all_valid(t_s, p)
+                    return p, SKEL_TRACKED
+        p, _, flags = self.step(t_s, positions, conf)
+        return p, flags
+
+    def step(self, t_s: float, positions: FloatArray | list[float], conf: FloatArray | list[float]) -> tuple[FloatArray, FloatArray, int]:
         """Condition one frame: returns (positions (15,3) without NaN, conf (15,), flags)."""
         cfg = self.config
-        p = np.asarray(positions, dtype=np.float64).reshape(NUM_JOINTS, 3)
-        c = np.asarray(conf, dtype=np.float64).reshape(NUM_JOINTS)
+        p = np.array(positions, dtype=np.float64).reshape(NUM_JOINTS, 3)  # a copy: returned
+        c = np.array(conf, dtype=np.float64).reshape(NUM_JOINTS)
+        # All tracked: the minimum is NaN (and the test False) if any confidence is NaN, and a
+        # finite sum means every value is finite (Inf or NaN anywhere makes it Inf or NaN).
+        if (
+            self._t_all is not None
+            and _MIN(c) >= cfg.min_conf
+            and math.isfinite(float(_SUM(p, axis=None)) + float(_SUM(c)))
+        ):
+            self._step_all_valid(t_s, p)
+            return p, c, SKEL_TRACKED
+        self._settle()
+        self._times()
         if not np.isfinite(c).all():
             c = np.nan_to_num(c, nan=0.0)
         valid = (c >= cfg.min_conf) & np.isfinite(p).all(axis=1)
-        if valid.all() and np.isfinite(self._last_t).all():
-            return self._step_all_valid(t_s, p, c)
+        if self._seen_all:
+            return self._step_seen(t_s, p, c, valid)
         out = np.where(valid[:, None], p, 0.0)
         out_conf = np.where(valid, c, 0.0)
         flags = 0
@@ -94,7 +180,6 @@ class JointConditioner:
         self._vel[valid & ~have_last] = 0.0
         self._last[valid] = p[valid]
         self._last_t[valid] = t_s
-        self._est[valid] = p[valid]
         missing = ~valid
         if np.any(missing):
             known = missing & np.isfinite(self._last_t)
@@ -105,7 +190,6 @@ class JointConditioner:
                 horizon = np.minimum(age, cfg.max_extrapolate_s)
                 disp = self._vel[known] * (tau * (1.0 - np.exp(-horizon / tau)))[:, None]
                 out[known] = self._last[known] + disp
-                self._est[known] = out[known]
                 if np.any(age <= cfg.max_extrapolate_s):
                     flags |= SKEL_EXTRAPOLATED
                     self.extrapolated += 1
@@ -126,4 +210,45 @@ class JointConditioner:
             flags |= SKEL_TRACKED
         if flags & SKEL_STALE:
             self.stale_frames += 1
+        # Every joint observed now: the next frame may take the all-tracked path.
+        self._t_all = t_s if valid.all() else None
+        self._seen_all = bool(np.isfinite(self._last_t).all())
+        return out, out_conf, flags
+
+    def _step_seen(self, t_s: float, p: FloatArray, c: FloatArray, valid: NDArray[np.bool_]) -> tuple[FloatArray, FloatArray, int]:
+        """:meth:`step`'s general path once every joint has been observed (a dropout, or the
+        frame after one): the same arithmetic on every joint at once, kept where it applies
+        (a missing joint's velocity and last position stay as they were), instead of per-mask
+        gathers and scatters."""
+        cfg = self.config
+        last_t, last, vel = self._last_t, self._last, self._vel
+        valid3 = valid[:, None]
+        # Valid joints: velocity from the last observation (missing ones get 0 here, discarded).
+        gap = np.maximum(t_s - last_t, 1e-3)
+        v = np.where(valid3, p, last)
+        v -= last
+        v /= gap[:, None]
+        speed = _row_norms(v)
+        v *= np.minimum(1.0, cfg.max_speed_mps / np.maximum(speed, 1e-9))
+        np.copyto(vel, 0.5 * vel + 0.5 * v, where=valid3)  # light smoothing against jitter
+        np.copyto(last, p, where=valid3)
+        np.copyto(last_t, t_s, where=valid)
+        # Missing joints: damped constant velocity from their last observation,
+        # displacement = v * tau * (1 - exp(-age / tau)).
+        age = t_s - last_t
+        tau = cfg.velocity_decay_s
+        horizon = np.minimum(age, cfg.max_extrapolate_s)
+        disp = vel * (tau * (1.0 - np.exp(-horizon / tau)))[:, None]
+        out = np.where(valid3, p, last + disp)
+        out_conf = np.where(valid, c, 0.0)
+        ages = age[~valid].tolist()
+        flags = 0
+        if any(a <= cfg.max_extrapolate_s for a in ages):
+            flags |= SKEL_EXTRAPOLATED
+            self.extrapolated += 1
+        if any(a > cfg.max_extrapolate_s for a in ages):
+            flags |= SKEL_STALE
+            self.stale_frames += 1
+        flags |= SKEL_TRACKED if len(ages) < NUM_JOINTS else SKEL_LOST
+        self._t_all = t_s if not ages else None
         return out, out_conf, flags

@@ -8,6 +8,8 @@ the slopes A stay as designed.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -50,8 +52,10 @@ class DirectMapper:
     def step(self, positions: FloatArray) -> FloatArray:
         """y_D for one frame of joint positions (15, 3)."""
         x = self.features.step(positions)
-        y = self.a @ x + self.b
-        if not np.all(np.isfinite(y)):
+        y = self.a.dot(x)  # (ndarray.dot: less call overhead than @ at this size)
+        y += self.b
+        # A finite sum means every value is finite (Inf or NaN anywhere makes it Inf or NaN).
+        if not math.isfinite(float(np.add.reduce(y))) and not np.all(np.isfinite(y)):
             # A feature blew up (e.g. a degenerate joint angle): never let NaN out.
             y = np.where(np.isfinite(y), y, self.rest_values)
         return y

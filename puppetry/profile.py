@@ -299,15 +299,25 @@ def _check_usable(profile: Profile, where: str) -> None:
     """Build what the services build (feature evaluator, classifier) once, so a profile whose
     arrays are individually valid but do not fit together is refused here, clearly, instead of
     failing inside a service at start."""
+    import math
+
     from puppetry.design.classifier import MotionClassifier
     from puppetry.features.pool import compile_from_spec
 
     try:
+        # The classify service turns its queue timing (seconds) into frames with this rate.
+        fps = float(profile.fps)
+        if not (math.isfinite(fps) and fps > 0.0):
+            raise ValueError(f"the profile's fps must be positive, got {profile.fps!r}")
         features = compile_from_spec(profile.feature_spec)
         if features.size != len(profile.feature_spec.get("names", [])):
             raise ValueError("feature spec names do not compile one feature each")
         classifier = MotionClassifier.from_arrays(profile.classifier)
-        x = classifier.features.step(profile.rest_pose)
+        with np.errstate(all="ignore"):  # an absurd file's overflow is reported below, once
+            x = classifier.features.step(profile.rest_pose)
+        if not np.all(np.isfinite(x)):
+            # e.g. a rest pose 1e308 m out: finite, but nothing the classifier can use
+            raise ValueError("the classifier's features of the profile's rest pose hold NaN or Inf")
         decision = int(classifier.svm.predict(x))
         if not -1 <= decision < len(classifier.classes):
             raise ValueError(f"classifier decides {decision} for {len(classifier.classes)} classes")

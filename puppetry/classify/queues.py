@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -54,9 +54,9 @@ FloatArray = NDArray[np.float64]
 RULES: tuple[str, ...] = ("paper", "fast")
 
 
-@dataclass(frozen=True)
-class QueueState:
-    """The queues after one update.
+class QueueState(NamedTuple):
+    """The queues after one update (immutable; a named tuple: made every frame, so the cheapest
+    immutable record, a third of a frozen dataclass's construction time).
 
     Attributes:
         fill: (n_classes,) per-class fill in 0..1 (count / length, or the leaky counter).
@@ -120,7 +120,10 @@ class CycleQueues:
     def reset(self) -> None:
         """Empty queues (all zeros) and no active class."""
         self._window: deque[int] = deque([-1] * self.length, maxlen=self.length)
-        self._counts = np.zeros(self.n_classes, dtype=np.int64)
+        # Per-class counts twice: Python ints for the rule's comparisons (no numpy scalars per
+        # frame) and a float64 array (exact small integers) that gives the fill in one division.
+        self._count_list = [0] * self.n_classes
+        self._counts = np.zeros(self.n_classes)
         self._fill = np.zeros(self.n_classes)
         self._active = -1
 
@@ -152,21 +155,24 @@ class CycleQueues:
     def _update_paper(self, d: int) -> QueueState:
         old = self._window[0]  # the entry the full deque drops on append
         self._window.append(d)
+        counts, arr = self._count_list, self._counts
         if old >= 0:
-            self._counts[old] -= 1
+            counts[old] -= 1
+            arr[old] = counts[old]
         if d >= 0:
-            self._counts[d] += 1
+            counts[d] += 1
+            arr[d] = counts[d]
         thr = self.threshold
-        if self._active >= 0 and self._counts[self._active] <= thr:
+        if self._active >= 0 and counts[self._active] <= thr:
             self._active = -1
         if self._active < 0:
-            best = int(np.argmax(self._counts))  # first maximum: ties to the lowest index
-            if self._counts[best] > thr:
-                self._active = best
+            top = max(counts)
+            if top > thr:
+                self._active = counts.index(top)  # first maximum: ties to the lowest index
         w = 0.0
         if self._active >= 0:
-            w = min(max((float(self._counts[self._active]) - thr) / self.ramp, 0.0), 1.0)
-        return QueueState(self._counts / self.length, self._active, w)
+            w = min(max((float(counts[self._active]) - thr) / self.ramp, 0.0), 1.0)
+        return QueueState(arr / self.length, self._active, w)
 
     def _update_fast(self, d: int) -> QueueState:
         self._fill *= 1.0 - self.alpha

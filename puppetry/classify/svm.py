@@ -97,6 +97,15 @@ class SvmDecision:
             self.scale = np.asarray(
                 np.ones_like(self.mean) if self.scale is None else self.scale, dtype=np.float64
             )
+            # One entry per feature, exactly: a (D, 1) mean would broadcast one vector into a
+            # (D, D) batch and "predict" something for it instead of failing.
+            d = self.support_vectors.shape[1]
+            for name, v in (("mean", self.mean), ("scale", self.scale)):
+                if v.shape != (d,):
+                    raise ValueError(
+                        f"standardization {name} must have shape ({d},) (one entry per feature), "
+                        f"got {v.shape}"
+                    )
         self._pairs = [(i, j) for i in range(n_cls) for j in range(i + 1, n_cls)]
         self._sv_sq = np.einsum("sd,sd->s", self.support_vectors, self.support_vectors)
         # One coefficient row per pair, zero outside the pair's two classes: the pair decisions

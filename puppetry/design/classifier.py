@@ -419,6 +419,44 @@ class FeatureExtractor:
             out = out - self.performer_rest
         return out
 
+    # -- what a faster online stepper needs (puppetry.coupling.FastFeatureStep) -----------------
+
+    @property
+    def history_frames(self) -> int:
+        """Frames of body coordinates :meth:`step` keeps (derivative window or summary window)."""
+        return self._hist
+
+    @property
+    def derivative_weights(self) -> tuple[FloatArray, FloatArray]:
+        """Copies of the per-frame velocity and acceleration weights (oldest first), per frame
+        (multiply by fps, fps squared for per-second units), as :meth:`step` applies them."""
+        return self._wv.copy(), self._wa.copy()
+
+    def body(self, r: FloatArray) -> FloatArray:
+        """Step 3 of the module docs: root coordinates (..., 15, 3) to body coordinates (scaled
+        and rest-relative for the robust recipe), with the current calibration."""
+        return self._body(r)
+
+    def body_affine(self) -> tuple[float, FloatArray]:
+        """(factor, offset) with ``body(r) == r * factor - offset`` under the current
+        calibration (offset zeros without rest subtraction), for code that folds the factor
+        into a rotation."""
+        offset = self.performer_rest if self.settings.subtract_rest else np.zeros((NUM_JOINTS, 3))
+        return self._factor(), offset.copy()
+
+    def summary_blocks(self, mean: FloatArray, std: FloatArray, vstd: FloatArray) -> list[FloatArray]:
+        """The summary feature blocks from the window's mean, std and velocity std (45,) each:
+        the blocks after pos, vel, acc in :meth:`FeatureSettings.kinds` order (pair
+        correlations, if enabled, not included)."""
+        return self._summary(mean, std, vstd)
+
+    def clone(self) -> FeatureExtractor:
+        """A new extractor with the same settings and calibration and an empty history."""
+        out = FeatureExtractor(self.settings, self.reference_scale, self.reference_rest)
+        out.performer_scale = self.performer_scale
+        out.performer_rest = self.performer_rest.copy()
+        return out
+
     def step(self, positions: FloatArray) -> FloatArray:
         """Features (D,) of the newest frame (15, 3) (NaN = joint missing)."""
         p = np.asarray(positions, dtype=np.float64).reshape(NUM_JOINTS, 3)
@@ -1056,9 +1094,9 @@ def train_classifier(
                 m = SVC(C=c_val, gamma=g_val / dim, kernel="rbf", class_weight=cw).fit(z[tr], y_all[tr])
                 # The held-out fold through the numpy decision (the runtime's, one kernel matmul):
                 # libsvm's per-sample predict cost as much as the fits.
-                a = arrays_from_sklearn(m)
-                dec = SvmDecision(a["support_vectors"], a["dual_coef"], a["intercept"],
-                                  a["n_support"], float(a["gamma"]), a["classes"])
+                fold = arrays_from_sklearn(m)
+                dec = SvmDecision(fold["support_vectors"], fold["dual_coef"], fold["intercept"],
+                                  fold["n_support"], float(fold["gamma"]), fold["classes"])
                 accs.append(_balanced_accuracy(y_all[te], dec.predict(z[te])))
             score = float(np.mean(accs)) if accs else 0.0
             scores[f"C={c_val:g},gamma={g_val:g}/D"] = round(score, 4)

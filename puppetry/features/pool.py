@@ -79,6 +79,7 @@ Decisions (the paper leaves these open; each is tested in ``tests/test_feature_p
 from __future__ import annotations
 
 import difflib
+import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -646,6 +647,8 @@ _EXT_FLOOR = _EXT_ZERO + 2
 _EXT_SIZE = _EXT_ZERO + 3
 _LH3 = slice(3 * _LHIP, 3 * _LHIP + 3)
 _RH3 = slice(3 * _RHIP, 3 * _RHIP + 3)
+#: Offsets of the left/right hip and shoulder in the extended row (kinematics.heading's inputs).
+_YAW_AT = tuple(3 * INDEX[j] for j in ("left_hip", "right_hip", "left_shoulder", "right_shoulder"))
 
 
 def _decode_col(c: int) -> tuple[str, int, int, int]:
@@ -738,6 +741,7 @@ class _FramePlan:
             len(pairs["lin"]), len(pairs["dist"]), len(rp_markers), len(pairs["ang_a"])
         )
         self.rp_pick = ia([k * len(rp_markers) + rp_markers.index(m) for m, k in rp])
+        self.rp_markers = rp_markers
         # derivatives of the distinct coordinates (vel and acc of each), then a pick
         der_coords = sorted({x for _, x in der})
         self.der_x = ia(der_coords)
@@ -779,15 +783,52 @@ class CompiledFeatures:
         self.indices = np.asarray(indices, dtype=np.intp)
         self.names: list[str] = [pool.names[i] for i in self.indices]
         self.size: int = len(self.names)
-        self._fp = _FramePlan(_make_plan(pool, self.indices))
+        self._fp = fp = _FramePlan(_make_plan(pool, self.indices))
         wv, wa = kinematics.derivative_weights(pool.window)
         # (W, 2, 1): velocity and acceleration weights of each buffered frame, oldest first.
         self._w = np.stack([wv, wa], axis=1)[:, :, None]
-        self._buf = np.zeros((pool.window, len(self._fp.der_x)))
+        self._buf = np.zeros((pool.window, len(fp.der_x)))
         self._ext = np.zeros(_EXT_SIZE)
         self._ext[_EXT_ONE] = 1.0
         self._ext[_EXT_FLOOR] = pool.floor_y
         self._fresh = True
+        # One work row per frame, every group written in place (no per-frame lists or joins):
+        #   [coordinate differences | dist | root_pos | angle | derivatives | sq | exp | dot | prod]
+        # The differences start with the "lin" group, which are base columns themselves, so
+        # _FramePlan's slot k (slots = lin, dist, root_pos, angle, derivatives, then the derived
+        # values) sits at k for lin slots and k + (n_diff - n_lin) for the rest.
+        n_diff, n_lin = len(fp.diff_i), fp.n_lin
+        n_slots = n_lin + fp.n_dist // 3 + len(fp.rp_pick) + fp.n_ang // 3 + len(fp.der_pick)
+        n_derived = len(fp.sq) + len(fp.ex) + len(fp.dot_a) + len(fp.prod_a)
+        shift = n_diff - n_lin
+
+        def at(a: IntArray) -> IntArray:
+            return np.where(a < n_lin, a, a + shift).astype(np.intp)
+
+        self._row = row = np.zeros(n_diff + (n_slots - n_lin) + n_derived)
+        bounds = np.cumsum([n_diff, fp.n_dist // 3, len(fp.rp_pick), fp.n_ang // 3, len(fp.der_pick),
+                            len(fp.sq), len(fp.ex), len(fp.dot_a), len(fp.prod_a)]).tolist()
+        self._diff = row[: bounds[0]]
+        (self._v_dist, self._v_rel, self._v_ang, self._v_der, self._v_sq, self._v_ex, self._v_dot,
+         self._v_prod) = (row[bounds[k] : bounds[k + 1]] for k in range(8))
+        self._sq, self._ex = at(fp.sq), at(fp.ex)
+        self._dot_a, self._dot_b = at(fp.dot_a), at(fp.dot_b)
+        self._prod_a, self._prod_b = at(fp.prod_a), at(fp.prod_b)
+        self._out = at(fp.out)
+        # root_pos: _FramePlan picks from [x of every marker, y ..., z ...]; the rotation here
+        # gives (marker, axis) rows, so the pick is re-indexed.
+        n_rm = fp.n_rel
+        self._rp_pick = np.array([(k % n_rm) * 3 + k // n_rm for k in fp.rp_pick.tolist()], dtype=np.intp)
+        # The virtual pelvis only when a difference reads it.
+        pel = set(range(_EXT_PELVIS, _EXT_ZERO))
+        self._need_pelvis = bool(pel & (set(fp.diff_i.tolist()) | set(fp.diff_j.tolist())))
+        self._rot = np.eye(3)
+        # (flat offset of the marker, axis) per root_pos value, when few enough for Python floats
+        # to beat the small-array calls (about a dozen values).
+        self._rp_py: list[tuple[int, int]] | None = None
+        if 0 < len(fp.rp_pick) <= 12:
+            markers = fp.rp_markers
+            self._rp_py = [(3 * markers[k % n_rm], k // n_rm) for k in fp.rp_pick.tolist()]
 
     def reset(self) -> None:
         """Forget the history (a new performer, or after a tracking loss)."""
@@ -803,23 +844,42 @@ class CompiledFeatures:
             return np.zeros(0)
         ext = self._ext
         ext[:_EXT_PELVIS] = p.reshape(-1)
-        ext[_EXT_PELVIS:_EXT_ZERO] = 0.5 * (ext[_LH3] + ext[_RH3])
-        parts: list[FloatArray] = []
-        diff = ext[fp.diff_i] - ext[fp.diff_j]
-        if fp.n_lin:
-            parts.append(diff[fp.lin])
+        if self._need_pelvis:
+            ext[_EXT_PELVIS:_EXT_ZERO] = 0.5 * (ext[_LH3] + ext[_RH3])
+        row = self._row
+        diff = self._diff
+        ext.take(fp.diff_i, out=diff)
+        diff -= ext.take(fp.diff_j)
         if fp.n_dist:
-            parts.append(_norm3(diff[fp.dist].reshape(-1, 3)))
+            self._v_dist[:] = _norm3(diff[fp.dist].reshape(-1, 3))
         if fp.n_rel:
-            # kinematics.to_root written out for the selected markers (same products and sums)
-            yaw = kinematics.heading(p)
-            c, s = np.cos(-yaw), np.sin(-yaw)
-            rel = diff[fp.rel].reshape(-1, 3)
-            rx, rz = rel[:, 0], rel[:, 2]
-            rot = np.concatenate([c * rx + s * rz, rel[:, 1], (-s) * rx + c * rz])
-            parts.append(rot[fp.rp_pick])
+            # kinematics.to_root for the selected markers: kinematics.heading's sums in Python
+            # floats, then the heading undone: for a few markers in Python floats too (the
+            # elementwise formulas of the batch path), for more by one (n, 3) x (3, 3) product.
+            v = ext.tolist()
+            lh, rh, ls, rs = _YAW_AT
+            yaw = math.atan2(-((v[rh + 2] - v[lh + 2]) + (v[rs + 2] - v[ls + 2])), (v[rh] - v[lh]) + (v[rs] - v[ls]))
+            c, s = math.cos(-yaw), math.sin(-yaw)
+            if self._rp_py is not None:
+                r3 = 3 * _ROOT
+                rx0, ry0, rz0 = v[r3], v[r3 + 1], v[r3 + 2]
+                vals = []
+                for m3, comp in self._rp_py:
+                    if comp == 1:
+                        vals.append(v[m3 + 1] - ry0)
+                    else:
+                        rx, rz = v[m3] - rx0, v[m3 + 2] - rz0
+                        vals.append(c * rx + s * rz if comp == 0 else (-s) * rx + c * rz)
+                self._v_rel[:] = vals
+            else:
+                m = self._rot  # yaw_matrix(-yaw).T, as kinematics.to_root applies it
+                m[0, 0] = c
+                m[0, 2] = -s
+                m[2, 0] = s
+                m[2, 2] = c
+                diff[fp.rel].reshape(-1, 3).dot(m).take(self._rp_pick, out=self._v_rel)
         if fp.n_ang:
-            parts.append(_angle(diff[fp.ang_a].reshape(-1, 3), diff[fp.ang_b].reshape(-1, 3)))
+            self._v_ang[:] = _angle(diff[fp.ang_a].reshape(-1, 3), diff[fp.ang_b].reshape(-1, 3))
         if fp.need_derivs:
             buf = self._buf
             if self._fresh:
@@ -835,23 +895,23 @@ class CompiledFeatures:
             d[0] *= fps
             d[1] *= fps
             d[1] *= fps  # (acc * fps) * fps, as kinematics.derivatives rounds it
-            parts.append(d.reshape(-1)[fp.der_pick])
+            d.take(fp.der_pick, out=self._v_der)
         self._fresh = False
-        slots = np.concatenate(parts) if len(parts) != 1 else parts[0]
-        row = [slots]
-        if fp.sq.size:
-            v = slots[fp.sq]
-            row.append(v * v)
-        if fp.ex.size:
+        if self._sq.size:
+            sq = row.take(self._sq)
+            np.multiply(sq, sq, out=self._v_sq)
+        if self._ex.size:
             lim = self.pool.exp_clip
-            row.append(np.exp(np.minimum(np.maximum(slots[fp.ex], -lim), lim)))
-        if fp.dot_a.size:
-            pr = slots[fp.dot_a] * slots[fp.dot_b]
-            row.append(pr[:, 0] + pr[:, 1] + pr[:, 2])
-        if fp.prod_a.size:
-            row.append(slots[fp.prod_a] * slots[fp.prod_b])
-        full = np.concatenate(row) if len(row) > 1 else slots
-        return full[fp.out]
+            ex = row.take(self._ex)
+            np.maximum(ex, -lim, out=ex)
+            np.minimum(ex, lim, out=ex)
+            np.exp(ex, out=self._v_ex)
+        if self._dot_a.size:
+            pr = row[self._dot_a] * row[self._dot_b]
+            self._v_dot[:] = pr[:, 0] + pr[:, 1] + pr[:, 2]
+        if self._prod_a.size:
+            np.multiply(row.take(self._prod_a), row.take(self._prod_b), out=self._v_prod)
+        return row.take(self._out)
 
     def spec(self) -> dict[str, Any]:
         """Plain data rebuilding this evaluator (:func:`compile_from_spec`), for profile files."""

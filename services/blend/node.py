@@ -24,7 +24,7 @@ import numpy as np
 
 from protocol import frames as f
 from protocol.topics import with_namespace
-from puppetry.blending import Blender
+from puppetry.blending import Blender, clip_mask
 from puppetry.profile import load_profile
 from services.runtime.node import Declaration, Node, Output
 
@@ -64,6 +64,8 @@ class BlendCore:
         self.restarts = 0  # upstream restarts seen (seq started over with later source times)
         self.last_src_ns = 0  # src_t_ns of the last emitted pose
         self.epoch_src_ns = 0  # src_t_ns of the first frame since the last restart
+        self._mask_src: list[float] = []  # the last coupled mask seen, and it clipped to 0..1
+        self._mask = np.zeros(0)
 
     def _ok(self, frame: f.DirectPose | f.CoupledPose) -> bool:
         # A coupled pose without an active cycle carries no values (nothing to blend): it is
@@ -152,7 +154,11 @@ class BlendCore:
             self.joined += 1
             self.last_coupled = c
         if c is not None and c.active >= 0 and c.values:
-            y = self.blender.step(np.asarray(d.values), np.asarray(c.values), np.asarray(c.mask), c.weight)
+            # A cycle's mask is the same list frame after frame: clipped once per change.
+            if c.mask != self._mask_src:
+                self._mask_src = list(c.mask)
+                self._mask = clip_mask(c.mask)
+            y = self.blender.step(np.asarray(d.values), np.asarray(c.values), self._mask, c.weight, mask_clipped=True)
         else:
             y = self.blender.step(np.asarray(d.values))
         if d.flags & _HOLD_FLAGS:

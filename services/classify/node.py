@@ -9,7 +9,6 @@ from __future__ import annotations
 from typing import Any
 
 import msgspec
-import numpy as np
 
 from protocol import frames as f
 from protocol.topics import with_namespace
@@ -49,8 +48,8 @@ class ClassifyCore:
     def step(self, frame: f.Skeleton) -> tuple[f.CoupledPose, f.ClassifierState] | None:
         if self.performer_id >= 0 and frame.performer != self.performer_id:
             return None
-        pos = np.asarray(frame.pos, dtype=np.float64).reshape(15, 3)
-        pos, _, flags = self.conditioner.step(frame.src_t_ns / 1e9, pos, np.asarray(frame.conf))
+        # The frame's lists go straight in: the conditioner makes its own (returned) array.
+        pos, flags = self.conditioner.step_positions(frame.src_t_ns / 1e9, frame.pos, frame.conf)
         if (flags | frame.flags) & f.SKEL_LOST:
             self.coupler.reset()
         r = self.coupler.step(pos)
@@ -69,7 +68,7 @@ class ClassifyCore:
             seq=frame.seq,
             src_t_ns=frame.src_t_ns,
             classes=self.classes,
-            fill=[float(x) for x in st.fill],
+            fill=st.fill.tolist(),
             decision=r.decision,
             active=st.active,
             weight=float(st.weight),

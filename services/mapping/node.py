@@ -11,7 +11,6 @@ from __future__ import annotations
 from typing import Any
 
 import msgspec
-import numpy as np
 
 from protocol import frames as f
 from protocol.topics import with_namespace
@@ -45,8 +44,8 @@ class MappingCore:
     def step(self, frame: f.Skeleton) -> f.DirectPose | None:
         if self.performer_id >= 0 and frame.performer != self.performer_id:
             return None
-        pos = np.asarray(frame.pos, dtype=np.float64).reshape(15, 3)
-        pos, _, flags = self.conditioner.step(frame.src_t_ns / 1e9, pos, np.asarray(frame.conf))
+        # The frame's lists go straight in: the conditioner makes its own (returned) array.
+        pos, flags = self.conditioner.step_positions(frame.src_t_ns / 1e9, frame.pos, frame.conf)
         flags |= frame.flags
         if flags & f.SKEL_LOST:
             self.mapper.reset()
