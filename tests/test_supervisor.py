@@ -276,6 +276,9 @@ def test_expected_subscribers() -> None:
     assert spec.expect_subscribers == {"capture.skeleton": 1, "sys.heartbeat": 1}
     # ... and by name: the enabled sink, not the disabled one.
     assert spec.expect_subscriber_names == ["sink"]
+    # A restart waits by count only (its subscribers are running and reconnect themselves).
+    again = build_spec(sink_first, "tick", Path("/tmp/r"), 1234, restart=True)
+    assert again.expect_subscriber_names == [] and again.expect_subscribers == spec.expect_subscribers
     # A subscriber that has ended (or cannot start yet) is not waited for.
     assert expected_subscribers(sink_first, "tick", {"sink"}) == {"sys.heartbeat": 1}
     assert expected_subscriber_names(sink_first, "tick", {"sink"}) == []

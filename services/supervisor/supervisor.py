@@ -191,8 +191,15 @@ def build_spec(
     run_dir: Path,
     supervisor_pid: int,
     not_subscribing: Collection[str] = (),
+    restart: bool = False,
 ) -> NodeSpec:
-    """The NodeSpec the supervisor hands to service ``name``."""
+    """The NodeSpec the supervisor hands to service ``name``.
+
+    A first start waits for its subscribers by name (the start of a stream, a recording's first
+    frames, must not be lost); a ``restart`` waits by count only, as its subscribers are running
+    and reconnect by themselves. (Measured: waiting by name on restarts, the fault test's
+    restarted mapping cost one extra pose at the blend; not understood yet, see the notes.)
+    """
     svc = launch.services[name]
     transport, host, port = launch.bind_of(name)
     return NodeSpec(
@@ -205,7 +212,9 @@ def build_spec(
         port=port,
         static_peers=launch.peers_of(name),
         expect_subscribers=expected_subscribers(launch, name, not_subscribing),
-        expect_subscriber_names=expected_subscriber_names(launch, name, not_subscribing),
+        expect_subscriber_names=[] if restart else expected_subscriber_names(
+            launch, name, not_subscribing
+        ),
         wait_subscribers_s=launch.wait_subscribers_s,
         heartbeat_s=launch.heartbeat_s,
         log_level=launch.log_level,
@@ -611,7 +620,8 @@ class Supervisor:
 
     def _spawn(self, st: ServiceState, now: int) -> None:
         spec = build_spec(
-            self.launch, st.name, self.run_dir, self.pid, self._not_subscribing(st.name)
+            self.launch, st.name, self.run_dir, self.pid, self._not_subscribing(st.name),
+            restart=st.spawn_count > 0,
         )
         spec_path = self.run_dir / "specs" / f"{st.name}.json"
         _write_atomic(spec_path, msgspec.json.encode(spec))
