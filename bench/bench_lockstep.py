@@ -34,6 +34,7 @@ import json
 import statistics
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import common
 import numpy as np
@@ -42,9 +43,9 @@ from common import print_table, write_result
 from tests import process_replay as pr
 
 
-def ours(frames: list) -> Callable[[], Callable[[], None]]:
+def ours(frames: list, profile: Path = pr.PROFILE) -> Callable[[], Callable[[], None]]:
     def make() -> Callable[[], None]:
-        cores = pr.make_cores()  # profile loading and start-up are not timed
+        cores = pr.make_cores(profile)  # profile loading and start-up are not timed
         return lambda: run(*cores)
 
     def run(mapping, classify, blend) -> None:
@@ -56,7 +57,9 @@ def ours(frames: list) -> Callable[[], Callable[[], None]]:
     return make
 
 
-def baseline(frames: list, batch: bool) -> tuple[Callable[[], Callable[[], None]], dict]:
+def baseline(
+    frames: list, batch: bool, profile: Path = pr.PROFILE
+) -> tuple[Callable[[], Callable[[], None]], dict]:
     from sklearn.preprocessing import StandardScaler
     from sklearn.svm import SVC
 
@@ -67,7 +70,7 @@ def baseline(frames: list, batch: bool) -> tuple[Callable[[], Callable[[], None]
     from puppetry.features.pool import FeaturePool
     from puppetry.profile import load_profile
 
-    prof = load_profile(pr.PROFILE)
+    prof = load_profile(profile)
     spec = prof.feature_spec
     pool = FeaturePool(float(spec["fps"]), int(spec["window"]), float(spec["floor_y"]),
                        float(spec.get("exp_clip", 20.0)))
@@ -167,15 +170,18 @@ def timed_rounds(
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer rounds")
+    ap.add_argument("--profile", type=Path, default=pr.PROFILE,
+                    help="a mammoth profile to run (default: the stored test profile); with another "
+                         "one the results go to lockstep-<name>.json")
     args = ap.parse_args()
     frames = pr.load_input()
     n = len(frames)
     rounds = 2 if args.quick else 5
-    base_c, meta = baseline(frames, batch=False)
-    base_b, _ = baseline(frames, batch=True)
+    base_c, meta = baseline(frames, batch=False, profile=args.profile)
+    base_b, _ = baseline(frames, batch=True, profile=args.profile)
     load_before = os.getloadavg()
     figures, per_round = timed_rounds({
-        "ours": (ours(frames), 3),
+        "ours": (ours(frames, args.profile), 3),
         "baseline-compiled": (base_c, 1),
         "baseline-batch": (base_b, 1),
     }, rounds, n)
@@ -190,10 +196,12 @@ def main() -> None:
     ratios = {"lockstep_fps": ours_fps,
               "lockstep_speedup_vs_compiled_pool_x": figures["baseline-compiled"]["speedup_x"],
               "lockstep_speedup_vs_batch_pool_x": figures["baseline-batch"]["speedup_x"]}
-    write_result("lockstep", {
+    stored = args.profile.resolve() == pr.PROFILE.resolve()
+    write_result("lockstep" if stored else f"lockstep-{args.profile.stem}", {
         "title": "in-process lockstep (mapping+classify+blend) vs paper-style baseline",
         "figures": figures, "ratios": ratios,
         "params": {"input": str(pr.INPUT.relative_to(common.REPO_DIR)), "frames": n,
+                   "profile": str(args.profile),
                    "rounds": rounds, "loadavg_before": [round(x, 2) for x in load_before],
                    "loadavg_after": load, **meta},
     })
