@@ -72,6 +72,7 @@ def pipeline_launch(
     take: Path = TAKE,
     replay: dict[str, Any] | None = None,
     replay_extra: str | None = None,
+    configs: dict[str, dict[str, Any]] | None = None,
 ) -> str:
     """The launch text of the full pipeline; recordings go to ``out_dir/rec-{time}.mcap``.
 
@@ -80,7 +81,8 @@ def pipeline_launch(
     with the default mammoth puppet's 12 servos). ``service_extra`` is added to every service
     table (restart policy keys), ``replay_extra`` (default: ``service_extra``) to the replay's.
     ``recorder_flush_s`` bounds what a killed recorder loses (the demo runs the default, 0.5 s).
-    The replay plays ``take`` in a loop unless ``replay`` (extra replay config) says otherwise.
+    The replay plays ``take`` in a loop unless ``replay`` (extra replay config) says otherwise;
+    ``configs`` adds config keys to the mapping, classify and blend services by name.
     """
     text = f"""
 [launch]
@@ -101,7 +103,8 @@ wait_subscribers_s = {wait_subscribers_s}
         )
         consumers.insert(0, "recorder")
     for svc in ("mapping", "classify", "blend"):
-        text += service_table(svc, svc, {"profile": str(PROFILE)}, extra=service_extra)
+        cfg_svc = {"profile": str(PROFILE), **(configs or {}).get(svc, {})}
+        text += service_table(svc, svc, cfg_svc, extra=service_extra)
     for svc, opts in (servos or {}).items():
         cfg: dict[str, Any] = {"puppet": str(PUPPET), "profile": str(PROFILE), "fakebus": 12}
         if opts:

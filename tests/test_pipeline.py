@@ -53,6 +53,10 @@ def test_pipeline_under_supervisor_loses_nothing_and_equals_lockstep(base: Path)
         heartbeat_timeout_s=3.0, start_timeout_s=10.0, stop_timeout_s=3.0,
         wait_subscribers_s=5.0, replay={"speed": 1.0, "loop": False},
         replay_extra='on_exit = "shutdown"\nrestart = "never"',
+        # Equality with the lockstep run needs every pose joined with its partner: on a loaded
+        # machine classify can lag the 30 ms default by more, and the blend (rightly) goes on
+        # without it. The join itself, timeout included, is tested in test_blend.py.
+        configs={"blend": {"join_timeout_ms": 1000.0}},
     )
     stack = Stack(base, "pipeline", launch)
     try:
@@ -78,11 +82,11 @@ def test_pipeline_under_supervisor_loses_nothing_and_equals_lockstep(base: Path)
     assert m is None, str(m)
     assert all(g.src_t_ns > 0 for g in got["capture.skeleton"])
     # Outputs equal the lockstep run on the received frames (t_ns = publish times, not compared).
+    partial = sum(1 for p in got["creature.pose"] if p.flags & f.POSE_PARTIAL)
+    assert partial == 0, f"{partial} creature poses blended without their coupled partner"
     expected = pr.run_all(got["capture.skeleton"])
     for topic in pr.OUTPUT_TOPICS:
         m = pr.compare_streams(topic, expected[topic], got[topic], skip=("t_ns",))
         assert m is None, str(m)
-    partial = sum(1 for p in got["creature.pose"] if p.flags & f.POSE_PARTIAL)
-    assert partial == 0, f"{partial} creature poses blended without their coupled partner"
     # The slice really exercises coupling (walk active for a while).
     assert any(s.active == 0 for s in got["classify.state"])

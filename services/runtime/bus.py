@@ -350,7 +350,6 @@ class Bus:
         self.inputs: set[str] = set(inputs)
         self.ctx = context or zmq.Context.instance()
         self.connected: set[str] = set()
-        self._peer_pids: dict[str, int] = {}
         self.sub_counts: Counter[str] = Counter()
         #: Subscriber bus names seen connected (their marker subscriptions), with counts.
         self.subscriber_names: Counter[str] = Counter()
@@ -388,9 +387,13 @@ class Bus:
         self.sub = self.ctx.socket(zmq.SUB)
         self.sub.setsockopt(zmq.LINGER, 0)
         self.sub.setsockopt(zmq.RCVHWM, recv_hwm)
-        # Reconnect quickly when a peer restarts, capped so a dead peer costs little.
-        self.sub.setsockopt(zmq.RECONNECT_IVL, 50)
-        self.sub.setsockopt(zmq.RECONNECT_IVL_MAX, 500)
+        # Reconnect every 20 ms, without exponential backoff (IVL_MAX 0): a restarted peer binds
+        # the same ipc:// path again and is found within 20 ms; a dead peer costs one failed
+        # local connect per 20 ms. (Tearing the connection down on a changed pid in the peer
+        # file, as before, raced ZeroMQ's own reconnect: it cut a connection that was already
+        # working and lost the frames in between.)
+        self.sub.setsockopt(zmq.RECONNECT_IVL, 20)
+        self.sub.setsockopt(zmq.RECONNECT_IVL_MAX, 0)
         for topic in self.inputs:
             self.sub.setsockopt(zmq.SUBSCRIBE, topic.encode())
         if self.inputs:
@@ -552,11 +555,11 @@ class Bus:
         return True
 
     def refresh_peers(self) -> int:
-        """Connect to newly announced peers; returns how many were (re)connected.
+        """Connect to newly announced peers; returns how many were connected.
 
-        A restarted peer binds the same ``ipc://`` path again; ZeroMQ would find it on its next
-        reconnect attempt, which backs off up to ``RECONNECT_IVL_MAX``. A changed pid in the peer
-        file means a new process, so reconnecting at once is safe and saves that wait.
+        A restarted peer binds the same endpoint again, and ZeroMQ's own reconnect (every 20 ms,
+        no backoff) finds it; the connection is kept, never torn down and redone here, since
+        the frames in between would be lost.
         """
         if self.run_dir is None or not self.inputs:
             return 0
@@ -564,14 +567,6 @@ class Bus:
         for peer in read_peers(self.run_dir):
             if peer.name == self.name:
                 continue
-            old = self._peer_pids.get(peer.endpoint)
-            self._peer_pids[peer.endpoint] = peer.pid
-            if peer.endpoint in self.connected and old is not None and old != peer.pid:
-                try:
-                    self.sub.disconnect(peer.endpoint)
-                except zmq.ZMQError:
-                    pass
-                self.connected.discard(peer.endpoint)
             if peer.endpoint not in self.connected and self._connect_announced(peer):
                 added += 1
         return added
