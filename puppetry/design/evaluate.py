@@ -361,6 +361,18 @@ class Session:
     info: dict[str, Any]
 
 
+def _turned_about_spot(positions: FloatArray, yaw_deg: float, distance_m: float) -> FloatArray:
+    """Positions (..., 3) turned by ``yaw_deg`` about the performer's spot (0, 0, distance).
+
+    Rest and free-motion takes have no yaw parameter of their own (cycle takes do): this puts
+    them at the same heading as the user's cycle takes.
+    """
+    c, s = np.cos(np.deg2rad(yaw_deg)), np.sin(np.deg2rad(yaw_deg))
+    rot = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    centre = np.array([0.0, 0.0, distance_m])
+    return (positions - centre) @ rot.T + centre  # type: ignore[no-any-return]
+
+
 def naive_session(
     creature: Any,
     body_name: str,
@@ -394,12 +406,7 @@ def naive_session(
     params: list[dict[str, float | str]] = []
 
     def turned(p: FloatArray) -> FloatArray:
-        # rest and free takes have no yaw parameter: turn them about the performer's spot
-        c = np.cos(np.deg2rad(yaw))
-        s = np.sin(np.deg2rad(yaw))
-        rot = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-        centre = np.array([0.0, 0.0, dist])
-        return (p - centre) @ rot.T + centre
+        return _turned_about_spot(p, yaw, dist)
 
     for i, name in enumerate(order):
         between = rest_take if i % 2 == 0 else free_motion_take
@@ -447,12 +454,9 @@ def table5_takes(
     dist = float(rng.uniform(*distance_m))
     yaw = float(rng.uniform(-yaw_deg, yaw_deg))
     fps = float(creature.cycles[0].fps)
-    c, s = np.cos(np.deg2rad(yaw)), np.sin(np.deg2rad(yaw))
-    rot = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-    centre = np.array([0.0, 0.0, dist])
 
     def turned(p: FloatArray) -> FloatArray:
-        return (p - centre) @ rot.T + centre
+        return _turned_about_spot(p, yaw, dist)
 
     rest = turned(rest_take(body, calibration_s, rng, fps=fps, distance_m=dist).positions)
     info = {"body": body_name, "distance_m": round(dist, 3), "yaw_deg": round(yaw, 2)}
