@@ -143,6 +143,14 @@ def transitive_dependents(launch: LaunchFile) -> dict[str, frozenset[str]]:
     return out
 
 
+def _subscribers(
+    launch: LaunchFile, name: str, not_subscribing: Collection[str]
+) -> list[ServiceDef]:
+    """Other enabled services, except ``not_subscribing`` (services that will not subscribe
+    soon): the candidates for subscribing to ``name``'s outputs."""
+    return [o for o in launch.enabled() if o.name != name and o.name not in not_subscribing]
+
+
 def expected_subscribers(
     launch: LaunchFile, name: str, not_subscribing: Collection[str] = ()
 ) -> dict[str, int]:
@@ -153,15 +161,10 @@ def expected_subscribers(
     adds itself on ``sys.heartbeat``.
     """
     svc = launch.services[name]
+    others = _subscribers(launch, name, not_subscribing)
     counts: dict[str, int] = {}
     for topic in dict.fromkeys([*svc.declaration.outputs, "sys.heartbeat"]):
-        n = sum(
-            1
-            for other in launch.enabled()
-            if other.name != name
-            and other.name not in not_subscribing
-            and topic in other.declaration.inputs
-        )
+        n = sum(1 for other in others if topic in other.declaration.inputs)
         if topic == "sys.heartbeat":
             n += 1  # the supervisor: a service counts as started at its first heartbeat
         if n:
@@ -178,10 +181,8 @@ def expected_subscriber_names(
     outputs = set(launch.services[name].declaration.outputs)
     return sorted(
         other.name
-        for other in launch.enabled()
-        if other.name != name
-        and other.name not in not_subscribing
-        and outputs & set(other.declaration.inputs)
+        for other in _subscribers(launch, name, not_subscribing)
+        if outputs & set(other.declaration.inputs)
     )
 
 
@@ -196,9 +197,9 @@ def build_spec(
     """The NodeSpec the supervisor hands to service ``name``.
 
     A first start waits for its subscribers by name (the start of a stream, a recording's first
-    frames, must not be lost); a ``restart`` waits by count only, as its subscribers are running
-    and reconnect by themselves. (Measured: waiting by name on restarts, the fault test's
-    restarted mapping cost one extra pose at the blend; not understood yet, see the notes.)
+    frames, must not be lost); a ``restart`` waits by count only: its subscribers are running
+    and reconnect by themselves within 20 ms, and the service must be back fast (measured: by
+    name, a restarted servo's first heartbeat came 1.07 s after the kill, over the 1 s budget).
     """
     svc = launch.services[name]
     transport, host, port = launch.bind_of(name)
