@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import math
 import zipfile
 import zlib
 from dataclasses import dataclass, field
@@ -299,8 +300,6 @@ def _check_usable(profile: Profile, where: str) -> None:
     """Build what the services build (feature evaluator, classifier) once, so a profile whose
     arrays are individually valid but do not fit together is refused here, clearly, instead of
     failing inside a service at start."""
-    import math
-
     from puppetry.design.classifier import MotionClassifier
     from puppetry.features.pool import compile_from_spec
 
