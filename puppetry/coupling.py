@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from puppetry.classify.queues import CycleQueues, QueueState
 from puppetry.classify.svm import SvmDecision
-from puppetry.design.classifier import FeatureExtractor, MotionClassifier
+from puppetry.design.classifier import FeatureExtractor, MotionClassifier, hold_last
 from puppetry.human import INDEX, NUM_JOINTS
 from puppetry.profile import Profile, ProfileError
 
@@ -142,15 +142,6 @@ class FastFeatureStep:
         self._factor, self._offset = fe.body_affine()
         self._rot[1, 1] = self._factor
 
-    def _filled(self, p: FloatArray) -> FloatArray:
-        """The extractor's hold-last fill for a frame with missing joints (NaN)."""
-        ok = np.isfinite(p).all(axis=1)
-        self._last[ok] = p[ok]
-        filled = self._last.copy()
-        seen = np.asarray(np.isfinite(filled).all(axis=1))
-        filled[~seen] = filled[_ROOT] if seen[_ROOT] else 0.0
-        return filled
-
     def step(self, positions: FloatArray) -> FloatArray:
         """Features (D,) of the newest frame (15, 3) (NaN = joint missing), a new array."""
         return self.step_into(positions).copy()
@@ -163,7 +154,7 @@ class FastFeatureStep:
             self._last[...] = p
             filled = p
         else:
-            filled = self._filled(p)
+            filled = hold_last(self._last, p)  # the extractor's fill
         # kinematics.to_root for one frame: heading from four joints in Python floats, then
         # one 3x3 product (the same products and sums as kinematics.heading and yaw_matrix).
         v = filled.ravel().tolist()

@@ -347,6 +347,18 @@ def fill_missing(positions: FloatArray) -> FloatArray:
     return out
 
 
+def hold_last(last: FloatArray, frame: FloatArray) -> FloatArray:
+    """One frame (15, 3) of :func:`fill_missing`, online: ``last`` (15, 3, NaN = never seen)
+    takes the frame's observed joints in place; returns a filled copy (a joint never seen takes
+    the torso's position, or zeros if the torso was never seen either)."""
+    ok = np.all(np.isfinite(frame), axis=-1)
+    last[ok] = frame[ok]
+    filled = last.copy()
+    seen = np.all(np.isfinite(filled), axis=-1)
+    filled[~seen] = filled[_ROOT] if seen[_ROOT] else 0.0
+    return filled
+
+
 class FeatureExtractor:
     """Causal per-frame features, online (:meth:`step`) and in batch (:meth:`transform`).
 
@@ -460,12 +472,7 @@ class FeatureExtractor:
     def step(self, positions: FloatArray) -> FloatArray:
         """Features (D,) of the newest frame (15, 3) (NaN = joint missing)."""
         p = np.asarray(positions, dtype=np.float64).reshape(NUM_JOINTS, 3)
-        ok = np.all(np.isfinite(p), axis=-1)
-        self._last[ok] = p[ok]
-        filled = self._last.copy()
-        seen = np.all(np.isfinite(filled), axis=-1)
-        torso = filled[_ROOT] if seen[_ROOT] else np.zeros(3)
-        filled[~seen] = torso
+        filled = hold_last(self._last, p)
         x = self._body(to_root(filled))
         if self._n == 0:
             self._buf[:] = x  # padded with the first frame, as kinematics.derivatives does
