@@ -289,17 +289,22 @@ def run(cfg: FakeBusConfig, out: IO[str] = sys.stdout) -> int:
     return 0
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m hw.fakebus`` entry point."""
-    p = argparse.ArgumentParser(prog="python -m hw.fakebus", description=__doc__.split("\n\n")[0])
-    add_arguments(p)
-    args = p.parse_args(argv)
+def run_args(args: argparse.Namespace, prog: str) -> int:
+    """Serve the bus :func:`add_arguments` describes; a bad option or file is one line on
+    stderr prefixed with ``prog``, exit code 2."""
     try:
         cfg = config_from_args(args)
     except (FakeBusConfigError, ValueError, OSError) as exc:
-        print(f"fakebus: {exc}", file=sys.stderr)
+        print(f"{prog}: {exc}", file=sys.stderr)
         return 2
     return run(cfg)
 
 
-__all__ = ["FakeBusServer", "ServoConfig", "add_arguments", "config_from_args", "load_config", "main", "run"]
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m hw.fakebus`` entry point."""
+    p = argparse.ArgumentParser(prog="python -m hw.fakebus", description=__doc__.split("\n\n")[0])
+    add_arguments(p)
+    return run_args(p.parse_args(argv), "fakebus")
+
+
+__all__ = ["FakeBusServer", "ServoConfig", "add_arguments", "config_from_args", "load_config", "main", "run", "run_args"]

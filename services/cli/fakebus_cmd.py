@@ -7,19 +7,12 @@ dynamixel-sdk program) at that port. Options: ``puppet fakebus --help`` and hw/f
 from __future__ import annotations
 
 import argparse
-import sys
 
-from hw.fakebus.cli import add_arguments, config_from_args, run
-from hw.fakebus.config import FakeBusConfigError
+from hw.fakebus.cli import add_arguments, run_args
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    try:
-        cfg = config_from_args(args)
-    except (FakeBusConfigError, ValueError, OSError) as exc:
-        print(f"puppet fakebus: {exc}", file=sys.stderr)
-        return 2
-    return run(cfg)
+    return run_args(args, "puppet fakebus")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
