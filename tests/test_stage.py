@@ -354,7 +354,9 @@ def test_two_pages_receive_and_a_stalled_client_does_not_slow_them(browser: Any,
         assert stall_seen, "the raw client never stalled: the test did not test anything"
         for p in pages:
             p.wait_for_function(f"stageStats.lastAppliedSeq === {last}", timeout=10000)
-            log = p.evaluate(f"stageStats.poseLog.filter(e => e.seq >= {last - n})")
+            # This test's n poses only: seq last - n is the previous test's final pose, which the
+            # stage hands a new page on connect, possibly before its clock handshake (arrive null).
+            log = p.evaluate(f"stageStats.poseLog.filter(e => e.seq > {last - n})")
             assert len(log) > 30, len(log)  # kept applying poses through the stall
             relay = sorted(e["relay"] - e["rx"] for e in log)
             deliver = sorted(e["arrive"] - e["relay"] for e in log)
