@@ -21,11 +21,13 @@ are in radians, translations in metres.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -344,6 +346,10 @@ def _skin_operator(mesh: Mesh) -> tuple[sp.csr_matrix, int]:
     cached = mesh.__dict__.get("_skin_operator")
     if cached is not None and cached[0] == key:
         return cached[1], cached[2]
+    # Imported here: scipy costs ~0.1 s of a service's start (the stage's restart budget is 1 s)
+    # and only skinning in Python needs it.
+    import scipy.sparse as sp
+
     v = np.asarray(mesh.vertices, dtype=np.float64)
     j = np.asarray(mesh.joints, dtype=np.int64)
     w = np.asarray(mesh.weights, dtype=np.float64)
