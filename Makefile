@@ -49,7 +49,7 @@ bench: setup
 
 lint: setup
 	$(VENV)/bin/ruff check protocol puppetry services hw tests bench
-	$(VENV)/bin/mypy protocol puppetry
+	$(VENV)/bin/mypy protocol puppetry services hw
 
 clean:
 	rm -rf $(VENV) build .pytest_cache .mypy_cache .ruff_cache

@@ -24,7 +24,7 @@ from common import BENCH_DIR, RESULTS_DIR, machine_info, print_table
 ALIASES = {"e2e_p50_us": "p50_us", "e2e_p90_us": "p90_us", "e2e_p99_us": "p99_us"}
 #: Per-row bookkeeping left out of the combined table (still in each result file).
 SKIP = {"trials"}
-TIMEOUT_S = 300.0
+TIMEOUT_S = 900.0  # the classifier bench (3 designers x 10 users x 4 creatures) takes minutes
 
 
 def bench_scripts(only: set[str] | None = None) -> list[Path]:

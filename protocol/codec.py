@@ -13,7 +13,7 @@ import logging
 import time
 from collections import Counter
 from collections.abc import Callable
-from typing import TypeVar, Union
+from typing import TypeAlias, TypeVar
 
 import msgspec
 
@@ -23,18 +23,18 @@ from protocol.topics import UnknownTopic, spec
 #: Frames larger than this are rejected before decoding (the largest real frame is a few KiB).
 MAX_FRAME_BYTES = 256 * 1024
 
-AnyFrame = Union[
-    f.Skeleton,
-    f.DirectPose,
-    f.CoupledPose,
-    f.CreaturePose,
-    f.ClassifierState,
-    f.ServoCommand,
-    f.ServoState,
-    f.EStop,
-    f.Heartbeat,
-    f.Log,
-]
+AnyFrame: TypeAlias = (
+    f.Skeleton
+    | f.DirectPose
+    | f.CoupledPose
+    | f.CreaturePose
+    | f.ClassifierState
+    | f.ServoCommand
+    | f.ServoState
+    | f.EStop
+    | f.Heartbeat
+    | f.Log
+)
 
 F = TypeVar("F", bound=f.Frame)
 

@@ -7,6 +7,10 @@ every service's dependencies.
 from __future__ import annotations
 
 import importlib
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from services.runtime.node import Node
 
 NODE_TYPES: dict[str, str] = {
     "replay": "services.replay.node:ReplayNode",
@@ -23,7 +27,7 @@ NODE_TYPES: dict[str, str] = {
 }
 
 
-def node_class(type_name: str) -> type:
+def node_class(type_name: str) -> type[Node]:
     """The Node subclass registered as ``type_name``; ValueError listing known types."""
     try:
         target = NODE_TYPES[type_name]
@@ -31,4 +35,5 @@ def node_class(type_name: str) -> type:
         known = ", ".join(sorted(NODE_TYPES))
         raise ValueError(f"unknown service type {type_name!r}; known types: {known}") from None
     module, _, cls = target.partition(":")
-    return getattr(importlib.import_module(module), cls)
+    found: type[Node] = getattr(importlib.import_module(module), cls)
+    return found

@@ -198,10 +198,11 @@ def test_arrays_roundtrip_without_pickle() -> None:
     assert online == back.predict(take.positions).tolist()
 
 
-def test_training_time_and_cv() -> None:
+def test_training_records_its_time_and_cv() -> None:
+    # The time budget lives in bench/bench_design_fit.py; here only that it is measured.
     _, clf = _trained("spider", "robust")
     info = clf.info
-    assert info["train_s"] < 6.0  # measured ~2 s on the 2-core dev box (brief: < 3 s)
+    assert info["train_s"] > 0.0
     assert set(info["cv_scores"]) and info["C"] in (3.0, 30.0)
     assert clf.num_classes == 3 and sorted(clf.svm.classes.tolist()) == [NONE, 0, 1, 2]
 

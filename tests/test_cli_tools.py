@@ -23,7 +23,7 @@ DEMO_REC = REPO / "launch" / "data" / "cmu131-walk.mcap"
 def puppet(*args: str, env: dict[str, str], timeout: float = 30) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "services.cli.main", *args],
-        capture_output=True, text=True, timeout=timeout, env=env, cwd=REPO,
+        check=False, capture_output=True, text=True, timeout=timeout, env=env, cwd=REPO,
     )
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import signal
 import subprocess
@@ -72,7 +73,7 @@ def test_replay_real_time_keeps_timing_and_restamps(tmp_path: Path) -> None:
     with RecordingReader(out) as r:
         msgs = list(r.messages())
     assert len(msgs) == 60
-    gaps = [(b.log_time_ns - a.log_time_ns) / 1e6 for a, b in zip(msgs, msgs[1:])]
+    gaps = [(b.log_time_ns - a.log_time_ns) / 1e6 for a, b in itertools.pairwise(msgs)]
     gaps.sort()
     assert abs(gaps[len(gaps) // 2] - 33.33) < 3.0  # median inter-arrival: the recorded period
     total = (msgs[-1].log_time_ns - msgs[0].log_time_ns) / 1e9
@@ -107,7 +108,7 @@ def test_replay_refuses_newer_protocol(tmp_path: Path, monkeypatch: pytest.Monke
         spec = NodeSpec(name="rep", type="replay", run_dir=str(d), config={"file": str(src)})
         p = d / "s.json"
         p.write_bytes(msgspec.json.encode(spec))
-        res = subprocess.run([sys.executable, "-m", "services.node", str(p)], capture_output=True, text=True, timeout=30)
+        res = subprocess.run([sys.executable, "-m", "services.node", str(p)], check=False, capture_output=True, text=True, timeout=30)
     assert res.returncode == 3
     assert "protocol version 99" in res.stderr and "upgrade" in res.stderr
 

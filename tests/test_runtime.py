@@ -131,7 +131,7 @@ def test_runner_relays_heartbeats_and_always_closes() -> None:
             return any(t == "sys.heartbeat" for t, _ in got)
 
         wait_for(have_heartbeat, what="heartbeat")
-        hb = codec.decode_strict([p for t, p in got if t == "sys.heartbeat"][0])
+        hb = codec.decode_strict(next(p for t, p in got if t == "sys.heartbeat"))
         assert isinstance(hb, f.Heartbeat) and hb.service == "relay" and hb.protocol_version >= 1
         for i in range(3):
             src.publish("capture.skeleton", skeleton(i, t_ns=1))

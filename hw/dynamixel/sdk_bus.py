@@ -27,7 +27,7 @@ import math
 import termios
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
-from typing import Any
+from typing import Any, Self
 
 from hw.dynamixel.bus import (
     ACCEL_UNIT_TPS2,
@@ -184,13 +184,11 @@ class DynamixelBus(ServoBus):
 
     def close(self) -> None:
         if self._port is not None and self._port.is_open:
-            try:
+            with contextlib.suppress(Exception):  # closing anyway
                 self._port.closePort()
-            except Exception:  # noqa: BLE001 - closing anyway
-                pass
         self._port = None
 
-    def __enter__(self) -> DynamixelBus:
+    def __enter__(self) -> Self:
         self.open()
         return self
 
@@ -221,10 +219,8 @@ class DynamixelBus(ServoBus):
         if port is None:
             return
         port.is_using = False
-        try:
+        with contextlib.suppress(Exception):  # a broken port shows up in the next transaction
             port.clearPort()
-        except Exception:  # noqa: BLE001 - a broken port shows up in the next transaction
-            pass
 
     def _txn(self, what: str, fn: Callable[[], tuple[int, int, Any]], *, check_err: bool = True) -> tuple[bool, int, Any]:
         """Run ``fn() -> (comm_result, err_byte, value)`` with retries; errors counted."""

@@ -43,7 +43,7 @@ def generate_rom(
     The segment of group ``g`` spans frames ``[g * n, (g + 1) * n)`` with
     ``n = round(seconds_per_group * fps)``; :func:`rom_segments` returns those spans.
     """
-    n = max(8, int(round(seconds_per_group * fps)))
+    n = max(8, round(seconds_per_group * fps))
     groups = dof_groups(dofs)
     rest = np.array([d.rest for d in dofs])
     values = np.tile(rest, (n * len(groups), 1))
@@ -59,5 +59,5 @@ def generate_rom(
 
 def rom_segments(dofs: list[Dof], fps: float = 30.0, seconds_per_group: float = 2.0) -> list[tuple[list[int], int, int]]:
     """(dof indices, first frame, end frame) of each group's segment in :func:`generate_rom`."""
-    n = max(8, int(round(seconds_per_group * fps)))
+    n = max(8, round(seconds_per_group * fps))
     return [(g, k * n, (k + 1) * n) for k, g in enumerate(dof_groups(dofs))]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import statistics
 import sys
@@ -48,12 +49,12 @@ def cmd_list(args: argparse.Namespace) -> int:
     peers = [p.name for p in read_peers(run) if pid_alive(p.pid)]
     print(f"stack {run.name}: {len(peers)} publishers ({', '.join(peers)})")
     print(f"{'topic':<20} {'type':<18} {'nominal Hz':>10} {'measured Hz':>12}  recorded")
-    for t in TOPICS.values():
-        hz = counts.get(t.name, 0) / args.seconds
+    for ts in TOPICS.values():
+        hz = counts.get(ts.name, 0) / args.seconds
         if args.active and not hz:
             continue
-        kind = t.frame.__struct_config__.tag
-        print(f"{t.name:<20} {kind:<18} {t.rate_hz:>10g} {hz:>12.1f}  {'yes' if t.recorded else 'no'}")
+        kind = ts.frame.__struct_config__.tag
+        print(f"{ts.name:<20} {kind:<18} {ts.rate_hz:>10g} {hz:>12.1f}  {'yes' if ts.recorded else 'no'}")
     return 0
 
 
@@ -111,7 +112,7 @@ def cmd_hz(args: argparse.Namespace) -> int:
                 if len(stamps) < 2:
                     print(f"{args.topic}: no new messages", flush=True)
                     continue
-                gaps = [(b - a) / 1e9 for a, b in zip(stamps, stamps[1:])]
+                gaps = [(b - a) / 1e9 for a, b in itertools.pairwise(stamps)]
                 mean = statistics.fmean(gaps)
                 print(
                     f"average rate: {1.0 / mean:.3f}\n"

@@ -426,7 +426,7 @@ class Bus:
         ep = f"tcp://{host}:{port if port else '*'}"
         self._secure_pub(ep)
         self.pub.bind(ep)
-        return self.pub.getsockopt(zmq.LAST_ENDPOINT).decode()
+        return self.pub.getsockopt_string(zmq.LAST_ENDPOINT)
 
     def _secure_pub(self, endpoint: str) -> None:
         """Make the XPUB a CURVE server before it binds ``endpoint``, if it must be one.

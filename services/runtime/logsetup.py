@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import sys
 from collections import deque
@@ -18,10 +19,8 @@ class BusLogHandler(logging.Handler):
         self.pending: deque[tuple[str, str]] = deque(maxlen=maxlen)
 
     def emit(self, record: logging.LogRecord) -> None:
-        try:
+        with contextlib.suppress(Exception):  # logging must never raise into the loop
             self.pending.append((record.levelname.lower(), record.getMessage()))
-        except Exception:  # noqa: BLE001 - logging must never raise into the loop
-            pass
 
 
 def setup_logging(service: str, level: str = "info") -> BusLogHandler:

@@ -12,6 +12,7 @@ keeper, the 1 Hz heartbeat, log forwarding, and a ``close()`` that always runs.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import logging
 import os
@@ -316,7 +317,7 @@ class Runner:
                     wait_ns = min(wait_ns, node_due - now)
                 timeout_ms = max(0.0, wait_ns / 1e6)
                 if self.bus.inputs:
-                    poller.poll(timeout_ms)
+                    poller.poll(int(timeout_ms))  # what pyzmq does with a float
                 elif timeout_ms > 0:
                     time.sleep(timeout_ms / 1000.0)
                 now = clock()
@@ -347,11 +348,9 @@ class Runner:
             except Exception:
                 log.exception("close() failed")
                 code = code or 1
-            try:
+            with contextlib.suppress(Exception):  # shutting down anyway
                 self.heartbeat(now, 0.0, 1.0)
                 self.forward_logs(now)
-            except Exception:  # noqa: BLE001 - shutting down anyway
-                pass
             self.bus.close()
         return code
 
@@ -372,9 +371,8 @@ def _orphan_guard(runner: Runner, supervisor_pid: int, grace_s: float) -> None:
                 runner.stop_requested = True
             if runner.stop_requested and stop_seen is None:
                 stop_seen = time.monotonic()
-            if stop_seen is not None and os.getppid() != supervisor_pid:
-                if time.monotonic() - stop_seen > grace_s:
-                    os._exit(1)
+            if stop_seen is not None and os.getppid() != supervisor_pid and time.monotonic() - stop_seen > grace_s:
+                os._exit(1)
 
     threading.Thread(target=watch, name="orphan-guard", daemon=True).start()
 
@@ -418,6 +416,6 @@ def main(argv: list[str] | None = None) -> int:
     spec = msgspec.json.decode(Path(args[0]).read_bytes(), type=NodeSpec)
     try:
         return run_node(spec)
-    except Exception as exc:  # config errors and the like: one clear line, distinct code
+    except Exception as exc:  # noqa: BLE001 - config errors and the like: one clear line, distinct code
         print(f"{spec.name}: error: {exc}", file=sys.stderr)
         return EXIT_CANNOT_START

@@ -14,7 +14,7 @@ class RateKeeper:
     def __init__(self, rate_hz: float, start_ns: int) -> None:
         if rate_hz <= 0:
             raise ValueError("rate_hz must be positive")
-        self.period_ns = int(round(1e9 / rate_hz))
+        self.period_ns = round(1e9 / rate_hz)
         self.next_ns = start_ns + self.period_ns
         self.max_lag_ns = 0  # worst lag since the last reset_lag()
         self.ticks = 0
