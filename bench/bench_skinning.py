@@ -21,7 +21,6 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS"):
     os.environ[_var] = "1"
 
-import json
 import platform
 import sys
 import time
@@ -34,6 +33,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from puppetry.rig.model import Creature, Dof, Mesh, Rig, skin_vertices
+
+sys.path.insert(0, str(REPO / "bench"))
+import common
 
 GOAL_MS = 1.0
 
@@ -129,7 +131,6 @@ def main() -> None:
     results: dict[str, object] = {
         "python": platform.python_version(),
         "numpy": np.__version__,
-        "machine": platform.machine(),
         "threads": 1,
         "goal_ms": GOAL_MS,
     }
@@ -142,9 +143,20 @@ def main() -> None:
     except (FileNotFoundError, ImportError) as e:  # the shared data may be absent
         fox_note = str(e)
         results["fox"] = {"skipped": fox_note}
-    out = REPO / "bench" / "results" / "skinning.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(results, indent=2) + "\n")
+    figures = {}
+    for key, row in (("synthetic_20k_40j", "synthetic 20k verts, 40 joints"), ("fox", "Khronos Fox 1.7k verts, 24 joints")):
+        r = results[key]
+        assert isinstance(r, dict)
+        if "skipped" not in r:
+            figures[row] = {
+                "fk_skin_ms": r["total_skin"]["median_ms"],
+                "min_ms": r["total_skin"]["min_ms"],
+                "p90_ms": r["total_skin"]["p90_ms"],
+                "fk_ms": r["fk_total"]["median_ms"],
+                "skin_vertices_ms": r["skin_vertices"]["median_ms"],
+                "batch30_ms_per_frame": r["batch_30_frames_per_frame_ms"],
+            }
+    out = common.write_result("skinning", {"figures": figures, **results})
     for key in ("synthetic_20k_40j", "fox"):
         r = results[key]
         assert isinstance(r, dict)

@@ -47,7 +47,7 @@ def run_script(script: Path, quick: bool) -> dict[str, Any]:
         print(f"{script.name}: timed out after {TIMEOUT_S:.0f} s", file=sys.stderr)
     elapsed = round(time.monotonic() - t0, 1)
     print(f"=== {script.name}: rc={rc} in {elapsed} s\n", flush=True)
-    return {"script": script.name, "rc": rc, "elapsed_s": elapsed}
+    return {"script": script.name, "rc": rc, "elapsed_s": elapsed, "date": machine_info()["date"]}
 
 
 def load_results() -> dict[str, dict[str, Any]]:
@@ -97,6 +97,26 @@ def print_combined(figures: dict[str, dict[str, dict[str, Any]]], results: dict[
             print(f"[{name}] no 'figures' table in bench/results/{name}.json (see the file)\n")
 
 
+def previous_runs() -> list[dict[str, Any]]:
+    """The run records of the last summary.json (empty if there is none or it does not parse)."""
+    try:
+        runs = json.loads((RESULTS_DIR / "summary.json").read_text()).get("runs") or []
+    except (OSError, ValueError, AttributeError):
+        return []
+    return [r for r in runs if isinstance(r, dict) and "script" in r]
+
+
+def merge_runs(old: list[dict[str, Any]], new: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One record per script: this run's where it ran one, the previous one otherwise.
+
+    So ``--only bus`` or ``--no-run`` keep the record of the benchmarks they did not run (each
+    result file carries its own date in ``machine``).
+    """
+    by_script = {r["script"]: r for r in old}
+    by_script.update({r["script"]: r for r in new})
+    return [by_script[k] for k in sorted(by_script)]
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmarks, print the combined table, write summary.json; rc 1 if any failed."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -105,7 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-run", action="store_true", help="only combine existing results")
     args = ap.parse_args(argv)
     only = {s.strip() for s in args.only.split(",") if s.strip()} or None
-    runs = [] if args.no_run else [run_script(s, args.quick) for s in bench_scripts(only)]
+    ran = [run_script(s, args.quick) for s in ([] if args.no_run else bench_scripts(only))]
+    runs = merge_runs(previous_runs(), ran)
 
     results = load_results()
     figures = combined_figures(results)
@@ -132,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     path = RESULTS_DIR / "summary.json"
     path.write_text(json.dumps(summary, indent=2) + "\n")
     print(f"wrote {path.relative_to(common.REPO_DIR)}")
-    failed = [r["script"] for r in runs if r["rc"] != 0]
+    failed = [r["script"] for r in ran if r["rc"] != 0]
     if failed:
         print(f"failed: {', '.join(failed)}", file=sys.stderr)
         return 1
