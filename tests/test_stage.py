@@ -337,11 +337,13 @@ def test_two_pages_receive_and_a_stalled_client_does_not_slow_them(browser: Any,
     try:
         wait_for(lambda: len(stage.api("/api/stats")["clients"]) >= 3, what="three clients")
         rest = stage.creature.rest_values()
-        # 3 s at 100 Hz of poses and skeletons: far more than the stalled socket can buffer.
+        # 3 s at 100 Hz of poses and skeletons: more than the stalled socket can buffer (about
+        # 200 kB with the kernel's and asyncio's buffers). A loaded machine publishes fewer in
+        # 3 s, so go on until the stall has shown (bounded).
         t0 = time.monotonic()
         n = 0
         stall_seen = False
-        while time.monotonic() - t0 < 3.0:
+        while (elapsed := time.monotonic() - t0) < 3.0 or (not stall_seen and elapsed < 20.0):
             v = rest.copy()
             v[0] += 0.05 * np.sin(n / 10)
             last = stage.pose(v)
