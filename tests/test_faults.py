@@ -9,7 +9,9 @@ The tests run in file order against it:
    must come within 1 s of the kill (``started_t_ns`` in supervisor.json; the same clock as the
    kill, CLOCK_MONOTONIC), the new process must do its work (its own heartbeats count frames),
    and joined creature poses must flow again; after the recorder's kill its earlier file must
-   read back up to its last chunk and a new file must continue where it stopped;
+   read back up to its last chunk and a new file must continue where it stopped. Each kill
+   comes once the supervisor's warm standby is ready, as in a running show, and the new
+   process must be that standby (restarts without it, cold, are timed in test_supervisor);
 2. a service stopped with SIGSTOP stops heartbeating: killed after ``heartbeat_timeout_s`` (1 s
    here), not before, and restarted;
 3. the stack stops cleanly (exit 0: no service failed) and every recording reads back;
@@ -226,11 +228,14 @@ def test_sigkilled_service_restarts_within_a_second_and_the_pipeline_resumes(
     fs: FaultStack, name: str
 ) -> None:
     w, stack = fs.watch, fs.stack
-    w.wait(
-        lambda: (st := stack.status()) and all(v["state"] == "running" for v in st["services"].values()),
+    # A running show has a warm standby ready (its imports done); the restart below adopts it.
+    ready = w.wait(
+        lambda: (st := stack.status()) and all(v["state"] == "running" for v in st["services"].values())
+        and st["standby_ready"] and st,
         10.0,
-        lambda: f"every service running before the kill: {stack.status()}",
+        lambda: f"every service running and a warm standby ready before the kill: {stack.status()}",
     )
+    standby = ready["standby_pid"]
     before = fs.svc(name)
     old = before["pid"]
     fakebus = [c.pid for c in psutil.Process(old).children()] if name.startswith("servo") else []
@@ -246,13 +251,15 @@ def test_sigkilled_service_restarts_within_a_second_and_the_pipeline_resumes(
     restart_s = (new["started_t_ns"] - t_kill) / 1e9
     spawn_s = (new["spawned_t_ns"] - t_kill) / 1e9
     hb_t = w.wait(lambda: w.first_hb.get((name, new["pid"])), 2.0, f"{name}'s new heartbeat")
-    fs.kills[name] = {"restart_s": restart_s, "spawn_s": spawn_s, "hb_topic_s": (hb_t - t_kill) / 1e9}
+    fs.kills[name] = {"restart_s": restart_s, "spawn_s": spawn_s, "hb_topic_s": (hb_t - t_kill) / 1e9,
+                      "warm": float(new["pid"] == standby)}
     fs.outages.append((name, t_kill, new["started_t_ns"]))
     assert restart_s < RESTART_BUDGET_S, (
         f"{name}: first heartbeat of the new process {restart_s:.3f} s after the kill "
         f"(spawned after {spawn_s:.3f} s; load average {os.getloadavg()})"
     )
     assert new["restarts"] == before["restarts"] + 1 and new["reason"] == "killed by SIGKILL"
+    assert new["pid"] == standby, f"{name} was restarted cold ({new['pid']}), not by the standby {standby}"
     assert not pid_alive(old)
 
     # The new process works, and joined creature poses flow again.
@@ -338,7 +345,8 @@ def test_stack_stops_cleanly_and_every_recording_reads_back(fs: FaultStack) -> N
     allowed = sum(POSE_HZ * ((b - a) / 1e9 + 0.5) for _, a, b in path_outages)
     assert missing <= allowed, (missing, allowed, gaps)
     print("\nrestart after SIGKILL (s): " + ", ".join(
-        f"{n} {k['restart_s']:.3f} (spawn {k['spawn_s']:.3f})" for n, k in fs.kills.items()))
+        f"{n} {k['restart_s']:.3f} (spawn {k['spawn_s']:.3f}{', warm' if k.get('warm') else ''})"
+        for n, k in fs.kills.items()))
 
 
 # -- 4. the noisy servo bus ----------------------------------------------------------------------

@@ -103,6 +103,8 @@ class Stack:
         for svc in data["services"].values():
             if svc["pid"]:
                 self.seen_pids.add(svc["pid"])
+        if data.get("standby_pid"):  # the warm standby must be gone at the end as well
+            self.seen_pids.add(data["standby_pid"])
         return data
 
     def svc(self, name: str) -> dict[str, Any]:
@@ -177,6 +179,8 @@ start_timeout_s = 5.0
 stop_timeout_s = 2.0
 wait_subscribers_s = 2.0
 """
+#: The same without the supervisor's warm standby: every restart starts a new interpreter.
+COLD = FAST.replace("[launch]\n", "[launch]\nwarm_standby = false\n")
 
 
 # -- launch file validation (no processes) ---------------------------------------------------
@@ -348,10 +352,11 @@ def test_start_order_follows_after_and_stop_is_reversed(base: Path, stacks: list
 
 
 def test_sigkilled_child_restarts_within_one_second(base: Path, stacks: list[Stack]) -> None:
+    # Cold: a new interpreter and its imports (the warm standby is tested on its own below).
     s = Stack(
         base,
         "crash",
-        FAST
+        COLD
         + """
         [services.tick]
         type = "test.ticker"
@@ -382,6 +387,104 @@ def test_sigkilled_child_restarts_within_one_second(base: Path, stacks: list[Sta
     s.proc.send_signal(signal.SIGTERM)
     assert s.wait_exit() == 0, s.stderr()
     s.assert_all_gone(timeout=1.0)
+
+
+def test_a_restart_adopts_the_warm_standby_and_a_new_one_follows(base: Path, stacks: list[Stack]) -> None:
+    s = Stack(
+        base,
+        "standby",
+        FAST
+        + """
+        [services.tick]
+        type = "test.ticker"
+        """,
+    )
+    stacks.append(s)
+    old = s.wait_state("tick", "running")["pid"]
+    standby = wait_for(
+        lambda: (st := s.status()) and st["standby_ready"] and st["standby_pid"], 10.0, "a ready warm standby"
+    )
+    assert standby != old and pid_alive(standby)
+    os.kill(old, signal.SIGKILL)
+    # The restarted service *is* the standby process: its imports were done before the kill.
+    wait_for(
+        lambda: (v := s.svc("tick")) and v["pid"] == standby and v["state"] == "running",
+        5.0,
+        f"tick running as the standby {standby} (last: {s.svc('tick')})",
+    )
+    assert f"spawned pid {standby} (warm standby)" in s.stderr()
+    # Once everything runs again, the next restart has its own standby.
+    nxt = wait_for(
+        lambda: (st := s.status()) and st["standby_pid"] not in (0, standby) and st["standby_pid"],
+        10.0,
+        "a second warm standby",
+    )
+    assert pid_alive(nxt)
+    s.proc.send_signal(signal.SIGTERM)
+    assert s.wait_exit() == 0, s.stderr()
+    s.assert_all_gone(timeout=3.0)  # services and the unused standby
+
+
+def test_standby_run_service_writes_to_its_log_file(base: Path, stacks: list[Stack]) -> None:
+    # Every process of a crashing service leaves its traceback in <log_dir>/tick.log, the ones
+    # run by a standby too (its stdout and stderr are moved onto the file when it is assigned).
+    logs = base / "logs"
+    s = Stack(
+        base,
+        "standbylog",
+        FAST
+        + """
+        [services.tick]
+        type = "test.ticker"
+        max_restarts = 50
+        backoff_initial_s = 0.3
+        backoff_max_s = 0.3
+        [services.tick.config]
+        crash_after = 20
+        """,
+        cli=[sys.executable, "-m", "services.supervisor", str(base / "standbylog.toml"), "--no-table", "--log-dir", str(logs)],
+    )
+    stacks.append(s)
+    wait_for(lambda: s.stderr().count("(warm standby)") >= 2, 30.0, "two restarts by a standby")
+    s.proc.send_signal(signal.SIGTERM)
+    assert s.wait_exit() in (0, 1), s.stderr()
+    text = (logs / "tick.log").read_text()
+    spawns = text.count("starting tick")
+    crashes = text.count("RuntimeError: test crash after 20 frames")
+    assert spawns >= 3 and crashes >= spawns - 1, (spawns, crashes, text[-2000:])
+
+
+def test_warm_standby_can_be_switched_off(base: Path, stacks: list[Stack]) -> None:
+    s = Stack(
+        base,
+        "nostandby",
+        COLD
+        + """
+        [services.tick]
+        type = "test.ticker"
+        """,
+    )
+    stacks.append(s)
+    seen: set[int] = set()
+
+    def standby_pids() -> dict[str, Any] | None:
+        st = s.status()
+        if st:
+            seen.add(st["standby_pid"])
+        return st
+
+    old = wait_for(lambda: (st := standby_pids()) and st["services"]["tick"]["state"] == "running" and st, 10.0, "tick")
+    os.kill(old["services"]["tick"]["pid"], signal.SIGKILL)
+    wait_for(
+        lambda: (st := standby_pids()) and st["services"]["tick"]["restarts"] == 1
+        and st["services"]["tick"]["state"] == "running",
+        5.0,
+        "tick restarted",
+    )
+    assert seen == {0}
+    assert "warm standby" not in s.stderr()
+    s.proc.send_signal(signal.SIGTERM)
+    assert s.wait_exit() == 0, s.stderr()
 
 
 @pytest.mark.parametrize("how", ["hang", "sigstop"])

@@ -408,8 +408,16 @@ def run_node(spec: NodeSpec) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m services.node SPEC.json``: run one service from a spec file."""
+    """``python -m services.node SPEC.json``: run one service from a spec file.
+
+    ``python -m services.node --standby MOD,MOD READY_FD`` is the supervisor's warm standby
+    (:mod:`services.runtime.standby`).
+    """
     args = sys.argv[1:] if argv is None else argv
+    if len(args) in (2, 3) and args[0] == "--standby":  # the supervisor's warm standby
+        from services.runtime.standby import standby_main
+
+        return standby_main([m for m in args[1].split(",") if m], int(args[2]) if len(args) == 3 else -1)
     if len(args) != 1:
         print("usage: python -m services.node SPEC.json", file=sys.stderr)
         return 2

@@ -10,6 +10,7 @@ A launch file is TOML with three tables (every key optional unless marked)::
     stop_timeout_s = 3.0        # SIGINT to the process group, SIGKILL after this long
     wait_subscribers_s = 5.0    # how long a publisher waits for its expected subscribers
     log_level = "info"          # debug | info | warning | error
+    warm_standby = true         # one process kept imported and waiting: restarts skip the imports
 
     [bus]
     transport = "ipc"           # ipc | tcp
@@ -98,6 +99,7 @@ class _LaunchTable(msgspec.Struct, forbid_unknown_fields=True):
     stop_timeout_s: _NonNegFloat = 3.0
     wait_subscribers_s: _NonNegFloat = 5.0
     log_level: Literal["debug", "info", "warning", "error"] = "info"
+    warm_standby: bool = True
 
 
 class _CurveTable(msgspec.Struct, forbid_unknown_fields=True):
@@ -177,6 +179,7 @@ class LaunchFile:
     services: dict[str, ServiceDef]  # every service, in file order
     order: tuple[str, ...]  # enabled services in start order (dependencies first)
     curve: CurveSpec | None = None  # CurveZMQ key paths (absolute), or None: plain loopback only
+    warm_standby: bool = True  # keep one pre-imported process for the next restart
 
     @property
     def launch_dir(self) -> Path:
@@ -472,6 +475,7 @@ def parse_launch(text: str, path: Path) -> LaunchFile:
         stop_timeout_s=lt.stop_timeout_s,
         wait_subscribers_s=lt.wait_subscribers_s,
         log_level=lt.log_level,
+        warm_standby=lt.warm_standby,
         transport=bt.transport,
         host=bt.host,
         static_peers=tuple(bt.static_peers),

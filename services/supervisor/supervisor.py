@@ -21,6 +21,10 @@ Behaviour (defaults come from the launch file, see :mod:`services.supervisor.lau
   a capped exponential backoff (``backoff_initial_s`` doubling up to ``backoff_max_s``; reset
   after ``backoff_reset_s`` of stable running). More than ``max_restarts`` restarts within
   ``restart_window_s`` mark the service *failed*.
+- **Warm standby.** While every service is up, one extra process waits with its imports done
+  (``services.runtime.standby``); the next restart of any service adopts it, so a restart
+  costs the service's own start, not a new interpreter (1 s budget: measured 0.08-0.33 s warm
+  against 0.26-0.84 s cold). ``[launch] warm_standby = false`` turns it off.
 - **Stop.** On SIGINT/SIGTERM, when an ``on_exit = "shutdown"`` service ends for good, when a
   ``critical`` service fails for good, or when every service has ended: services are stopped one
   at a time in reverse start order: SIGINT to the process group, up to ``stop_timeout_s``, then
@@ -63,6 +67,7 @@ from services.runtime.config import NodeSpec
 from services.runtime.node import PERMANENT_EXIT_CODES
 from services.runtime.paths import run_dir as default_run_dir
 from services.supervisor.launch import LaunchFile, ServiceDef
+from services.supervisor.standby import MAX_DEAD_STANDBYS, Standby, preload_modules
 
 log = logging.getLogger("services.supervisor")
 
@@ -353,6 +358,9 @@ class Supervisor:
         self._lock: IO[bytes] | None = None
         self._decoder = FrameDecoder(logging.getLogger("services.supervisor.decode"))
         self._next_peer_refresh = 0
+        self._standby: Standby | None = None
+        self._standby_ready = False
+        self._dead_standbys = 0
 
     # -- public ---------------------------------------------------------------------------------
 
@@ -473,6 +481,7 @@ class Supervisor:
         self._reap(now)
         self._check_timeouts(now)
         self._start_ready(now)
+        self._keep_standby()
         if not self.stop_reason and all(s.state in TERMINAL for s in self.states.values()):
             self.stop_reason = "every service has ended"
 
@@ -626,25 +635,27 @@ class Supervisor:
         )
         spec_path = self.run_dir / "specs" / f"{st.name}.json"
         _write_atomic(spec_path, msgspec.json.encode(spec))
-        env = os.environ.copy()
-        # Children must import this code base (and node types living next to it, such as the
-        # test nodes) whatever the working directory, installed or not.
-        root = str(Path(services.__file__).resolve().parent.parent)
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+        log_path = self.log_dir / f"{st.name}.log" if self.log_dir is not None else None
         out: IO[bytes] | None = None
-        if self.log_dir is not None:
-            out = open(self.log_dir / f"{st.name}.log", "ab")  # noqa: SIM115 - closed below
+        if log_path is not None:
+            out = open(log_path, "ab")  # noqa: SIM115 - closed below
             out.write(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} starting {st.name}\n".encode())
             out.flush()
+        # A ready standby becomes this service; one still importing stays for the next restart.
+        proc = self._standby.assign(spec_path, log_path) if self._standby is not None else None
+        warm = proc is not None
+        if warm:
+            self._standby = None
         try:
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "services.node", str(spec_path)],
-                stdin=subprocess.DEVNULL,
-                stdout=out,
-                stderr=out,
-                env=env,
-                start_new_session=True,
-            )
+            if proc is None:
+                proc = subprocess.Popen(
+                    [sys.executable, "-m", "services.node", str(spec_path)],
+                    stdin=subprocess.DEVNULL,
+                    stdout=out,
+                    stderr=out,
+                    env=self._child_env(),
+                    start_new_session=True,
+                )
         except OSError as exc:
             self._failure(st, f"cannot start: {exc}", now)
             return
@@ -663,13 +674,56 @@ class Supervisor:
         self._dirty = True
         if st.name not in self.spawn_order:
             self.spawn_order.append(st.name)
-        log.info("%s: spawned pid %d", st.name, proc.pid)
+        log.info("%s: spawned pid %d%s", st.name, proc.pid, " (warm standby)" if warm else "")
+
+    def _child_env(self) -> dict[str, str]:
+        env = os.environ.copy()
+        # Children must import this code base (and node types living next to it, such as the
+        # test nodes) whatever the working directory, installed or not.
+        root = str(Path(services.__file__).resolve().parent.parent)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+        return env
+
+    def _keep_standby(self) -> None:
+        """Have one warm standby while the stack is up (see services.supervisor.standby)."""
+        if not self.launch.warm_standby or self.stop_reason or self._dead_standbys >= MAX_DEAD_STANDBYS:
+            return
+        if self._standby is not None:
+            if self._standby.alive():
+                if not self._standby_ready and self._standby.ready():
+                    self._standby_ready = True  # shown in supervisor.json
+                    self._dirty = True
+                return
+            code = self._standby.proc.returncode
+            self._standby = None
+            self._dead_standbys += 1
+            self._dirty = True
+            log.warning(
+                "warm standby exited unused (code %s)%s", code,
+                "; restarts start cold from now on" if self._dead_standbys >= MAX_DEAD_STANDBYS else "",
+            )
+            return
+        # Not while anything starts: the new process would compete with the one waited for.
+        if any(s.state in ("waiting", "starting") for s in self.states.values()):
+            return
+        types = [s.svc.type for s in self.states.values()]
+        self._standby_ready = False
+        try:
+            self._standby = Standby.start(preload_modules(types), self._child_env(), to_devnull=self.log_dir is not None)
+        except OSError as exc:
+            self._dead_standbys += 1
+            log.warning("cannot start a warm standby: %s", exc)
+            return
+        self._dirty = True
 
     # -- stopping -------------------------------------------------------------------------------
 
     def _stop_all(self, on_tick: TickCallback | None) -> None:
         self.phase = "stopping"
         log.info("stopping: %s", self.stop_reason)
+        if self._standby is not None:
+            self._standby.close()
+            self._standby = None
         for st in self.states.values():
             if st.proc is None and st.state not in TERMINAL:
                 st.state = "stopped"
@@ -729,6 +783,8 @@ class Supervisor:
             "stop_reason": self.stop_reason,
             "exit_code": self.exit_code,
             "spawn_order": list(self.spawn_order),
+            "standby_pid": self._standby.pid if self._standby is not None else 0,
+            "standby_ready": self._standby is not None and self._standby_ready,
             "services": {
                 st.name: {
                     "type": st.svc.type,
