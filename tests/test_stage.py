@@ -9,6 +9,7 @@ install it (``make test`` does).
 from __future__ import annotations
 
 import io
+import itertools
 import json
 import signal
 import socket
@@ -363,7 +364,14 @@ def test_two_pages_receive_and_a_stalled_client_does_not_slow_them(browser: Any,
             relay = sorted(e["relay"] - e["rx"] for e in log)
             deliver = sorted(e["arrive"] - e["relay"] for e in log)
             assert relay[len(relay) // 2] < 5.0, relay  # the service side stays fast
-            assert deliver[len(deliver) // 2] < 60.0, deliver  # under a frame or so of a busy page
+            # A server blocked on the stalled socket would hold these pages' poses back for up to
+            # stall_timeout_s (2 s). What is left is the page's own main thread: a message waits
+            # for the frame being rendered (two software-GL pages share 2 cores with the test),
+            # a few tens of ms (CI measured a 65 ms median once), so the bound is several frames.
+            assert deliver[len(deliver) // 2] < 200.0, deliver
+            arrivals = sorted(e["arrive"] for e in log)
+            gaps = [b - a for a, b in itertools.pairwise(arrivals)]
+            assert max(gaps) < 1000.0, max(gaps)  # poses kept arriving through the stall
         # The stalled client is cut off after stall_timeout_s (2 s here); the pages stay.
         wait_for(lambda: stage.api("/api/stats")["dropped_clients"] >= 1, timeout_s=6, what="stalled client dropped")
         assert len(stage.api("/api/stats")["clients"]) == 2
