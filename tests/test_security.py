@@ -13,6 +13,7 @@ import stat
 import subprocess
 import sys
 import textwrap
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -539,3 +540,29 @@ def test_announcement_round_trip_keeps_old_files_readable(tmp: Path) -> None:
     (tmp / "peers").mkdir()
     (tmp / "peers" / "old.json").write_bytes(b'{"name":"old","endpoint":"ipc:///x","pid":1}')
     assert read_peers(tmp) == [Announcement("old", "ipc:///x", 1, "")]
+
+
+def test_zap_handler_start_waits_for_the_address_its_predecessor_still_holds() -> None:
+    # libzmq frees inproc://zeromq.zap.01 only once the previous handler's socket is really
+    # closed; a new handler on the same context must wait for that, not fail (seen in CI).
+    from zmq.auth.thread import ThreadAuthenticator
+
+    from services.runtime.bus import _Zap
+
+    ctx = zmq.Context()
+    old = ctx.socket(zmq.REP)
+    old.bind("inproc://zeromq.zap.01")
+    auth = ThreadAuthenticator(ctx)
+    try:
+        with pytest.raises(zmq.ZMQError) as err:
+            _Zap._start(auth, timeout_s=0.05)  # still taken: a clear error after the bound
+        assert err.value.errno == zmq.EADDRINUSE and auth.zap_socket is None
+        # The predecessor goes away while the start is waiting: it binds then.
+        closer = threading.Timer(0.05, lambda: old.close(linger=0))
+        closer.start()
+        _Zap._start(auth, timeout_s=5.0)
+        closer.join()
+        assert old.closed and auth.is_alive()
+    finally:
+        auth.stop()
+        ctx.term()  # would hang on a socket left open by a failed attempt

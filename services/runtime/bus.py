@@ -292,12 +292,36 @@ class _Zap:
             entry = cls._by_ctx.get(id(ctx))
             if entry is None:
                 auth = ThreadAuthenticator(ctx, log=logging.getLogger("services.bus.zap"))
-                auth.start()
+                cls._start(auth)
                 entry = (auth, {})
                 cls._by_ctx[id(ctx)] = entry
             auth, domains = entry
             domains[domain] = keys
             auth.configure_curve_callback(domain=domain, credentials_provider=keys)
+
+    @staticmethod
+    def _start(auth: Any, timeout_s: float = 2.0) -> None:
+        """Start ``auth``; retry while the ZAP address is still taken.
+
+        A context's ZAP handler binds ``inproc://zeromq.zap.01``. When the previous handler of
+        the same context was just stopped (its last secured publisher closed), libzmq releases
+        that address only once its reaper has closed the old socket, a few milliseconds later:
+        a bind in between fails with EADDRINUSE (seen in CI, two secured buses in a row).
+        """
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                auth.start()
+                return
+            except zmq.ZMQError as exc:
+                # start() made a socket before its bind failed: close it, or the context could
+                # never be terminated.
+                if auth.zap_socket is not None:
+                    auth.zap_socket.close(linger=0)
+                    auth.zap_socket = None
+                if exc.errno != zmq.EADDRINUSE or time.monotonic() > deadline:
+                    raise
+            time.sleep(0.005)
 
     @classmethod
     def unregister(cls, ctx: zmq.Context, domain: str) -> None:
