@@ -629,7 +629,9 @@ def test_supervisor_sigkill_leaves_no_orphans(base: Path, stacks: list[Stack]) -
     stacks.append(s)
     for name in ("sink", "t1", "t2"):
         s.wait_state(name, "running")
-    pids = [s.svc(n)["pid"] for n in ("sink", "t1", "t2")]
+    # The warm standby, waiting on its stdin, must die with the supervisor too.
+    standby = wait_for(lambda: (st := s.status()) and st["standby_ready"] and st["standby_pid"], 10.0, "a warm standby")
+    pids = [s.svc(n)["pid"] for n in ("sink", "t1", "t2")] + [standby]
     assert all(pid_alive(p) for p in pids)
     s.proc.send_signal(signal.SIGKILL)
     s.proc.wait(5)
