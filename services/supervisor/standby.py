@@ -39,7 +39,7 @@ class Standby:
     def __init__(self, proc: subprocess.Popen[bytes], ready_r: int) -> None:
         self.proc = proc
         self._ready_r = ready_r  # read end of the pipe it writes one byte to once imported
-        self._ready = False
+        self.is_ready = False  # imports done (as last seen by ready())
 
     @classmethod
     def start(cls, modules: list[str], env: dict[str, str], *, to_devnull: bool) -> Standby:
@@ -73,15 +73,15 @@ class Standby:
         return self.proc.poll() is None
 
     def ready(self) -> bool:
-        """Imports done and waiting (never blocks)."""
-        if not self._ready and self._ready_r >= 0:
+        """Imports done and waiting (never blocks); updates :attr:`is_ready`."""
+        if not self.is_ready and self._ready_r >= 0:
             try:
-                self._ready = os.read(self._ready_r, 1) == b"r"
+                self.is_ready = os.read(self._ready_r, 1) == b"r"
             except BlockingIOError:
                 return False
             os.close(self._ready_r)  # the byte, or end of file: nothing more will come
             self._ready_r = -1
-        return self._ready and self.alive()
+        return self.is_ready and self.alive()
 
     def assign(self, spec_path: Path, log_path: Path | None) -> subprocess.Popen[bytes] | None:
         """Make it run ``spec_path``; the process, or None if it is not ready or gone (start one

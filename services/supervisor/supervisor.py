@@ -359,7 +359,6 @@ class Supervisor:
         self._decoder = FrameDecoder(logging.getLogger("services.supervisor.decode"))
         self._next_peer_refresh = 0
         self._standby: Standby | None = None
-        self._standby_ready = False
         self._dead_standbys = 0
 
     # -- public ---------------------------------------------------------------------------------
@@ -690,9 +689,9 @@ class Supervisor:
             return
         if self._standby is not None:
             if self._standby.alive():
-                if not self._standby_ready and self._standby.ready():
-                    self._standby_ready = True  # shown in supervisor.json
-                    self._dirty = True
+                was_ready = self._standby.is_ready
+                if self._standby.ready() and not was_ready:
+                    self._dirty = True  # supervisor.json shows it
                 return
             code = self._standby.proc.returncode
             self._standby = None
@@ -707,7 +706,6 @@ class Supervisor:
         if any(s.state in ("waiting", "starting") for s in self.states.values()):
             return
         types = [s.svc.type for s in self.states.values()]
-        self._standby_ready = False
         try:
             self._standby = Standby.start(preload_modules(types), self._child_env(), to_devnull=self.log_dir is not None)
         except OSError as exc:
@@ -784,7 +782,7 @@ class Supervisor:
             "exit_code": self.exit_code,
             "spawn_order": list(self.spawn_order),
             "standby_pid": self._standby.pid if self._standby is not None else 0,
-            "standby_ready": self._standby is not None and self._standby_ready,
+            "standby_ready": self._standby is not None and self._standby.is_ready,
             "services": {
                 st.name: {
                     "type": st.svc.type,
