@@ -259,6 +259,28 @@ def test_launch_defaults_and_order() -> None:
     assert lf.transport == "ipc"
 
 
+def test_standby_state_for_the_live_table() -> None:
+    from services.cli.launch_cmd import _table
+    from services.supervisor.standby import Standby
+    from services.supervisor.supervisor import Supervisor
+
+    off = Supervisor(_parse("[launch]\nwarm_standby = false\n" + GOOD_SERVICE))
+    assert off.standby_state == "off"
+    sup = Supervisor(_parse(GOOD_SERVICE))
+    assert sup.standby_state == "none"
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    sb = Standby.start(["services.runtime.node"], env, to_devnull=True)
+    try:
+        sup._standby = sb  # what _keep_standby does once the stack is up
+        assert sup.standby_state in (f"importing (pid {sb.pid})", f"ready (pid {sb.pid})")
+        wait_for(sb.ready, 20.0, "the standby's imports")
+        assert sup.standby_state == f"ready (pid {sb.pid})"
+        assert str(_table(sup).caption) == f"warm standby: ready (pid {sb.pid})"
+    finally:
+        sb.close()
+    assert sb.proc.returncode == 0  # end of file on its stdin: it leaves quietly
+
+
 def test_expected_subscribers() -> None:
     sink_first = _parse(
         """

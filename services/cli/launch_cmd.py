@@ -95,7 +95,7 @@ def status_line(st: ServiceState) -> str:
 def _table(sup: Supervisor) -> Any:
     from rich.table import Table
 
-    table = Table(title=f"{sup.launch.name} ({sup.phase})", expand=False)
+    table = Table(title=f"{sup.launch.name} ({sup.phase})", caption=f"warm standby: {sup.standby_state}", expand=False)
     for col, justify in (
         ("service", "left"),
         ("state", "left"),

@@ -368,6 +368,17 @@ class Supervisor:
         """Every enabled service's state, in start order."""
         return [self.states[n] for n in self.launch.order]
 
+    @property
+    def standby_state(self) -> str:
+        """The warm standby, for displays: ``ready (pid N)``, ``importing (pid N)``, ``none``
+        (none at the moment: the stack is starting, or one was just used) or ``off``."""
+        if not self.launch.warm_standby:
+            return "off"
+        sb = self._standby
+        if sb is None:
+            return "none"
+        return f"{'ready' if sb.is_ready else 'importing'} (pid {sb.pid})"
+
     def request_stop(self, reason: str = "stop requested") -> None:
         """Stop the stack (safe from a signal handler); the first reason given is kept."""
         if not self.stop_reason:
