@@ -129,6 +129,14 @@ class Stack:
     def stderr(self) -> str:
         return self.err_path.read_text(errors="replace")
 
+    def wait_standby(self, timeout: float = 10.0) -> int:
+        """The pid of the supervisor's warm standby, once it is ready (imports done)."""
+        return wait_for(
+            lambda: (st := self.status()) and st["standby_ready"] and st["standby_pid"],
+            timeout,
+            f"a ready warm standby (last: {self.status()})",
+        )
+
     def stdout(self) -> str:
         return self.out_path.read_text(errors="replace")
 
@@ -378,11 +386,7 @@ def test_sigkilled_child_restarts_within_one_second(base: Path, stacks: list[Sta
     s = Stack(
         base,
         "crash",
-        COLD
-        + """
-        [services.tick]
-        type = "test.ticker"
-        """,
+        COLD + GOOD_SERVICE,
     )
     stacks.append(s)
     old = s.wait_state("tick", "running")["pid"]
@@ -415,17 +419,11 @@ def test_a_restart_adopts_the_warm_standby_and_a_new_one_follows(base: Path, sta
     s = Stack(
         base,
         "standby",
-        FAST
-        + """
-        [services.tick]
-        type = "test.ticker"
-        """,
+        FAST + GOOD_SERVICE,
     )
     stacks.append(s)
     old = s.wait_state("tick", "running")["pid"]
-    standby = wait_for(
-        lambda: (st := s.status()) and st["standby_ready"] and st["standby_pid"], 10.0, "a ready warm standby"
-    )
+    standby = s.wait_standby()
     assert standby != old and pid_alive(standby)
     os.kill(old, signal.SIGKILL)
     # The restarted service *is* the standby process: its imports were done before the kill.
@@ -480,11 +478,7 @@ def test_warm_standby_can_be_switched_off(base: Path, stacks: list[Stack]) -> No
     s = Stack(
         base,
         "nostandby",
-        COLD
-        + """
-        [services.tick]
-        type = "test.ticker"
-        """,
+        COLD + GOOD_SERVICE,
     )
     stacks.append(s)
     seen: set[int] = set()
@@ -652,7 +646,7 @@ def test_supervisor_sigkill_leaves_no_orphans(base: Path, stacks: list[Stack]) -
     for name in ("sink", "t1", "t2"):
         s.wait_state(name, "running")
     # The warm standby, waiting on its stdin, must die with the supervisor too.
-    standby = wait_for(lambda: (st := s.status()) and st["standby_ready"] and st["standby_pid"], 10.0, "a warm standby")
+    standby = s.wait_standby()
     pids = [s.svc(n)["pid"] for n in ("sink", "t1", "t2")] + [standby]
     assert all(pid_alive(p) for p in pids)
     s.proc.send_signal(signal.SIGKILL)
