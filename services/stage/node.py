@@ -73,7 +73,12 @@ class StageConfig(msgspec.Struct, forbid_unknown_fields=True):
     ``creature`` is a built-in creature name or a ``.glb`` path (with ``sidecar``, default the
     same stem ``.toml``); ``profile`` gives the pose DOF order and ``dof_set`` and names the
     creature when ``creature`` is empty. One of the two is needed. ``port`` 0 picks a free port;
-    the URL is written to ``<run_dir>/stage.url`` (or ``url_file``) and logged either way.
+    the URL is written to ``<run_dir>/stage.url`` (or ``url_file``, mode 0600) and logged either way.
+
+    Access (docs/security.md): pages from other origins are refused (``allowed_origins`` adds
+    some), POSTs must be JSON, a loopback stage answers only to loopback host names. A ``host``
+    beyond loopback needs ``allow_remote = true`` and then every request the access token
+    (``token``, or a random one per start), given once as ``?token=...`` in the printed URL.
     """
 
     creature: str = ""
@@ -85,6 +90,12 @@ class StageConfig(msgspec.Struct, forbid_unknown_fields=True):
     url_file: str = ""
     stall_timeout_s: float = 10.0  # a client whose socket has not drained this long is dropped
     sndbuf_bytes: int = 65536  # per-client kernel send buffer (bounds a slow client's staleness)
+    #: Origins (``http://host:port``) whose pages may use the stage besides its own.
+    allowed_origins: list[str] = msgspec.field(default_factory=list)
+    #: Opt-in to a non-loopback ``host``; every request then needs the access token.
+    allow_remote: bool = False
+    #: The access token (empty: a random one per start when ``allow_remote``).
+    token: str = ""
 
 
 def dof_set_for(creature_name: str, dof_names: list[str]) -> str:
@@ -255,12 +266,18 @@ class StageNode(Node):
             port=self.config.port,
             stall_timeout_s=self.config.stall_timeout_s,
             sndbuf_bytes=self.config.sndbuf_bytes,
+            allowed_origins=self.config.allowed_origins,
+            allow_remote=self.config.allow_remote,
+            token=self.config.token,
         )
         self.url = self.server.start()
         path = self._url_path()
         if path is not None:
             tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-            tmp.write_text(self.url + "\n")
+            # 0600: the URL may hold the access token.
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+            with os.fdopen(fd, "w") as fh:
+                fh.write(self.url + "\n")
             os.replace(tmp, path)
         log.info(
             "stage for %s (%d DOFs, %s) at %s (ready in %.2f s)",

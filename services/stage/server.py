@@ -22,8 +22,11 @@ same maps): see :func:`frame_message` and the module docstring of ``services.sta
 from __future__ import annotations
 
 import asyncio
+import hmac
+import ipaddress
 import json
 import logging
+import secrets
 import socket
 import threading
 import time
@@ -49,6 +52,28 @@ FORMATS = ("json", "msgpack")
 _MAX_CONTROLS = 64
 #: Page events (clip started, countdown finished, ...) kept for ``GET /api/events``.
 _MAX_EVENTS = 512
+#: Bytes (encoded JSON) all stored events may take together; the oldest go first beyond it.
+MAX_EVENT_STORE_BYTES = 1 << 20
+#: Largest single page event stored (encoded JSON); a bigger one is dropped and counted.
+MAX_EVENT_BYTES = 8 << 10
+#: Largest WebSocket message a page may send (aiohttp closes the socket with 1009 beyond it).
+MAX_WS_MESSAGE_BYTES = 64 << 10
+#: Largest HTTP request body (``POST /api/control``).
+MAX_REQUEST_BYTES = 64 << 10
+#: Name of the cookie that carries the access token after a visit with ``?token=...``.
+TOKEN_COOKIE = "stage_token"
+#: Host names a loopback-only stage answers to (anything else: DNS rebinding, refused).
+_LOOPBACK_NAMES = frozenset({"localhost", "127.0.0.1", "::1", "[::1]"})
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` (a bind address or name) is loopback only (``0.0.0.0``/``""`` are not)."""
+    if host in ("localhost",):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
 
 
 def frame_message(topic: str, frame: f.Frame, rx_ns: int, relay_ns: int) -> dict[str, Any]:
@@ -144,9 +169,22 @@ class StageServer:
         stall_timeout_s: float = 10.0,
         sndbuf_bytes: int = 65536,
         clock_ns: Callable[[], int] = time.monotonic_ns,
+        allowed_origins: tuple[str, ...] | list[str] = (),
+        allow_remote: bool = False,
+        token: str = "",
     ) -> None:
+        if not is_loopback(host) and not allow_remote:
+            raise ValueError(
+                f"stage: host {host!r} is not loopback: any machine on the network could watch and "
+                "drive the stage. Set allow_remote = true in the stage config to serve it anyway "
+                "(an access token is then required in the URL)"
+            )
         self.assets = assets
         self.host = host
+        self.allowed_origins = frozenset(o.rstrip("/").lower() for o in allowed_origins)
+        #: Access token every request must carry (``?token=``, the cookie or an
+        #: ``Authorization: token ...`` header); empty on a loopback-only stage without one.
+        self.token = token or (secrets.token_urlsafe(24) if not is_loopback(host) else "")
         self.port = port
         self.stall_timeout_s = stall_timeout_s
         self.sndbuf_bytes = sndbuf_bytes
@@ -171,6 +209,10 @@ class StageServer:
         self.replaced = 0  # bus-side slot replacements (the asyncio side fell behind the bus)
         self.broadcasts = 0
         self.dropped_clients = 0
+        self.refused = 0  # requests refused for origin, host or token
+        self.events_dropped = 0  # page events too large to store
+        self._event_bytes: deque[int] = deque()
+        self._event_bytes_total = 0
 
     # -- bus-thread side ------------------------------------------------------------------------
 
@@ -235,7 +277,7 @@ class StageServer:
             loop.close()
 
     async def _serve(self) -> None:
-        app = web.Application()
+        app = web.Application(client_max_size=MAX_REQUEST_BYTES, middlewares=[self._guard])
         app.router.add_get("/", self._index)
         app.router.add_get("/index.html", self._index)
         app.router.add_get("/favicon.ico", lambda r: _no_content())
@@ -260,8 +302,14 @@ class StageServer:
             hint = " (another stage running? set port = 0 to pick a free one)" if self.port else ""
             raise RuntimeError(f"stage cannot listen on {self.host}:{self.port}: {exc.strerror}{hint}") from None
         port = self._runner.addresses[0][1]
-        shown = "127.0.0.1" if self.host in ("0.0.0.0", "", "::") else self.host
-        self.url = f"http://{shown}:{port}/"
+        shown = _shown_host(self.host)
+        self.url = f"http://{shown}:{port}/" + (f"?token={self.token}" if self.token else "")
+        if not is_loopback(self.host):
+            log.warning(
+                "stage serves %s:%d beyond this machine (allow_remote = true): anyone on the "
+                "network with the token can watch and drive it; open %s",
+                self.host or "*", port, self.url,
+            )
         self._stopping = asyncio.Event()
         self._loop = asyncio.get_running_loop()
         self._ready.set()
@@ -271,6 +319,56 @@ class StageServer:
         for c in list(self._clients.values()):
             await self._drop(c, "server stopping", code=1001)
         await self._runner.cleanup()
+
+    # -- access control (asyncio thread) --------------------------------------------------------
+
+    def _origin_ok(self, request: web.Request) -> bool:
+        origin = request.headers.get("Origin")
+        if origin is None:
+            return True  # not a browser's cross-origin request (curl, urllib, the tests)
+        origin = origin.rstrip("/").lower()
+        if origin in self.allowed_origins:
+            return True
+        host = request.headers.get("Host", "").lower()
+        return bool(host) and origin in (f"http://{host}", f"https://{host}")
+
+    def _host_ok(self, request: web.Request) -> bool:
+        if not is_loopback(self.host):
+            return True  # the token guards a LAN stage
+        host = request.headers.get("Host", "")
+        name = host.rsplit(":", 1)[0] if not host.endswith("]") else host
+        return name.lower() in _LOOPBACK_NAMES
+
+    def _token_ok(self, request: web.Request) -> bool:
+        if not self.token:
+            return True
+        given = request.query.get("token") or request.cookies.get(TOKEN_COOKIE, "")
+        auth = request.headers.get("Authorization", "")
+        if not given and auth.lower().startswith("token "):
+            given = auth[6:].strip()
+        return hmac.compare_digest(given.encode(), self.token.encode())
+
+    @web.middleware
+    async def _guard(self, request: web.Request, handler: Callable[[web.Request], Any]) -> web.StreamResponse:
+        """Origin, Host and token checks for every request; JSON only on POST."""
+        if not self._host_ok(request):
+            self.refused += 1
+            raise web.HTTPForbidden(text=f"stage: Host {request.headers.get('Host', '')!r} is not this loopback stage")
+        if not self._origin_ok(request):
+            self.refused += 1
+            log.warning("refused %s %s from Origin %s", request.method, request.path, request.headers.get("Origin"))
+            raise web.HTTPForbidden(
+                text="stage: cross-origin request refused (add the origin to allowed_origins in the stage config)"
+            )
+        if not self._token_ok(request):
+            self.refused += 1
+            raise web.HTTPForbidden(text="stage: access token missing or wrong (open the URL the stage printed)")
+        if request.method == "POST" and request.content_type != "application/json":
+            raise web.HTTPUnsupportedMediaType(text="stage: POST bodies must be Content-Type: application/json")
+        response = await handler(request)
+        if self.token and request.query.get("token") and not response.prepared:
+            response.set_cookie(TOKEN_COOKIE, self.token, httponly=True, samesite="Strict", path="/")
+        return response
 
     # -- relay (asyncio thread) -----------------------------------------------------------------
 
@@ -353,7 +451,9 @@ class StageServer:
         fmt = request.query.get("format", "json")
         if fmt not in FORMATS:
             raise web.HTTPBadRequest(text=f"format must be one of {', '.join(FORMATS)}")
-        ws = web.WebSocketResponse(compress=False, writer_limit=16384, heartbeat=None)
+        ws = web.WebSocketResponse(
+            compress=False, writer_limit=16384, heartbeat=None, max_msg_size=MAX_WS_MESSAGE_BYTES
+        )
         await ws.prepare(request)
         transport = request.transport
         if transport is not None and self.sndbuf_bytes > 0:
@@ -393,7 +493,7 @@ class StageServer:
 
     async def _clock(self, request: web.Request) -> web.StreamResponse:
         """Clock-offset pings only (the page's clock worker): answered at once, in order."""
-        ws = web.WebSocketResponse(compress=False, heartbeat=None)
+        ws = web.WebSocketResponse(compress=False, heartbeat=None, max_msg_size=MAX_WS_MESSAGE_BYTES)
         await ws.prepare(request)
         async for msg in ws:
             if msg.type != WSMsgType.TEXT:
@@ -421,10 +521,28 @@ class StageServer:
             c.controls.append(_encode(c.fmt, pong))
             c.wake.set()
         elif kind == "event":
+            event = {"seq": self._event_seq + 1, "client": c.cid, "rx_ns": self.clock_ns(), **{k: v for k, v in data.items() if k != "type"}}
+            try:
+                size = len(_json.encode(event))
+            except (TypeError, ValueError, OverflowError):
+                size = MAX_EVENT_BYTES + 1
+            if size > MAX_EVENT_BYTES:
+                self.events_dropped += 1
+                if self.events_dropped in (1, 10, 100) or self.events_dropped % 1000 == 0:
+                    log.warning(
+                        "page event of %d bytes from client %d dropped (limit MAX_EVENT_BYTES = %d; %d so far)",
+                        size, c.cid, MAX_EVENT_BYTES, self.events_dropped,
+                    )
+                return
             self._event_seq += 1
-            self._events.append(
-                {"seq": self._event_seq, "client": c.cid, "rx_ns": self.clock_ns(), **{k: v for k, v in data.items() if k != "type"}}
-            )
+            if len(self._events) == self._events.maxlen:
+                self._event_bytes_total -= self._event_bytes.popleft()
+            self._events.append(event)
+            self._event_bytes.append(size)
+            self._event_bytes_total += size
+            while self._event_bytes_total > MAX_EVENT_STORE_BYTES and self._events:
+                self._events.popleft()
+                self._event_bytes_total -= self._event_bytes.popleft()
 
     async def _index(self, request: web.Request) -> web.StreamResponse:
         if self.assets.three_dir is None:
@@ -451,6 +569,8 @@ class StageServer:
             "replaced": self.replaced,
             "broadcasts": self.broadcasts,
             "dropped_clients": self.dropped_clients,
+            "refused": self.refused,
+            "events_dropped": self.events_dropped,
             "clients": [c.stats(now) for c in self._clients.values()],
         }
 
@@ -458,7 +578,10 @@ class StageServer:
         return web.json_response(self.stats())
 
     async def _events_get(self, request: web.Request) -> web.StreamResponse:
-        since = int(request.query.get("since", "0"))
+        try:
+            since = int(request.query.get("since", "0"))
+        except ValueError:
+            raise web.HTTPBadRequest(text=f"since must be an integer event seq, not {request.query['since']!r}") from None
         return web.json_response([e for e in self._events if e["seq"] > since])
 
     async def _control_post(self, request: web.Request) -> web.StreamResponse:
@@ -470,3 +593,10 @@ class StageServer:
             raise web.HTTPBadRequest(text='control body must be a JSON object with an "op" string')
         self._send_control(body)
         return web.json_response({"ok": True, "clients": len(self._clients)})
+
+
+def _shown_host(host: str) -> str:
+    """The host to put in the printed URL (a wildcard bind is shown as loopback)."""
+    if host in ("0.0.0.0", "", "::"):
+        return "127.0.0.1"
+    return f"[{host}]" if ":" in host else host

@@ -1,0 +1,194 @@
+"""The stage as a web server facing hostile pages and peers (issue 17 item 4).
+
+The server runs alone (no bus, no browser): real HTTP and WebSocket on loopback.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import urllib.error
+import urllib.request
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import aiohttp
+import pytest
+
+from services.stage import server as srv
+from services.stage.server import StageAssets, StageServer
+
+WEB_DIR = Path(__file__).resolve().parents[1] / "services" / "stage" / "web"
+
+
+def _assets() -> StageAssets:
+    return StageAssets(
+        web_dir=WEB_DIR, three_dir=None, glb=b"glTF", description={"creature": "x"}, clips={},
+        hello={"creature": "x", "dof_set": "x-0", "topics": []},
+    )
+
+
+@pytest.fixture
+def stage() -> Iterator[StageServer]:
+    s = StageServer(_assets(), host="127.0.0.1", port=0)
+    s.start()
+    try:
+        yield s
+    finally:
+        s.stop()
+
+
+def _base(s: StageServer) -> str:
+    return s.url.split("?", 1)[0]
+
+
+def http(url: str, body: bytes | None = None, headers: dict[str, str] | None = None) -> tuple[int, bytes]:
+    req = urllib.request.Request(url, data=body, headers=headers or {})
+    try:
+        with urllib.request.urlopen(req, timeout=5) as r:
+            return r.status, r.read()
+    except urllib.error.HTTPError as e:
+        return e.code, e.read()
+
+
+def control(s: StageServer, headers: dict[str, str], body: dict[str, Any] | None = None) -> int:
+    data = json.dumps(body or {"op": "prompt", "text": "hi"}).encode()
+    return http(_base(s) + "api/control", data, headers)[0]
+
+
+def test_control_from_another_origin_is_refused(stage: StageServer) -> None:
+    evil = {"Content-Type": "application/json", "Origin": "http://evil.example"}
+    assert control(stage, evil) == 403
+    assert control(stage, evil, {"op": "live", "live": False}) == 403
+    assert control(stage, evil, {"op": "reload"}) == 403
+    port = stage.url.rsplit(":", 1)[1].strip("/")
+    same = {"Content-Type": "application/json", "Origin": f"http://127.0.0.1:{port}"}
+    assert control(stage, same) == 200
+    assert control(stage, {"Content-Type": "application/json"}) == 200  # no Origin: not a browser page
+
+
+def test_control_needs_a_json_content_type(stage: StageServer) -> None:
+    # A no-cors fetch may only send text/plain, form or multipart bodies.
+    for ct in ("text/plain", "application/x-www-form-urlencoded", "multipart/form-data; boundary=x"):
+        assert control(stage, {"Content-Type": ct}) == 415, ct
+
+
+def test_dns_rebinding_host_is_refused(stage: StageServer) -> None:
+    port = stage.url.rsplit(":", 1)[1].strip("/")
+    assert http(_base(stage) + "api/stats", headers={"Host": f"evil.example:{port}"})[0] == 403
+    assert http(_base(stage) + "api/stats", headers={"Host": f"localhost:{port}"})[0] == 200
+
+
+def test_bad_since_is_400_with_a_message(stage: StageServer) -> None:
+    code, body = http(_base(stage) + "api/events?since=abc")
+    assert code == 400
+    assert b"since" in body
+
+
+def _ws(url: str, origin: str | None, fn: Any) -> Any:
+    async def run() -> Any:
+        headers = {"Origin": origin} if origin else {}
+        async with aiohttp.ClientSession() as session, session.ws_connect(url, headers=headers, max_msg_size=0) as ws:
+            return await fn(ws)
+
+    return asyncio.run(run())
+
+
+def test_websocket_from_another_origin_is_refused(stage: StageServer) -> None:
+    url = _base(stage).replace("http", "ws") + "ws"
+
+    async def hello(ws: aiohttp.ClientWebSocketResponse) -> Any:
+        return (await ws.receive(timeout=5)).json()
+
+    with pytest.raises(aiohttp.WSServerHandshakeError) as e:
+        _ws(url, "http://evil.example", hello)
+    assert e.value.status == 403
+    port = stage.url.rsplit(":", 1)[1].strip("/")
+    assert _ws(url, f"http://127.0.0.1:{port}", hello)["type"] == "hello"
+
+
+def test_allowed_origins_are_let_in() -> None:
+    s = StageServer(_assets(), port=0, allowed_origins=["http://obs.local:9000"])
+    s.start()
+    try:
+        headers = {"Content-Type": "application/json", "Origin": "http://obs.local:9000"}
+        assert control(s, headers) == 200
+        assert control(s, {**headers, "Origin": "http://obs.local:9001"}) == 403
+    finally:
+        s.stop()
+
+
+def test_websocket_messages_and_stored_events_are_bounded(stage: StageServer) -> None:
+    url = _base(stage).replace("http", "ws") + "ws"
+
+    async def big(ws: aiohttp.ClientWebSocketResponse) -> Any:
+        await ws.receive(timeout=5)  # hello
+        await ws.send_str(json.dumps({"type": "event", "pad": "x" * (srv.MAX_WS_MESSAGE_BYTES + 10)}))
+        while True:
+            msg = await ws.receive(timeout=5)
+            if msg.type in (aiohttp.WSMsgType.CLOSE, aiohttp.WSMsgType.CLOSED, aiohttp.WSMsgType.CLOSING):
+                return ws.close_code
+
+    assert _ws(url, None, big) == 1009  # message too big
+
+    async def many(ws: aiohttp.ClientWebSocketResponse) -> Any:
+        await ws.receive(timeout=5)
+        pad = "x" * (srv.MAX_EVENT_BYTES - 200)
+        for i in range(3 * srv.MAX_EVENT_STORE_BYTES // srv.MAX_EVENT_BYTES):
+            await ws.send_str(json.dumps({"type": "event", "event": "e", "i": i, "pad": pad}))
+        await ws.send_str(json.dumps({"type": "event", "event": "over", "pad": "y" * srv.MAX_EVENT_BYTES}))
+        await ws.send_str(json.dumps({"type": "event", "event": "last"}))
+        await asyncio.sleep(0.3)
+        return None
+
+    _ws(url, None, many)
+    code, body = http(_base(stage) + "api/events")
+    assert code == 200
+    events = json.loads(body)
+    assert len(body) <= srv.MAX_EVENT_STORE_BYTES + 4096
+    assert events[-1]["event"] == "last"
+    assert not any(e["event"] == "over" for e in events)
+    stats = json.loads(http(_base(stage) + "api/stats")[1])
+    assert stats["events_dropped"] == 1
+
+
+def test_control_body_size_is_bounded(stage: StageServer) -> None:
+    body = {"op": "prompt", "text": "x" * (srv.MAX_REQUEST_BYTES + 1)}
+    assert control(stage, {"Content-Type": "application/json"}, body) == 413
+
+
+def test_a_non_loopback_host_needs_an_opt_in() -> None:
+    with pytest.raises(ValueError, match="allow_remote"):
+        StageServer(_assets(), host="0.0.0.0", port=0)
+
+
+def test_a_remote_stage_needs_the_token(caplog: pytest.LogCaptureFixture) -> None:
+    s = StageServer(_assets(), host="0.0.0.0", port=0, allow_remote=True)
+    with caplog.at_level("WARNING", logger="services.stage"):
+        s.start()
+    try:
+        assert "?token=" in s.url and len(s.token) >= 24
+        assert any("token" in r.getMessage() and "network" in r.getMessage() for r in caplog.records)
+        base = _base(s)
+        assert http(base + "api/stats")[0] == 403
+        assert http(base + "api/stats?token=wrong")[0] == 403
+        assert http(base + f"api/stats?token={s.token}")[0] == 200
+        assert http(base + "api/stats", headers={"Authorization": f"token {s.token}"})[0] == 200
+        assert http(base + "api/stats", headers={"Cookie": f"{srv.TOKEN_COOKIE}={s.token}"})[0] == 200
+        assert control(s, {"Content-Type": "application/json"}) == 403
+        # The first visit with ?token= sets the cookie the page's own requests then carry.
+        req = urllib.request.Request(base + f"creature.json?token={s.token}")
+        with urllib.request.urlopen(req, timeout=5) as r:
+            assert srv.TOKEN_COOKIE in (r.headers.get("Set-Cookie") or "")
+    finally:
+        s.stop()
+
+
+def test_stage_config_takes_the_access_keys() -> None:
+    import msgspec
+
+    from services.stage.node import StageConfig
+
+    c = msgspec.convert({"creature": "mammoth", "allowed_origins": ["http://a:1"], "allow_remote": True, "token": "t"}, StageConfig)
+    assert c.allow_remote and c.allowed_origins == ["http://a:1"]
