@@ -122,8 +122,13 @@ _value = st.one_of(
     st.just(math.nan), st.just(math.inf), st.just(-math.inf),
     st.floats(-1e12, 1e12),
 )
+#: A pose the core takes, as fractions of each DOF's range: every value within one range of the
+#: limits, so goals at, over and between the limits; "flip" mirrors it (a reversal).
+_good_value = st.one_of(st.floats(-0.9, 1.9), st.sampled_from([-0.9, 0.0, 0.5, 1.0, 1.9]))
 _event = st.one_of(
     st.tuples(st.just("pose"), st.lists(_value, min_size=20, max_size=20), st.integers(-3, 3), st.booleans()),
+    st.tuples(st.just("good"), st.lists(_good_value, min_size=20, max_size=20), st.integers(1, 2), st.just(False)),
+    st.tuples(st.just("flip"), st.lists(_good_value, min_size=20, max_size=20), st.integers(1, 2), st.just(False)),
     st.tuples(st.just("short"), st.lists(_value, min_size=0, max_size=25), st.integers(0, 3), st.booleans()),
     st.tuples(st.just("ticks"), st.integers(1, 40), st.just(0), st.just(False)),
     st.tuples(st.just("estop"), st.booleans(), st.just(0), st.just(False)),
@@ -140,7 +145,7 @@ def _check_step(core: ServoCore, prev_pos: np.ndarray, prev_goals: list[int], go
     assert np.all(np.abs(g - np.asarray(prev_goals)) <= np.floor(m.vmax * core.dt) + 1)
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(events=st.lists(_event, min_size=1, max_size=40), interpolate=st.booleans())
 def test_no_pose_sequence_breaks_limits_or_rate_limit(events, interpolate: bool) -> None:
     core = core_for(interpolate=interpolate)
@@ -150,12 +155,17 @@ def test_no_pose_sequence_breaks_limits_or_rate_limit(events, interpolate: bool)
     seq = 0
     prev_pos = core.limiter.pos.copy()
     prev_goals = core.limiter.goals()
-    prev_vel = core.limiter.vel.copy()
+    prev_step = np.zeros(len(core.map))
+    prev_gstep = np.zeros(len(core.map))
     for kind, a, b, hold in events:
-        if kind in ("pose", "short"):
+        stop = False  # an E-stop engaged: stopping at once is the point
+        if kind in ("pose", "short", "good", "flip"):
             seq += b  # jumps, repeats and reordering of seq
             p = pose(max(seq, 0), [0.0] * 20, t_ns=now if b > 0 else now - 10**9)
             p.values = list(a)  # bypass frame validation: the core must defend itself
+            if kind in ("good", "flip"):
+                u = np.asarray(a) if kind == "good" else 1.0 - np.asarray(a)
+                p.values = (LO + u * (HI - LO)).tolist()
             if hold:
                 p.flags = f.POSE_HOLD
             if kind == "short":
@@ -163,6 +173,7 @@ def test_no_pose_sequence_breaks_limits_or_rate_limit(events, interpolate: bool)
             core.on_pose(p, now)
             n_ticks = 1
         elif kind == "estop":
+            stop = a and not core.estop_engaged
             core.engage_estop(a, now)
             n_ticks = 1
         else:
@@ -171,10 +182,74 @@ def test_no_pose_sequence_breaks_limits_or_rate_limit(events, interpolate: bool)
             now += dt_ns
             res = core.tick(now)
             _check_step(core, prev_pos, prev_goals, res.goals)
-            dv = np.abs(core.limiter.vel - prev_vel)
-            stopped = (core.limiter.vel == 0.0) | (core.limiter.pos == core.map.lo) | (core.limiter.pos == core.map.hi)
-            assert np.all((dv <= core.map.amax * core.dt + 1e-6) | stopped), "acceleration above the limit"
-            prev_pos, prev_goals, prev_vel = core.limiter.pos.copy(), res.goals, core.limiter.vel.copy()
+            # Acceleration on the motion really commanded (the step, not the limiter's internal
+            # velocity): at most a dt^2 per cycle, reversals, arrivals and limits included.
+            step = core.limiter.pos - prev_pos
+            gstep = np.asarray(res.goals, dtype=float) - np.asarray(prev_goals, dtype=float)
+            a_step = core.map.amax * core.dt * core.dt
+            if not stop:
+                assert np.all(np.abs(step - prev_step) <= a_step + 1e-6), "acceleration above the limit"
+                assert np.all(np.abs(gstep - prev_gstep) <= a_step + 2 + 1e-6), "goal step change above the limit"
+            stop = False
+            prev_pos, prev_goals, prev_step, prev_gstep = core.limiter.pos.copy(), res.goals, step, gstep
+
+
+# -- the limiter alone: speed *and* acceleration under hostile goals --------------------------------
+
+_goal = st.one_of(
+    st.sampled_from(["lo", "hi", "rest", "over_lo", "over_hi", "near_lo", "near_hi"]),
+    st.floats(-1e5, 1e5),
+    st.floats(0.0, 1.0),  # a fraction of the servo's range
+)
+_goal_event = st.tuples(
+    st.lists(_goal, min_size=1, max_size=3),  # the goal, for 1..3 servos' patterns
+    st.integers(1, 30),  # cycles it is held (1: a reversal every cycle)
+    st.one_of(st.none(), st.floats(1.0, 2000.0)),  # speed cap (ease to rest) or none
+)
+
+
+def _goal_ticks(m, spec: object, i: int) -> float:
+    lo, hi, rest = float(m.lo[i]), float(m.hi[i]), float(m.rest[i])
+    named = {"lo": lo, "hi": hi, "rest": rest, "over_lo": lo - 500.0, "over_hi": hi + 500.0,
+             "near_lo": lo + 1.5, "near_hi": hi - 1.5}
+    if isinstance(spec, str):
+        return named[spec]
+    assert isinstance(spec, float)
+    return lo + spec * (hi - lo) if 0.0 <= spec <= 1.0 else spec
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(events=st.lists(_goal_event, min_size=1, max_size=40), start=st.floats(0.0, 1.0))
+def test_limiter_keeps_speed_and_acceleration_under_hostile_goals(events, start: float) -> None:
+    """Issue 17 item 9: at reversals the goal step changed by 4-6 ticks a cycle (1.2-2.0 allowed)."""
+    core = core_for()
+    lim, m = core.limiter, core.map
+    dt = core.dt
+    lim.reset(m.lo + start * (m.hi - m.lo))
+    pos = [lim.pos.copy()]
+    goals = [np.asarray(lim.goals(), dtype=float)]
+    for specs, n, cap in events:
+        target = np.array([_goal_ticks(m, specs[i % len(specs)], i) for i in range(len(m))])
+        for _ in range(n):
+            lim.step(target, None if cap is None else np.full(len(m), cap))
+            pos.append(lim.pos.copy())
+            goals.append(np.asarray(lim.goals(), dtype=float))
+    for _ in range(400):  # then a goal held long enough is reached exactly and at rest (no limit cycle)
+        lim.step(target)
+        pos.append(lim.pos.copy())
+        goals.append(np.asarray(lim.goals(), dtype=float))
+    assert np.array_equal(lim.pos, m.clamp(target)) and np.all(lim.vel == 0.0), "goal not reached exactly"
+    p, g = np.asarray(pos), np.asarray(goals)
+    assert np.all(g >= m.lo) and np.all(g <= m.hi), "goal outside the servo's limits"
+    step = np.diff(p, axis=0)
+    assert np.all(np.abs(step) <= m.vmax * dt + 1e-6), "step above the speed limit"
+    # acceleration: the step changes by at most a dt^2 per cycle (the servo's real motion)
+    dstep = np.abs(np.diff(step, axis=0))
+    worst = float(np.max(dstep - m.amax * dt * dt)) if len(dstep) else 0.0
+    assert worst <= 1e-6, f"step changed by {worst:.3f} ticks more than the acceleration limit allows"
+    # the integer goals written: rounding adds at most 2 ticks to the change of a step
+    gstep = np.diff(g, axis=0)
+    assert np.all(np.abs(np.diff(gstep, axis=0)) <= m.amax * dt * dt + 2 + 1e-6), "goal step change above the limit"
 
 
 def test_bad_poses_are_refused_and_counted() -> None:

@@ -6,8 +6,10 @@ control cycle with the cycle's nominal period, so the guarantees below hold per 
 - every position lies in ``[min_ticks, max_ticks]`` of its servo;
 - ``|pos[k] - pos[k-1]| <= max_speed_tps * dt``; with a lower ``speed_cap`` (the ease to rest)
   the speed decelerates to the cap at ``max_accel_tps2`` and then stays within it;
-- ``|vel[k] - vel[k-1]| <= max_accel_tps2 * dt`` except when a hard limit or an E-stop hold
-  stops a servo (a stop is always allowed; the servo's own profile acceleration smooths it).
+- ``|vel[k] - vel[k-1]| <= max_accel_tps2 * dt``, where ``vel[k]`` is the step really taken
+  (``(pos[k] - pos[k-1]) / dt``), reversals and arrivals included; the exceptions are an E-stop
+  hold and a :meth:`RateLimiter.reset` (a stop is then the point; the servo's own profile
+  acceleration smooths it).
 
 Decision: the limiter uses the nominal period ``1 / rate_hz``, never the measured time since the
 last cycle. A late cycle then moves less than it could, never more: a stall in the process can
@@ -53,11 +55,26 @@ class ServoMap:
         return np.clip(ticks, self.lo, self.hi)
 
 
+def braking_speed(dist: FloatArray, dec: FloatArray) -> FloatArray:
+    """The largest step (ticks) from which steps shrinking by ``dec`` a cycle stop exactly within
+    ``dist`` ticks: the discrete v^2 = 2 a d law.
+
+    Steps ``s, s - dec, s - 2 dec, ...`` (the positive ones) cover ``D(s) = (n+1) s - dec n (n+1) / 2``
+    for ``s`` in ``(n dec, (n+1) dec]``; this inverts it. The continuous law with a half-step
+    correction overestimates ``s`` between multiples of ``dec`` by up to ``dec / 8`` of stopping
+    distance, so an arrival overshot and came back (an acceleration spike at the reversal).
+    """
+    d = np.maximum(np.asarray(dist, dtype=np.float64), 0.0)
+    n = np.floor((np.sqrt(1.0 + 8.0 * d / dec) - 1.0) / 2.0)
+    return (d + dec * n * (n + 1.0) / 2.0) / (n + 1.0)
+
+
 class RateLimiter:
     """Second-order rate limiter: moves ``pos`` toward a target under speed and accel limits.
 
-    The velocity follows a braking curve ``v = sqrt(2 a |e|)`` toward the target, so a servo
-    arrives without overshoot, and changes by at most ``a dt`` per step.
+    The velocity follows a braking curve (:func:`braking_speed`, the discrete ``v = sqrt(2 a |e|)``)
+    toward the target, so a servo arrives exactly, without overshoot, and the step changes by at
+    most ``a dt^2`` per cycle, at arrivals and reversals too.
     """
 
     def __init__(self, smap: ServoMap, dt: float) -> None:
@@ -89,24 +106,28 @@ class RateLimiter:
         a = self.m.amax
         tgt = self.m.clamp(target)
         err = tgt - self.pos
-        # Braking curve, discretised: the speed from which we can still stop within |err| when
-        # decelerating by a*dt per step (the v^2 = 2 a d law with a one-step correction).
-        v_brake = np.sqrt(np.maximum(0.0, 2.0 * a * np.abs(err) + (a * dt / 2.0) ** 2)) - a * dt / 2.0
+        v_brake = braking_speed(np.abs(err), a * dt * dt) / dt
         v_des = np.sign(err) * np.minimum(vmax, v_brake)
         v = np.clip(v_des, self.vel - a * dt, self.vel + a * dt)
         # The hard speed limit, not the cap: a lowered cap (ease to rest) is reached by
         # decelerating at ``a``, not by a velocity jump.
         v = np.clip(v, -self.m.vmax, self.m.vmax)
         new = self.pos + v * dt
-        # Arrive exactly (no limit cycle around the target) when the remaining error is within
-        # one step and slow enough to stop at once.
-        close = (np.abs(err) <= np.abs(v) * dt + 1e-9) & (np.abs(v) <= a * dt + 1e-9)
+        # Arrive exactly (no limit cycle around the target) when the jump onto the target is a
+        # step the limits allow: its velocity within ``a dt`` of the current one (acceleration)
+        # and at most ``a dt`` (so the next step can stop). The velocity kept is the one of that
+        # jump, not zero: the servo really moved by it, and the next step (to a reversed goal,
+        # say) must change it by at most ``a dt`` too. Zeroing it here let a reversal right after
+        # an arrival change the step by up to 2 a dt^2 (issue 17, item 9).
+        v_arrive = err / dt
+        eps = 1e-9
+        close = (np.abs(v_arrive - self.vel) <= a * dt + eps) & (np.abs(v_arrive) <= np.minimum(a * dt, vmax) + eps)
         new = np.where(close, tgt, new)
-        v = np.where(close, (tgt - self.pos) / dt, v)
+        v = np.where(close, v_arrive, v)
         clamped = self.m.clamp(new)
-        hit = clamped != new
-        v = np.where(hit, 0.0, v)
-        self.vel = np.where(close, 0.0, v)
+        # A hard limit stops a servo: the velocity kept is the motion that really happened.
+        v = np.where(clamped != new, (clamped - self.pos) / dt, v)
+        self.vel = v
         self.pos = clamped
         return self.pos.copy()
 

@@ -191,7 +191,9 @@ class ServoCore:
     def engage_estop(self, engage: bool, now_ns: int) -> None:
         """E-stop on/off. After a torque-off E-stop the node resyncs the servos' positions
         (:meth:`resync`) before releasing."""
-        if engage and not self.estop_engaged and self.puppet.safety.estop == "hold":
+        if engage and not self.estop_engaged:
+            # hold: frozen where they are; torque_off: the servos stop (goals are not written),
+            # so a release never resumes the speed from before the E-stop.
             self.limiter.stop()
         was = self.estop_engaged
         self.estop_engaged = engage
