@@ -24,6 +24,13 @@ therefore loses at most the last ``flush_interval_s`` of messages. The reader us
 when the file is complete; when the footer is missing it scans the records sequentially,
 stops at the first incomplete or damaged record, and sets ``truncated``. That also makes a
 recording that is still being written readable up to its last chunk.
+
+Damage and bombs: every chunk is checked against its ``uncompressed_crc`` when it is read. A
+chunk that fails (bit flips, zeroed bytes, a wrong length) or that declares more than
+:data:`MAX_CHUNK_UNCOMPRESSED_BYTES` is *damaged*: reading skips it with a counted warning
+(``damaged_chunks``) and goes on with the next one. Decompression never produces more than the
+chunk declares, and no record larger than :data:`MAX_RECORD_BYTES` is read into memory.
+:meth:`RecordingReader.verify` checks every chunk; ``puppet info`` uses it.
 """
 
 from __future__ import annotations
@@ -61,7 +68,7 @@ from mcap.records import (
     Schema,
     Statistics,
 )
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType
 from mcap.writer import Writer as _McapWriter
 
@@ -89,6 +96,12 @@ _FOOTER_RECORD = _RECORD_HEADER.size + _FOOTER_BODY
 _MESSAGE_OVERHEAD = 31
 _U32 = 0xFFFFFFFF
 _U64 = 0xFFFFFFFFFFFFFFFF
+
+# -- reader limits (decompression and size bombs) ------------------------------------------------
+#: Largest uncompressed chunk the reader decompresses (the writer cuts at 256 KiB by default).
+MAX_CHUNK_UNCOMPRESSED_BYTES = 64 << 20
+#: Largest single record (a chunk as stored, a lone message, a schema...) read into memory.
+MAX_RECORD_BYTES = MAX_CHUNK_UNCOMPRESSED_BYTES + (1 << 20)
 
 
 class RecordingError(Exception):
@@ -140,6 +153,12 @@ class RecordingInfo:
     message_count: int
     topics: list[TopicInfo] = field(default_factory=list)
     truncated: bool = False
+    #: Chunks that failed their CRC, decompression or a size limit (see ``verify``).
+    damaged_chunks: int = 0
+    #: Chunks checked (0: not verified; counts then come from the indexes only).
+    chunks_checked: int = 0
+    #: One line per damaged chunk (where and why), at most 10.
+    damage: list[str] = field(default_factory=list)
 
 
 def frame_kind(frame_type: type[f.Frame]) -> str:
@@ -500,6 +519,10 @@ class _Damaged(Exception):
     """Internal: a record could not be parsed (the file ends or is damaged here)."""
 
 
+class _ChunkDamaged(Exception):
+    """Internal: one chunk (or lone message) is unreadable; the records around it are fine."""
+
+
 R = TypeVar("R")
 
 
@@ -522,6 +545,9 @@ class RecordingReader:
         self._channels: dict[int, Channel] = {}
         self._summary: _Summary | None = None
         self._scan_result: _Scan | None = None
+        #: Damaged chunks found so far: file offset -> what is wrong (see ``verify``).
+        self.damaged: dict[int, str] = {}
+        self._scanned_chunks = 0
         self._file = self._open()
         try:
             self._size = os.fstat(self._file.fileno()).st_size
@@ -587,7 +613,12 @@ class RecordingReader:
             while i < len(selected) and (not heap or selected[i].start_ns <= heap[0][0]):
                 ref = selected[i]
                 i += 1
-                for index, msg in enumerate(self._load(ref)):
+                try:
+                    loaded = self._load(ref)
+                except _ChunkDamaged as exc:
+                    self._note_damage(ref.offset, str(exc))
+                    continue
+                for index, msg in enumerate(loaded):
                     if wanted is not None and msg.channel_id not in wanted:
                         continue
                     if start_ns is not None and msg.log_time < start_ns:
@@ -639,8 +670,44 @@ class RecordingReader:
                 ) from exc
             yield m.topic, m.log_time_ns, frame  # type: ignore[misc]
 
-    def info(self) -> RecordingInfo:
-        """Counts, times and rates per topic (from the indexes, or a scan when truncated)."""
+    @property
+    def damaged_chunks(self) -> int:
+        """Damaged chunks found so far (by reading, scanning or :meth:`verify`)."""
+        return len(self.damaged)
+
+    def verify(self) -> int:
+        """Read every chunk and check its CRC and size; returns the number of chunks checked.
+
+        Damaged chunks land in :attr:`damaged` (nothing raises for them).
+        """
+        refs = self._data_refs()
+        if self._summary is None:
+            return self._scanned_chunks  # the scan has read (and checked) every chunk
+        for ref in refs:
+            if ref.offset in self.damaged:
+                continue
+            try:
+                self._load(ref)
+            except _ChunkDamaged as exc:
+                self.damaged[ref.offset] = str(exc)
+        return len(refs)
+
+    def _note_damage(self, offset: int, what: str) -> None:
+        first = offset not in self.damaged
+        self.damaged[offset] = what
+        if first:
+            log.warning(
+                "%s: skipping damaged chunk at byte %d (%s); %d damaged chunk(s) so far",
+                self.path, offset, what, len(self.damaged),
+            )
+
+    def info(self, verify: bool = False) -> RecordingInfo:
+        """Counts, times and rates per topic (from the indexes, or a scan when truncated).
+
+        ``verify``: also read every chunk and check its CRC (:meth:`verify`), so that damage is
+        reported in ``damaged_chunks``; without it only damage already met is.
+        """
+        checked = self.verify() if verify else 0
         stats = self._stats()
         by_topic: dict[str, list[int]] = {}
         kinds: dict[str, str] = {}
@@ -674,6 +741,9 @@ class RecordingReader:
             message_count=sum(t.count for t in topics),
             topics=topics,
             truncated=self.truncated,
+            damaged_chunks=len(self.damaged),
+            chunks_checked=checked,
+            damage=[f"byte {o}: {w}" for o, w in sorted(self.damaged.items())[:10]],
         )
 
     # -- opening
@@ -854,25 +924,28 @@ class RecordingReader:
         return self._read_at(offset + _RECORD_HEADER.size, length)
 
     def _load(self, ref: _DataRef) -> list[Message]:
-        """Messages of one chunk (or one lone Message record), in file order."""
+        """Messages of one chunk (or one lone Message record), in file order.
+
+        Raises :class:`_ChunkDamaged` (never anything else for bad bytes) when it is unreadable.
+        """
         head = self._read_at(ref.offset, _RECORD_HEADER.size)
         opcode = head[0] if head else -1
+        if len(head) == _RECORD_HEADER.size:
+            length = _RECORD_HEADER.unpack(head)[1]
+            if length > MAX_RECORD_BYTES:
+                raise _ChunkDamaged(_over_limit("record", length, "MAX_RECORD_BYTES", MAX_RECORD_BYTES))
         if opcode == Opcode.MESSAGE:
             body = self._record_at(ref.offset, Opcode.MESSAGE)
             if body is None:
-                raise self._damaged(ref.offset, "incomplete message record")
+                raise _ChunkDamaged("incomplete message record")
             try:
                 return [_parse_message(body)]
             except _Damaged as exc:
-                raise self._damaged(ref.offset, str(exc)) from exc
+                raise _ChunkDamaged(str(exc)) from exc
         body = self._record_at(ref.offset, Opcode.CHUNK)
         if body is None:
-            raise self._damaged(ref.offset, "no complete chunk record there")
-        try:
-            records = breakup_chunk(_parse(Chunk, body), validate_crc=True)
-        except Exception as exc:  # decompression, CRC and parse errors alike
-            raise self._damaged(ref.offset, f"{type(exc).__name__}: {exc}") from exc
-        return [r for r in records if isinstance(r, Message)]
+            raise _ChunkDamaged("no complete chunk record there")
+        return [r for r in _chunk_records(body) if isinstance(r, Message)]
 
     def _damaged(self, offset: int, what: str) -> RecordingError:
         return RecordingError(
@@ -907,12 +980,21 @@ class RecordingReader:
                     continue
             # No (usable) message index: count from the chunk itself.
             ref = _DataRef(ci.chunk_start_offset, 0, 0, None)
-            for msg in self._load(ref):
+            try:
+                loaded = self._load(ref)
+            except _ChunkDamaged as exc:
+                self.damaged[ref.offset] = str(exc)
+                continue
+            for msg in loaded:
                 _account(stats, msg.channel_id, msg.log_time)
         return stats
 
     def _scan(self) -> _Scan:
-        """Read every record sequentially; stop at the first incomplete or damaged one."""
+        """Read every record sequentially; stop at the first incomplete or damaged one.
+
+        A complete chunk record whose contents are damaged (CRC, decompression, size limit) is
+        skipped and noted in :attr:`damaged`; the scan goes on after it.
+        """
         if self._scan_result is not None:
             return self._scan_result
         refs: list[_DataRef] = []
@@ -922,10 +1004,23 @@ class RecordingReader:
         for offset, opcode, length in walker:
             if opcode not in (Opcode.CHUNK, Opcode.MESSAGE, Opcode.SCHEMA, Opcode.CHANNEL):
                 continue  # indexes, metadata, attachments...: skipped without reading them
+            if opcode == Opcode.CHUNK:
+                self._scanned_chunks += 1
+            if length > MAX_RECORD_BYTES:
+                what = _over_limit("record", length, "MAX_RECORD_BYTES", MAX_RECORD_BYTES)
+                if opcode == Opcode.CHUNK:
+                    self.damaged[offset] = what
+                    continue
+                damaged = True
+                break
             body = self._read_at(offset + _RECORD_HEADER.size, length)
             try:
                 if opcode == Opcode.CHUNK:
-                    records = breakup_chunk(_parse(Chunk, body), validate_crc=True)
+                    try:
+                        records = _chunk_records(body)
+                    except _ChunkDamaged as exc:
+                        self.damaged[offset] = str(exc)
+                        continue
                 elif opcode == Opcode.MESSAGE:
                     records = [_parse_message(body)]
                 elif opcode == Opcode.SCHEMA:
@@ -1003,6 +1098,86 @@ def _parse(cls: type[R], body: bytes) -> R:
         raise _Damaged(f"bad {cls.__name__} record: {type(exc).__name__}: {exc}") from exc
 
 
+def _over_limit(what: str, size: int, name: str, limit: int) -> str:
+    return (
+        f"{what} of {_human_size(size)} ({size} bytes) is over the reader's limit "
+        f"{name} = {_human_size(limit)}; a recorder never writes one this large (corrupt or "
+        "hostile file)"
+    )
+
+
+def _decompress(chunk: Chunk) -> bytes:
+    """The chunk's records, decompressed without ever producing more than it declares."""
+    declared = chunk.uncompressed_size
+    if declared > MAX_CHUNK_UNCOMPRESSED_BYTES:
+        raise _ChunkDamaged(
+            _over_limit("chunk declaring", declared, "MAX_CHUNK_UNCOMPRESSED_BYTES", MAX_CHUNK_UNCOMPRESSED_BYTES)
+        )
+    if chunk.compression == "":
+        data = bytes(chunk.data)
+    elif chunk.compression == "zstd":
+        import zstandard
+
+        out = bytearray()
+        try:
+            with zstandard.ZstdDecompressor().stream_reader(chunk.data, read_across_frames=True) as r:
+                while len(out) <= declared:
+                    block = r.read(min(1 << 20, declared + 1 - len(out)))
+                    if not block:
+                        break
+                    out += block
+        except zstandard.ZstdError as exc:
+            raise _ChunkDamaged(f"zstd decompression failed: {exc}") from exc
+        data = bytes(out)
+    elif chunk.compression == "lz4":
+        try:
+            import lz4.frame
+        except ImportError as exc:
+            raise _ChunkDamaged("lz4-compressed chunk and the lz4 package is not installed") from exc
+        try:
+            data = lz4.frame.LZ4FrameDecompressor().decompress(chunk.data, max_length=declared + 1)
+        except RuntimeError as exc:
+            raise _ChunkDamaged(f"lz4 decompression failed: {exc}") from exc
+    else:
+        raise _ChunkDamaged(f"unknown chunk compression {chunk.compression!r}")
+    if len(data) != declared:
+        more = "more" if len(data) > declared else f"{len(data)} bytes,"
+        raise _ChunkDamaged(f"chunk decompresses to {more} not the {declared} bytes it declares")
+    return data
+
+
+def _chunk_records(body: bytes) -> list[Schema | Channel | Message]:
+    """Schema, Channel and Message records of a Chunk record body, CRC checked."""
+    try:
+        chunk = _parse(Chunk, body)
+    except _Damaged as exc:
+        raise _ChunkDamaged(str(exc)) from exc
+    data = _decompress(chunk)
+    if chunk.uncompressed_crc != 0:
+        crc = zlib.crc32(data)
+        if crc != chunk.uncompressed_crc:
+            raise _ChunkDamaged(f"CRC mismatch: the chunk says {chunk.uncompressed_crc:#010x}, its data {crc:#010x}")
+    records: list[Schema | Channel | Message] = []
+    stream = ReadDataStream(io.BytesIO(data))
+    try:
+        while stream.count < len(data):
+            opcode = stream.read1()
+            length = stream.read8()
+            if stream.count + length > len(data):
+                raise ValueError(f"record of {length} bytes runs past the chunk's end")
+            if opcode == Opcode.CHANNEL:
+                records.append(Channel.read(stream))
+            elif opcode == Opcode.MESSAGE:
+                records.append(Message.read(stream, length))
+            elif opcode == Opcode.SCHEMA:
+                records.append(Schema.read(stream))
+            else:
+                stream.read(length)
+    except Exception as exc:  # EndOfFile, struct.error, UnicodeDecodeError...
+        raise _ChunkDamaged(f"bad record inside the chunk: {type(exc).__name__}: {exc}") from exc
+    return records
+
+
 def _parse_message(body: bytes) -> Message:
     try:
         return Message.read(ReadDataStream(io.BytesIO(body)), len(body))
@@ -1074,13 +1249,20 @@ def _short(value: str, width: int = 60) -> str:
 
 def format_info(info: RecordingInfo) -> str:
     """Human-readable summary of a recording, in the manner of ``ros2 bag info``."""
+    if info.damaged_chunks:
+        of = f" of {info.chunks_checked}" if info.chunks_checked else ""
+        state = (
+            f"damaged: {info.damaged_chunks}{of} chunks unreadable (CRC, decompression or size "
+            "limit); replay skips them" + (", and truncated" if info.truncated else "")
+        )
+    elif info.truncated:
+        state = "truncated (recovered up to the last complete chunk)"
+    else:
+        state = "complete" + (f" ({info.chunks_checked} chunks verified)" if info.chunks_checked else "")
     rows = [
         ("File", str(info.path)),
         ("Size", f"{_human_size(info.size_bytes)} ({info.size_bytes} bytes)"),
-        (
-            "State",
-            "truncated (recovered up to the last complete chunk)" if info.truncated else "complete",
-        ),
+        ("State", state),
         ("Protocol version", str(info.protocol_version)),
         ("Package version", info.metadata.get("package_version", "unknown")),
         ("Created", info.metadata.get("created", "unknown")),
@@ -1108,10 +1290,17 @@ def format_info(info: RecordingInfo) -> str:
     lines.extend(fmt(r) for r in table)
     if not table:
         lines.append("  (no messages)")
+    if info.damage:
+        lines.append("Damage:")
+        lines.extend(f"  {d}" for d in info.damage)
+        if info.damaged_chunks > len(info.damage):
+            lines.append(f"  ... and {info.damaged_chunks - len(info.damage)} more")
     return "\n".join(lines)
 
 
 __all__ = [
+    "MAX_CHUNK_UNCOMPRESSED_BYTES",
+    "MAX_RECORD_BYTES",
     "MESSAGE_ENCODING",
     "METADATA_NAME",
     "SCHEMA_PREFIX",

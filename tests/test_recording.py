@@ -369,7 +369,7 @@ def test_zero_filled_tail_after_power_loss_is_recovered(tmp_path: Path) -> None:
     assert got == read_all(path)[: sum(c for _, c in chunks[:4])]
 
 
-def test_damaged_chunk_ends_recovery_at_the_chunk_before(tmp_path: Path) -> None:
+def test_damaged_chunk_is_skipped_and_recovery_goes_on(tmp_path: Path) -> None:
     path = tmp_path / "d.mcap"
     with RecordingWriter(path, chunk_size=2000) as writer:
         for topic, fr in session_frames():
@@ -385,7 +385,10 @@ def test_damaged_chunk_ends_recovery_at_the_chunk_before(tmp_path: Path) -> None
     with RecordingReader(damaged) as reader:
         got = list(reader.messages())
         assert reader.truncated
-    assert got == read_all(path)[: chunks[0][1] + chunks[1][1]]
+        assert reader.damaged_chunks == 1  # the third chunk: skipped, counted, not the end
+    everything = read_all(path)
+    before = chunks[0][1] + chunks[1][1]
+    assert got == everything[:before] + everything[before + chunks[2][1] : sum(c for _, c in chunks[:6])]
 
 
 def test_messages_reach_the_disk_within_the_flush_interval(tmp_path: Path) -> None:

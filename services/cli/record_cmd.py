@@ -7,30 +7,41 @@ import sys
 from pathlib import Path
 
 from protocol.recording import RecordingError, RecordingReader, format_info
-from services.cli.stack import NoStack, find_stack, tool_name
+from services.cli.stack import NoStack, UnsafeStack, create_run_dir, find_stack, tool_name
 from services.runtime.config import NodeSpec
 from services.runtime.node import run_node
-from services.runtime.paths import run_dir
 
 
 def _run_dir(run: str | None, create: bool) -> Path:
     try:
         return find_stack(run)
+    except UnsafeStack:
+        raise
     except NoStack:
         if not create:
             raise
-        d = run_dir(run or "default")
-        d.mkdir(parents=True, exist_ok=True)
-        return d
+        return create_run_dir(run or "default")
+
+
+#: ``puppet info`` exit code for a recording with damaged chunks (it still prints the summary).
+EXIT_DAMAGED = 1
 
 
 def cmd_info(args: argparse.Namespace) -> int:
     try:
         with RecordingReader(args.file) as reader:
-            print(format_info(reader.info()))
+            info = reader.info(verify=True)  # reads every chunk: CRCs, decompression, sizes
+            print(format_info(info))
     except RecordingError as exc:
         print(f"puppet info: error: {exc}", file=sys.stderr)
         return 2
+    if info.damaged_chunks:
+        print(
+            f"puppet info: {args.file}: damaged: {info.damaged_chunks} chunks unreadable "
+            "(replay skips them; copy the file again or re-record)",
+            file=sys.stderr,
+        )
+        return EXIT_DAMAGED
     return 0
 
 

@@ -11,6 +11,10 @@ Restamping: by default a real-time replay acts as a live capture, so downstream 
 meaningful: each frame's ``t_ns`` and ``src_t_ns`` are shifted by the same amount, so that
 ``t_ns`` becomes the publish time, and sequence numbers continue across loops. ``max`` mode (or
 ``restamp = false``) publishes the recorded bytes unchanged, byte for byte.
+
+Bad input never stops the replay: a message that does not decode as its topic's frame type, or
+fails validation (a NaN, a wrong length), is skipped and counted (``invalid``), and damaged
+chunks are skipped by the reader (``damaged_chunks``), each with a rate-limited warning.
 """
 
 from __future__ import annotations
@@ -22,8 +26,9 @@ from typing import Any
 import msgspec
 
 from protocol import codec
+from protocol import frames as f
 from protocol.recording import RecordedMessage, RecordingReader
-from protocol.topics import is_known, split_namespace
+from protocol.topics import UnknownTopic, is_known, spec, split_namespace
 from services.runtime.node import Declaration, Node, Output
 
 log = logging.getLogger("services.replay")
@@ -75,6 +80,7 @@ class ReplayNode(Node):
         self._seq_max: dict[str, int] = {}
         self.loops = 0
         self.published = 0
+        self.invalid = 0  # recorded messages skipped because they do not decode or validate
 
     @classmethod
     def declare(cls, config: Any) -> Declaration:
@@ -107,10 +113,26 @@ class ReplayNode(Node):
             return 0  # always due
         return self._due(self._pending)
 
-    def _output(self, msg: RecordedMessage, now_ns: int) -> Output:
+    def _decode(self, msg: RecordedMessage) -> f.Frame | None:
+        """The message's frame, validated as its topic's type; None (counted) if it is bad."""
+        try:
+            frame_type = spec(msg.topic).frame
+            return codec.decode_strict(msg.payload, frame_type)
+        except (msgspec.DecodeError, msgspec.ValidationError, f.FrameError, UnknownTopic, ValueError) as exc:
+            self.invalid += 1
+            if self.invalid in (1, 10, 100) or self.invalid % 1000 == 0:
+                log.warning(
+                    "%s: skipping an invalid message on %s at log time %d (%s); %d skipped so far",
+                    self.reader.path, msg.topic, msg.log_time_ns, exc, self.invalid,
+                )
+            return None
+
+    def _output(self, msg: RecordedMessage, now_ns: int) -> Output | None:
+        frame = self._decode(msg)
+        if frame is None:
+            return None
         if not self.restamp:
             return (msg.topic, msg.payload)
-        frame = codec.decode_strict(msg.payload)
         shift = now_ns - frame.t_ns
         frame.t_ns = now_ns
         # A frame without a source time (a synthetic take starting at 0) counts as captured now.
@@ -123,10 +145,14 @@ class ReplayNode(Node):
     def on_tick(self, now_ns: int) -> list[Output]:
         out: list[Output] = []
         limit = self.config.batch if self.config.max else 10_000
-        while self._pending is not None and len(out) < limit:
+        taken = 0  # messages taken this turn, invalid ones included (bounds the turn's work)
+        while self._pending is not None and taken < limit:
             if not self.config.max and self._due(self._pending) > now_ns:
                 break
-            out.append(self._output(self._pending, now_ns))
+            taken += 1
+            o = self._output(self._pending, now_ns)
+            if o is not None:
+                out.append(o)
             assert self._iter is not None
             self._pending = next(self._iter, None)
         self.published += len(out)
