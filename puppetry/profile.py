@@ -14,6 +14,9 @@ File format (versioned, no pickle): a zip archive with
 
 Loading checks the format version, every array's digest (a corrupted or tampered file is
 refused), shapes against each other and finiteness; errors name the file and what is wrong.
+Sizes are bounded before anything is allocated (the limits below): the header's and every
+array's declared size in the zip directory, the actual bytes while reading (a member that
+inflates past its declared size is refused), and members or arrays the profile does not use.
 """
 
 from __future__ import annotations
@@ -33,7 +36,18 @@ from numpy.typing import NDArray
 
 FORMAT = "creature-puppetry-profile"
 PROFILE_VERSION = 1
-_MAX_ARRAY_BYTES = 256 * 1024 * 1024
+
+# -- loader limits (size bombs) ------------------------------------------------------------------
+#: Largest ``profile.json`` read (a real one is well under 1 MiB).
+MAX_HEADER_BYTES = 16 * 1024 * 1024
+#: Largest single ``.npy`` member.
+MAX_ARRAY_BYTES = 256 * 1024 * 1024
+#: Largest sum of every member's uncompressed size.
+MAX_PROFILE_BYTES = 1024 * 1024 * 1024
+#: Most members in the archive.
+MAX_MEMBERS = 4096
+#: Largest magnitude of a DOF limit (radians or metres): beyond it the limits are no limits.
+MAX_DOF_LIMIT = 1.0e4
 
 FloatArray = NDArray[np.float64]
 
@@ -110,10 +124,19 @@ class Profile:
                 raise ProfileError(f"{where}: {msg}")
 
         need(n > 0, "no DOFs")
+        need(len(self.cycles) > 0, "no cycles (the classifier and the blend need at least one cyclic motion)")
         for name in ("dof_lower", "dof_upper", "dof_rest", "b"):
             arr = getattr(self, name)
             need(arr.shape == (n,), f"{name} has shape {arr.shape}, expected ({n},)")
         need(bool(np.all(self.dof_lower <= self.dof_upper)), "a DOF's lower limit exceeds its upper")
+        with np.errstate(invalid="ignore"):
+            wide = [self.dof_names[i] for i in range(n)
+                    if not (abs(self.dof_lower[i]) <= MAX_DOF_LIMIT and abs(self.dof_upper[i]) <= MAX_DOF_LIMIT)]
+            need(not wide, f"DOF limits of {', '.join(wide[:5])} lie beyond ±{MAX_DOF_LIMIT:g} "
+                 "(MAX_DOF_LIMIT, radians or metres): not limits a puppet can use")
+            outside = [f"{self.dof_names[i]} rest {self.dof_rest[i]:g} not in [{self.dof_lower[i]:g}, {self.dof_upper[i]:g}]"
+                       for i in range(n) if not self.dof_lower[i] <= self.dof_rest[i] <= self.dof_upper[i]]
+        need(not outside, f"the rest pose lies outside the DOF range: {'; '.join(outside[:5])}")
         # Messages and checks never index a shape before its rank is known (a 0-d array from a
         # damaged file must be refused, not raise IndexError).
         need(self.a_indptr.shape == (n + 1,), f"A's row pointers have shape {self.a_indptr.shape}, expected ({n + 1},)")
@@ -194,15 +217,42 @@ class Profile:
         return path
 
 
+def _read_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, limit: int) -> bytes:
+    """The member's bytes, never more than ``limit`` + 1 of them (whatever the zip declares)."""
+    with zf.open(info) as fh:
+        data = fh.read(limit + 1)
+    if len(data) > limit:
+        raise _TooLarge(len(data))
+    return data
+
+
+class _TooLarge(Exception):
+    """Internal: a member inflated past its limit while being read."""
+
+
+def _limit_error(where: str, what: str, size: int, name: str, limit: int, at_least: bool = False) -> ProfileError:
+    return ProfileError(
+        f"{where}: {what} is {'over ' if at_least else ''}{size} bytes, over the loader's limit "
+        f"{name} = {limit} bytes: not a profile `puppet design fit` writes (corrupt or hostile file)"
+    )
+
+
 def _read_array(zf: zipfile.ZipFile, where: str, name: str, meta: dict[str, Any]) -> np.ndarray:
+    if not isinstance(meta, dict) or not isinstance(meta.get("file"), str):
+        raise ProfileError(f"{where}: array {name} has no file entry in the header")
     try:
         info = zf.getinfo(meta["file"])
     except KeyError:
         raise ProfileError(f"{where}: array {name} is missing from the file") from None
-    if info.file_size > _MAX_ARRAY_BYTES:
-        raise ProfileError(f"{where}: array {name} is implausibly large ({info.file_size} bytes)")
+    if info.file_size > MAX_ARRAY_BYTES:
+        raise _limit_error(where, f"array {name}", info.file_size, "MAX_ARRAY_BYTES", MAX_ARRAY_BYTES)
     try:
-        data = zf.read(info)
+        data = _read_member(zf, info, min(info.file_size, MAX_ARRAY_BYTES))
+    except _TooLarge as exc:
+        raise ProfileError(
+            f"{where}: array {name} inflates past its declared {info.file_size} bytes "
+            f"(read {exc.args[0]}): the file is corrupt"
+        ) from None
     except (zipfile.BadZipFile, zlib.error, EOFError, OSError, NotImplementedError, RuntimeError) as exc:
         # A damaged archive member (bad CRC, bad deflate stream, unsupported or encrypted entry).
         raise ProfileError(f"{where}: array {name} is unreadable, the file is corrupt ({exc})") from None
@@ -236,22 +286,32 @@ def load_profile(path: str | Path) -> Profile:
         # NotImplementedError: a damaged central directory can claim an unsupported zip version.
         raise ProfileError(f"{where}: not a profile file ({exc})") from None
     with zf:
+        members = zf.infolist()
+        if len(members) > MAX_MEMBERS:
+            raise _limit_error(where, f"the archive's member count ({len(members)})", len(members), "MAX_MEMBERS", MAX_MEMBERS)
+        total = sum(i.file_size for i in members)
+        if total > MAX_PROFILE_BYTES:
+            raise _limit_error(where, "the archive's uncompressed size", total, "MAX_PROFILE_BYTES", MAX_PROFILE_BYTES)
         try:
-            header = json.loads(zf.read("profile.json"))
+            hinfo = zf.getinfo("profile.json")
         except KeyError:
             raise ProfileError(f"{where}: not a profile file (no profile.json inside)") from None
+        if hinfo.file_size > MAX_HEADER_BYTES:
+            raise _limit_error(where, "profile.json", hinfo.file_size, "MAX_HEADER_BYTES", MAX_HEADER_BYTES)
+        try:
+            header = json.loads(_read_member(zf, hinfo, min(hinfo.file_size, MAX_HEADER_BYTES)))
+        except _TooLarge as exc:
+            raise _limit_error(where, "profile.json", exc.args[0], "its declared size", hinfo.file_size, at_least=True) from None
         except (ValueError, zipfile.BadZipFile, zlib.error, EOFError, OSError, NotImplementedError, RuntimeError) as exc:
             raise ProfileError(f"{where}: profile header unreadable ({exc})") from None
         if not isinstance(header, dict) or header.get("format") != FORMAT:
             raise ProfileError(f"{where}: not a creature-puppetry profile")
-        version = header.get("version")
-        if not isinstance(version, int) or version > PROFILE_VERSION:
-            raise ProfileError(
-                f"{where}: profile format version {version} is newer than this build reads "
-                f"({PROFILE_VERSION}): upgrade creature-puppetry"
-            )
+        version = _check_version(where, header.get("version"))
         try:
             index = header["arrays"]
+            if not isinstance(index, dict):
+                raise TypeError(f"arrays must be a table, got {type(index).__name__}")
+            _check_members(zf, where, header, index)
             arr = {name: _read_array(zf, where, name, meta) for name, meta in index.items()}
             classifier: dict[str, Any] = dict(header["classifier"])
             for key in header["classifier_arrays"]:
@@ -294,6 +354,48 @@ def load_profile(path: str | Path) -> Profile:
     profile.validate(where)
     _check_usable(profile, where)
     return profile
+
+
+def _check_version(where: str, version: Any) -> int:
+    """The header's format version, if this build reads it (generic: :data:`PROFILE_VERSION`)."""
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise ProfileError(
+            f"{where}: profile format version must be an integer, got {type(version).__name__} "
+            f"{version!r}: the header is damaged or was not written by `puppet design fit`"
+        )
+    if version < 1:
+        raise ProfileError(f"{where}: profile format version {version} is not a valid version (versions start at 1)")
+    if version > PROFILE_VERSION:
+        raise ProfileError(
+            f"{where}: profile format version {version} is newer than this build reads "
+            f"({PROFILE_VERSION}): upgrade creature-puppetry"
+        )
+    return version
+
+
+def _check_members(zf: zipfile.ZipFile, where: str, header: dict[str, Any], index: dict[str, Any]) -> None:
+    """Refuse arrays the profile does not use and members no array names, before reading any."""
+    cycles = header.get("cycles")
+    classifier_arrays = header.get("classifier_arrays")
+    if not isinstance(cycles, list) or not isinstance(classifier_arrays, list):
+        raise TypeError("cycles and classifier_arrays must be lists")
+    used = {"dof_lower", "dof_upper", "dof_rest", "a_data", "a_indices", "a_indptr", "b", "rest_pose"}
+    for i in range(len(cycles)):
+        used |= {f"cycle{i}.mask", f"cycle{i}.human_features", f"cycle{i}.creature_values"}
+    used |= {f"classifier.{k}" for k in classifier_arrays}
+    unused = sorted(set(index) - used)
+    if unused:
+        raise ProfileError(
+            f"{where}: the header lists {len(unused)} arrays the profile does not use "
+            f"({', '.join(unused[:5])}{', ...' if len(unused) > 5 else ''}): refused unread"
+        )
+    files = {"profile.json"} | {m.get("file") for m in index.values() if isinstance(m, dict)}
+    extra = [i.filename for i in zf.infolist() if i.filename not in files and not i.is_dir()]
+    if extra:
+        raise ProfileError(
+            f"{where}: the archive holds {len(extra)} members no array uses "
+            f"({', '.join(extra[:5])}{', ...' if len(extra) > 5 else ''}): refused unread"
+        )
 
 
 def _check_usable(profile: Profile, where: str) -> None:

@@ -20,7 +20,7 @@ from protocol import frames as f
 from protocol.recording import write_frames
 from puppetry.creatures import load_creature
 from puppetry.human import JOINTS
-from puppetry.profile import Profile
+from puppetry.profile import CycleProfile, Profile
 from puppetry.rig.gltf import fit_dof_values, load_gltf
 from puppetry.rig.model import Creature
 from puppetry.synth import takes
@@ -352,7 +352,11 @@ def _profile(c: Creature, names: list[str]) -> Profile:
         a_indptr=np.zeros(n + 1, dtype=np.int64),
         b=np.zeros(n),
         classifier=base.classifier,
-        cycles=[cy for cy in base.cycles if cy.mask.shape == (n,)],
+        # The stored cycles re-ordered to these DOFs (a profile needs at least one cycle).
+        cycles=[
+            CycleProfile(cy.name, cy.mask[idx], cy.human_features, cy.creature_values[:, idx], cy.fps)
+            for cy in base.cycles
+        ],
         rest_pose=base.rest_pose,
     )
 
