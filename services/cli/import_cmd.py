@@ -1,7 +1,13 @@
-"""``puppet import``: turn a motion file (BVH, skeleton CSV, Kinect CSV) into a recording.
+"""``puppet import``: turn a motion file (BVH, skeleton CSV, Kinect CSV, AMC) into a recording.
 
-``puppet import FILE -o RECORDING.mcap [--rate HZ] [--format bvh|csv|kinect-csv]
-[--map FILE.toml|cmu|rigify|mixamo] [--mirror-x] [--distance M] [--performer N]``
+``puppet import FILE -o RECORDING.mcap [--rate HZ] [--format bvh|csv|kinect-csv|amc]
+[--map FILE.toml|cmu|rigify|mixamo|acclaim] [--mirror-x] [--distance M] [--performer N]
+[--asf SKELETON.asf] [--fps HZ]``
+
+An ``.amc`` file (Acclaim motion: HDM05, CMU) needs its skeleton: ``--asf``, or else the
+``.asf`` found beside it (:func:`puppetry.importers.asf_amc.find_asf`: the same folder or
+``../asf/``, the one whose name prefixes the AMC's, or the only one there). AMC files carry no
+frame rate: ``--fps`` gives it (default 120 Hz, the rate of HDM05 and CMU).
 
 The frames go on ``capture.skeleton`` as a live capture service would publish them, with the
 source details (file, format, joint map, units, rates) in the recording metadata. Prints one
@@ -13,7 +19,10 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from puppetry.performance import Performance
 
 TOPIC = "capture.skeleton"
 #: Exit code for a bad input file or bad arguments (argparse uses 2 as well).
@@ -24,11 +33,12 @@ def register(subparsers: Any) -> None:
     """Add the ``import`` subcommand to a ``puppet`` subparsers object."""
     p = subparsers.add_parser(
         "import",
-        help="convert a BVH or skeleton CSV file into a recording",
-        description="Convert a motion file (BVH, skeleton CSV in OpenNI convention, or Kinect "
-        "SDK v1 CSV) into a recording of Skeleton frames on capture.skeleton.",
+        help="convert a BVH, skeleton CSV or ASF/AMC file into a recording",
+        description="Convert a motion file (BVH, skeleton CSV in OpenNI convention, Kinect "
+        "SDK v1 CSV, or Acclaim AMC with its ASF skeleton) into a recording of Skeleton frames "
+        "on capture.skeleton.",
     )
-    p.add_argument("file", metavar="FILE", help="input .bvh or .csv file")
+    p.add_argument("file", metavar="FILE", help="input .bvh, .csv or .amc file")
     p.add_argument(
         "-o", "--output", required=True, metavar="RECORDING.mcap", help="recording to write"
     )
@@ -41,7 +51,7 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument(
         "--format",
-        choices=("bvh", "csv", "kinect-csv"),
+        choices=("bvh", "csv", "kinect-csv", "amc"),
         default=None,
         help="input format (default: from the extension and header)",
     )
@@ -49,8 +59,8 @@ def register(subparsers: Any) -> None:
         "--map",
         dest="joint_map",
         default=None,
-        metavar="FILE.toml|cmu|rigify|mixamo",
-        help="BVH joint map (default: the built-in map that fits)",
+        metavar="FILE.toml|cmu|rigify|mixamo|acclaim",
+        help="BVH or AMC joint map (default: the built-in map that fits; acclaim for AMC)",
     )
     p.add_argument(
         "--mirror-x",
@@ -67,6 +77,19 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument(
         "--performer", type=int, default=0, metavar="N", help="performer index 0..255 (default 0)"
+    )
+    p.add_argument(
+        "--asf",
+        default=None,
+        metavar="SKELETON.asf",
+        help="AMC: the skeleton (default: the .asf beside the file or in ../asf/)",
+    )
+    p.add_argument(
+        "--fps",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="AMC: the capture rate, which AMC files do not record (default 120, as HDM05/CMU)",
     )
     p.set_defaults(func=run)
 
@@ -90,16 +113,24 @@ def run(args: argparse.Namespace) -> int:
         return _error(f"--rate must be positive, got {args.rate:g}")
     if not 0 <= args.performer <= 255:
         return _error(f"--performer must lie in 0..255, got {args.performer}")
+    is_amc = args.format == "amc" or (args.format is None and src.suffix.lower() == ".amc")
+    if not is_amc and (args.asf is not None or args.fps is not None):
+        return _error("--asf and --fps apply to .amc files")
+    if args.fps is not None and not args.fps > 0:
+        return _error(f"--fps must be positive, got {args.fps:g}")
     try:
-        perf = load_performance(
-            src,
-            format=args.format,
-            joint_map=args.joint_map,
-            mirror_x=args.mirror_x,
-            rate=args.rate,
-            distance=args.distance,
-            performer=args.performer,
-        )
+        if is_amc:
+            perf = _load_amc(args, src)
+        else:
+            perf = load_performance(
+                src,
+                format=args.format,
+                joint_map=args.joint_map,
+                mirror_x=args.mirror_x,
+                rate=args.rate,
+                distance=args.distance,
+                performer=args.performer,
+            )
     except (PerformanceImportError, ValueError) as e:
         return _error(str(e))
     if len(perf) == 0:
@@ -122,3 +153,23 @@ def run(args: argparse.Namespace) -> int:
         f"from {src.name} ({perf.info.get('format', '?')}) -> {out}"
     )
     return 0
+
+
+def _load_amc(args: argparse.Namespace, src: Path) -> Performance:
+    """An AMC file (with its ASF skeleton) as a Performance, resampled like the other formats."""
+    from puppetry.importers.asf_amc import DEFAULT_FPS, load_amc
+
+    if args.mirror_x:
+        raise ValueError("--mirror-x applies to CSV files, not AMC")
+    perf = load_amc(
+        src,
+        args.asf,
+        DEFAULT_FPS if args.fps is None else args.fps,
+        joint_map=args.joint_map,
+        distance=args.distance,
+        performer=args.performer,
+    )
+    if args.rate is not None:
+        perf = perf.resample(args.rate)
+        perf.info["resampled_hz"] = f"{args.rate:g}"
+    return perf
