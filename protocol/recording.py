@@ -478,12 +478,21 @@ def write_frames(
 ) -> int:
     """Write ``(topic, frame)`` pairs to a new recording (log time = ``frame.t_ns``).
 
-    Returns the number of messages written.
+    Returns the number of messages written. The file appears complete or not at all: it is
+    written under a temporary name beside ``path`` and renamed once closed; on any error the
+    temporary file is removed and ``path`` is left as it was.
     """
-    with RecordingWriter(path, metadata) as writer:
-        for topic, frame in frames:
-            writer.write_frame(topic, frame)
-        return writer.messages_written
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with RecordingWriter(tmp, metadata) as writer:
+            for topic, frame in frames:
+                writer.write_frame(topic, frame)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return writer.messages_written
 
 
 # -- reading ------------------------------------------------------------------------------------

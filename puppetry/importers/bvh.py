@@ -6,7 +6,12 @@ case-insensitive), ``End Site`` blocks, braces on their own line or not, tabs, C
 roots, and a ``MOTION`` section with ``Frames:`` and ``Frame Time:`` followed by one frame per
 line. It rejects, with file and line: a frame count that does not match the lines present, a
 motion line whose number of values differs from the hierarchy's channel count, non-numeric or
-non-finite values, and malformed hierarchy statements.
+non-finite values, and malformed hierarchy statements. A UTF-8 byte order mark is skipped.
+
+Bounds (size bombs, absurd values): the file is read line by line, never whole; lines longer
+than :data:`MAX_LINE_CHARS`, more than :data:`MAX_FRAMES` frames, :data:`MAX_JOINTS` nodes or
+joints nested deeper than :data:`MAX_DEPTH`, and a ``Frame Time`` outside
+[:data:`MIN_FRAME_TIME_S`, :data:`MAX_FRAME_TIME_S`] are refused with the limit's name.
 
 Forward kinematics (:meth:`BvhFile.global_positions`) follows the BVH convention: a joint's
 local transform is ``T(translation) @ R1 @ R2 @ R3`` with the rotations in the order the
@@ -35,7 +40,7 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -44,7 +49,21 @@ import numpy as np
 from puppetry.human import INDEX, JOINTS, NUM_JOINTS, PARENT_INDEX
 from puppetry.importers.errors import PerformanceImportError
 from puppetry.importers.joint_maps import JointMap, ResolvedMap, auto_joint_map, get_joint_map
+from puppetry.importers.limits import check_performance
 from puppetry.performance import Performance
+
+# -- limits (size bombs, absurd values) ----------------------------------------------------------
+#: Longest line read (characters): a motion line of 100 joints x 6 channels is about 8 KB.
+MAX_LINE_CHARS = 1024 * 1024
+#: Most motion frames (30 min at 120 Hz).
+MAX_FRAMES = 216_000
+#: Most hierarchy nodes (joints and end sites).
+MAX_JOINTS = 1_000
+#: Deepest joint nesting (a human skeleton is under 30 deep).
+MAX_DEPTH = 100
+#: Shortest and longest ``Frame Time`` (seconds): 10 kHz and one frame per 10 s.
+MIN_FRAME_TIME_S = 1e-4
+MAX_FRAME_TIME_S = 10.0
 
 #: Unit candidates for :func:`detect_scale`: name -> metres per file unit. ``cmu`` is the unit of
 #: the CMU motion capture database (ASF ``length 0.45``: 1 unit = 1/0.45 inch = 0.05644 m).
@@ -276,9 +295,18 @@ class _Tokens:
 
 
 def _parse_node(
-    toks: _Tokens, joints: list[BvhJoint], parent: int, kind: str, kind_line: int, ncols: int
+    toks: _Tokens, joints: list[BvhJoint], parent: int, kind: str, kind_line: int, ncols: int,
+    depth: int = 0,
 ) -> int:
     """Parse one ROOT/JOINT (its keyword already consumed) and its children; returns ncols."""
+    if depth >= MAX_DEPTH:
+        raise PerformanceImportError(
+            toks.path, kind_line, f"joints nest deeper than {MAX_DEPTH} levels (MAX_DEPTH): not a skeleton"
+        )
+    if len(joints) >= MAX_JOINTS:
+        raise PerformanceImportError(
+            toks.path, kind_line, f"more than {MAX_JOINTS} joints and end sites (MAX_JOINTS): not a skeleton"
+        )
     name = toks.rest_of_line(kind_line)
     if not name:
         raise PerformanceImportError(toks.path, kind_line, f"{kind} needs a joint name")
@@ -321,7 +349,7 @@ def _parse_node(
         if tok == "}":
             return ncols
         if low == "joint":
-            ncols = _parse_node(toks, joints, me, "JOINT", line, ncols)
+            ncols = _parse_node(toks, joints, me, "JOINT", line, ncols, depth + 1)
         elif low == "end":
             toks.expect("Site")
             end_name = f"{name}_end"
@@ -346,11 +374,39 @@ _FRAME_TIME_RE = re.compile(r"^\s*frame\s+time\s*:?\s*(\S+)\s*$", re.IGNORECASE)
 
 def parse_bvh(text: str, path: str | Path = "<input>") -> BvhFile:
     """Parse BVH text; raises :class:`PerformanceImportError` with the line on any defect."""
-    path = str(path)
-    lines = text.splitlines()
-    # The hierarchy ends at the MOTION keyword (on a line of its own).
-    motion_at = next((i for i, s in enumerate(lines) if s.strip().upper() == "MOTION"), None)
-    head = lines if motion_at is None else lines[:motion_at]
+    return _parse(iter(text.removeprefix("\ufeff").splitlines()), str(path))
+
+
+def _file_lines(fh: Iterator[str], path: str) -> Iterator[str]:
+    """Lines of an open file (newline stripped), each at most :data:`MAX_LINE_CHARS` long."""
+    readline = fh.readline  # type: ignore[attr-defined]
+    no = 0
+    while True:
+        text = readline(MAX_LINE_CHARS + 1)
+        if not text:
+            return
+        no += 1
+        if len(text) > MAX_LINE_CHARS and not text.endswith("\n"):
+            raise PerformanceImportError(
+                path, no, f"line is longer than {MAX_LINE_CHARS} characters (MAX_LINE_CHARS): not a BVH line"
+            )
+        yield text.rstrip("\r\n")
+
+
+def _parse(source: Iterator[str], path: str) -> BvhFile:
+    """Parse BVH lines (read lazily: the motion section is never held as text)."""
+    head: list[str] = []
+    motion_at: int | None = None
+    for text in source:
+        # The hierarchy ends at the MOTION keyword (on a line of its own).
+        if text.strip().upper() == "MOTION":
+            motion_at = len(head)
+            break
+        head.append(text)
+        if len(head) > 20 * MAX_JOINTS:
+            raise PerformanceImportError(
+                path, len(head), f"no MOTION within {20 * MAX_JOINTS} lines (MAX_JOINTS = {MAX_JOINTS})"
+            )
     toks = _Tokens(head, path)
     first = toks.peek()
     if first is None or first[0].upper() != "HIERARCHY":
@@ -368,24 +424,22 @@ def parse_bvh(text: str, path: str | Path = "<input>") -> BvhFile:
     if not joints:
         raise PerformanceImportError(path, len(head) or 1, "no ROOT joint in the HIERARCHY")
     if motion_at is None:
-        raise PerformanceImportError(path, len(lines) or 1, "expected a MOTION section")
+        raise PerformanceImportError(path, len(head) or 1, "expected a MOTION section")
 
     # MOTION header: "Frames: N" and "Frame Time: dt", skipping blank lines.
-    i = motion_at + 1
+    i = motion_at + 1  # lines consumed so far
 
     def header(regex: re.Pattern[str], what: str) -> tuple[str, int]:
         nonlocal i
-        while i < len(lines) and not lines[i].strip():
+        for text in source:
             i += 1
-        if i >= len(lines):
-            raise PerformanceImportError(path, len(lines), f"file ends early; expected {what}")
-        m = regex.match(lines[i])
-        if not m:
-            raise PerformanceImportError(
-                path, i + 1, f"expected {what}, found {lines[i].strip()!r}"
-            )
-        i += 1
-        return m.group(1), i
+            if not text.strip():
+                continue
+            m = regex.match(text)
+            if not m:
+                raise PerformanceImportError(path, i, f"expected {what}, found {text.strip()!r}")
+            return m.group(1), i
+        raise PerformanceImportError(path, i, f"file ends early; expected {what}")
 
     frames_tok, frames_line = header(_FRAMES_RE, "'Frames: <count>'")
     try:
@@ -396,6 +450,10 @@ def parse_bvh(text: str, path: str | Path = "<input>") -> BvhFile:
         ) from None
     if declared < 0:
         raise PerformanceImportError(path, frames_line, f"negative frame count {declared}")
+    if declared > MAX_FRAMES:
+        raise PerformanceImportError(
+            path, frames_line, f"{declared} frames declared, more than {MAX_FRAMES} (MAX_FRAMES): split the take"
+        )
     ft_tok, ft_line = header(_FRAME_TIME_RE, "'Frame Time: <seconds>'")
     try:
         frame_time = float(ft_tok)
@@ -405,38 +463,44 @@ def parse_bvh(text: str, path: str | Path = "<input>") -> BvhFile:
         ) from None
     if not (math.isfinite(frame_time) and frame_time > 0):
         raise PerformanceImportError(path, ft_line, f"frame time must be positive: {ft_tok!r}")
+    if not MIN_FRAME_TIME_S <= frame_time <= MAX_FRAME_TIME_S:
+        raise PerformanceImportError(
+            path, ft_line,
+            f"frame time {ft_tok} s is outside [{MIN_FRAME_TIME_S:g}, {MAX_FRAME_TIME_S:g}] s "
+            "(MIN_FRAME_TIME_S, MAX_FRAME_TIME_S): it is seconds per frame, e.g. 0.0333333 for 30 Hz",
+        )
 
     first_motion = i + 1
-    rows: list[list[str]] = []
-    row_lines: list[int] = []
-    for k in range(i, len(lines)):
-        words = lines[k].split()
+    motion = np.empty((declared, ncols))
+    count = 0
+    for text in source:
+        i += 1
+        words = text.split()
         if not words:
             continue
-        if len(rows) == declared:
+        if count == declared:
             raise PerformanceImportError(
                 path,
-                k + 1,
+                i,
                 f"more motion lines than the {declared} frames declared at line {frames_line}",
             )
         if len(words) != ncols:
             short = "short" if len(words) < ncols else "long"
             raise PerformanceImportError(
                 path,
-                k + 1,
+                i,
                 f"motion line is {short}: expected {ncols} values (the channels of the "
                 f"hierarchy), found {len(words)}",
             )
-        rows.append(words)
-        row_lines.append(k + 1)
-    if len(rows) < declared:
+        motion[count] = _to_float_matrix([words], [i], ncols, path)[0]
+        count += 1
+    if count < declared:
         raise PerformanceImportError(
             path,
-            len(lines),
+            i,
             f"truncated: {declared} frames declared at line {frames_line}, file ends after "
-            f"{len(rows)}",
+            f"{count}",
         )
-    motion = _to_float_matrix(rows, row_lines, ncols, path)
     return BvhFile(joints, frame_time, motion, path, first_motion)
 
 
@@ -469,10 +533,10 @@ def read_bvh(path: str | Path) -> BvhFile:
     """Read and parse a BVH file (UTF-8, undecodable bytes replaced)."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8", errors="replace")
+        with p.open(encoding="utf-8-sig", errors="replace") as fh:
+            return _parse(_file_lines(fh, str(p)), str(p))
     except OSError as e:
         raise PerformanceImportError(p, None, f"cannot read: {e.strerror or e}") from None
-    return parse_bvh(text, p)
 
 
 # -- units ----------------------------------------------------------------------------------------
@@ -627,7 +691,7 @@ def bvh_to_performance(
         "bvh_frames": str(n),
         "bvh_fps": f"{bvh.fps:.6g}",
     }
-    return Performance(
+    return check_performance(Performance(
         times_s=np.arange(n, dtype=np.float64) / bvh.fps,
         positions=j15,
         conf=np.ones((n, NUM_JOINTS)),
@@ -635,7 +699,7 @@ def bvh_to_performance(
         fps=bvh.fps,
         performer=performer,
         info=info,
-    )
+    ), bvh.path)
 
 
 #: Bones shorter than this (median, metres) mean the map put two joints at one node.

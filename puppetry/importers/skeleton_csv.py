@@ -27,6 +27,12 @@ sensors see 0.5-8 m), origin at the sensor, y up, z the distance. OpenNI/NiTE pu
 sensor's right, a left-handed frame, so x is negated into the stack's convention
 (:func:`puppetry.human.from_openni`). ``mirror_x=True`` is for data whose x is already mirrored
 (the Kinect SDK's own skeleton space) and keeps x as is.
+
+Numbers are plain decimals (``-1.5``, ``2e-3``); Python-only spellings such as ``1_0`` are
+refused. The file is read line by line, never whole: a line longer than
+:data:`MAX_LINE_CHARS` or more than :data:`MAX_ROWS` rows is refused with the limit's name,
+and the result must pass :func:`puppetry.importers.limits.check_performance` (times, rate,
+positions).
 """
 
 from __future__ import annotations
@@ -35,13 +41,23 @@ import csv
 import io
 import math
 import re
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
 from puppetry.human import INDEX, JOINTS, NUM_JOINTS
 from puppetry.importers.errors import PerformanceImportError
+from puppetry.importers.limits import check_performance
 from puppetry.performance import Performance
+
+# -- limits (size bombs) -------------------------------------------------------------------------
+#: Longest line read (characters); a row of 81 numbers is about 2 KB.
+MAX_LINE_CHARS = 64 * 1024
+#: Most data rows (an hour at 100 Hz, three at 30 Hz).
+MAX_ROWS = 360_000
+#: A plain decimal number (no underscores, no hex, no nan/inf).
+_NUMBER_RE = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
 
 #: Kinect SDK v1 joint names in the SDK's order.
 KINECT_JOINTS: tuple[str, ...] = (
@@ -130,35 +146,69 @@ def _delimiter(line: str) -> str:
     return ","
 
 
-def _read_rows(path: Path) -> tuple[list[str], int, list[tuple[int, list[str]]]]:
-    """Header, its line number and the non-blank data rows with their line numbers."""
+def _lines(fh: io.TextIOBase, path: Path) -> Iterator[tuple[int, str]]:
+    """``(line number, text)`` of every line, each at most :data:`MAX_LINE_CHARS` long."""
+    no = 0
+    while True:
+        try:
+            text = fh.readline(MAX_LINE_CHARS + 1)
+        except OSError as e:
+            raise PerformanceImportError(path, no + 1, f"cannot read: {e.strerror or e}") from None
+        if not text:
+            return
+        no += 1
+        if len(text) > MAX_LINE_CHARS and not text.endswith("\n"):
+            raise PerformanceImportError(
+                path, no, f"line is longer than {MAX_LINE_CHARS} characters (MAX_LINE_CHARS): not a skeleton CSV row"
+            )
+        yield no, text
+
+
+def _cells(text: str, delimiter: str, path: Path, line: int) -> list[str]:
     try:
-        text = path.read_text(encoding="utf-8-sig", errors="replace")
+        return next(csv.reader([text], delimiter=delimiter), [])
+    except csv.Error as e:
+        raise PerformanceImportError(path, line, f"not a CSV row ({e})") from None
+
+
+def _read_rows(path: Path) -> tuple[list[str], int, str, Iterator[tuple[int, list[str]]], io.TextIOBase]:
+    """Header, its line number, the delimiter, an iterator of the non-blank data rows with their
+    line numbers, and the open file (the caller closes it)."""
+    try:
+        fh = path.open(encoding="utf-8-sig", errors="replace", newline="")
     except OSError as e:
         raise PerformanceImportError(path, None, f"cannot read: {e.strerror or e}") from None
-    first = next((s for s in text.splitlines() if s.strip()), "")
-    reader = csv.reader(io.StringIO(text), delimiter=_delimiter(first))
-    header: list[str] | None = None
-    rows: list[tuple[int, list[str]]] = []
-    header_line = 1
-    for row in reader:
-        line = reader.line_num
-        if not any(c.strip() for c in row):
-            continue
+    try:
+        lines = _lines(fh, path)  # type: ignore[arg-type]
+        header: list[str] | None = None
+        header_line, delimiter = 1, ","
+        for no, text in lines:
+            if not text.strip():
+                continue
+            delimiter = _delimiter(text)
+            header, header_line = [c.strip() for c in _cells(text, delimiter, path, no)], no
+            break
         if header is None:
-            header, header_line = [c.strip() for c in row], line
-            continue
-        rows.append((line, row))
-    if header is None:
-        raise PerformanceImportError(path, 1, "empty file; expected a header row starting with t")
-    keys = [_key(h) for h in header]
-    if "t" not in keys:
-        raise PerformanceImportError(
-            path,
-            header_line,
-            "no 't' column in the header; expected t (seconds) then <joint>_x,<joint>_y,<joint>_z",
-        )
-    return header, header_line, rows
+            raise PerformanceImportError(path, 1, "empty file; expected a header row starting with t")
+        keys = [_key(h) for h in header]
+        if "t" not in keys:
+            raise PerformanceImportError(
+                path,
+                header_line,
+                "no 't' column in the header; expected t (seconds) then <joint>_x,<joint>_y,<joint>_z",
+            )
+
+        def rows() -> Iterator[tuple[int, list[str]]]:
+            for no, text in lines:
+                if text.strip():
+                    row = _cells(text, delimiter, path, no)
+                    if any(c.strip() for c in row):
+                        yield no, row
+
+        return header, header_line, delimiter, rows(), fh  # type: ignore[return-value]
+    except BaseException:
+        fh.close()
+        raise
 
 
 def _number(cell: str, path: Path, line: int, column: str) -> float | None:
@@ -166,10 +216,7 @@ def _number(cell: str, path: Path, line: int, column: str) -> float | None:
     s = cell.strip()
     if not s:
         return None
-    try:
-        v = float(s)
-    except ValueError:
-        v = math.nan
+    v = float(s) if _NUMBER_RE.fullmatch(s) else math.nan
     if not math.isfinite(v):
         raise PerformanceImportError(
             path, line, f"column {column!r}: expected a number or an empty cell, found {s!r}"
@@ -197,7 +244,22 @@ def read_skeleton_csv(
         source: the result's ``source``; default ``csv:<file name>``.
     """
     p = Path(path)
-    header, header_line, rows = _read_rows(p)
+    header, header_line, _delim, rows, fh = _read_rows(p)
+    with fh:
+        return _read(p, header, header_line, rows, variant, mirror_x, scale, performer, source)
+
+
+def _read(
+    p: Path,
+    header: list[str],
+    header_line: int,
+    rows: Iterator[tuple[int, list[str]]],
+    variant: str,
+    mirror_x: bool,
+    scale: float | None,
+    performer: int,
+    source: str | None,
+) -> Performance:
     if variant == "auto":
         variant = sniff_variant(header)
     if variant not in ("openni", "kinect"):
@@ -225,12 +287,23 @@ def read_skeleton_csv(
         )
     t_col = [_key(h) for h in header].index("t")
     ncols = len(header)
-    n = len(rows)
-    times = np.empty(n)
-    raw_pos = np.full((n, len(names), 3), np.nan)
-    raw_conf = np.zeros((n, len(names)))
+    cap = 1024  # rows allocated; doubled as needed, up to MAX_ROWS
+    times = np.empty(cap)
+    raw_pos = np.full((cap, len(names), 3), np.nan)
+    raw_conf = np.zeros((cap, len(names)))
     name_index = {nm: i for i, nm in enumerate(names)}
+    n = 0
     for r, (line, row) in enumerate(rows):
+        if r >= MAX_ROWS:
+            raise PerformanceImportError(
+                p, line, f"more than {MAX_ROWS} data rows (MAX_ROWS): split the file"
+            )
+        if r >= cap:
+            cap = min(2 * cap, MAX_ROWS)
+            times = np.resize(times, cap)
+            raw_pos = np.concatenate([raw_pos, np.full((cap - raw_pos.shape[0], len(names), 3), np.nan)])
+            raw_conf = np.concatenate([raw_conf, np.zeros((cap - raw_conf.shape[0], len(names)))])
+        n = r + 1
         if len(row) != ncols:
             raise PerformanceImportError(
                 p, line, f"row has {len(row)} cells; expected {ncols} like the header"
@@ -272,6 +345,7 @@ def read_skeleton_csv(
             raw_conf[r, i] = c_val
     if n == 0:
         raise PerformanceImportError(p, None, "no data rows after the header")
+    times, raw_pos, raw_conf = times[:n].copy(), raw_pos[:n].copy(), raw_conf[:n].copy()
 
     # Joints with conf 0 are missing whatever their cells say.
     raw_pos[raw_conf <= 0] = np.nan
@@ -299,9 +373,10 @@ def read_skeleton_csv(
     if not mirror_x:
         pos[..., 0] = -pos[..., 0]  # OpenNI x (sensor's right) -> stack x (sensor's left)
 
-    fps = float(1.0 / np.median(np.diff(times))) if n > 1 else 30.0
+    with np.errstate(over="ignore", divide="ignore"):
+        fps = float(1.0 / np.median(np.diff(times))) if n > 1 else 30.0
     fmt = "csv" if variant == "openni" else "kinect-csv"
-    return Performance(
+    return check_performance(Performance(
         times_s=times,
         positions=pos,
         conf=conf,
@@ -314,7 +389,7 @@ def read_skeleton_csv(
             "scale_m_per_unit": f"{scale:g}",
             "mirror_x": str(bool(mirror_x)).lower(),
         },
-    )
+    ), p)
 
 
 def write_skeleton_csv(
