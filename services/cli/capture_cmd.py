@@ -25,9 +25,8 @@ from typing import Any
 from hw.sources.base import EXIT_SOURCE_UNAVAILABLE
 from protocol import frames as f
 from puppetry.human import INDEX
-from services.cli.stack import NoStack, find_stack, tool_name
+from services.cli.stack import NoStack, UnsafeStack, create_run_dir, find_stack, tool_name
 from services.runtime.config import ConfigError, NodeSpec, validate_config
-from services.runtime.paths import run_dir
 
 _FLAG_NAMES = (
     (f.SKEL_TRACKED, "TRACKED"),
@@ -140,9 +139,15 @@ def cmd_capture(args: argparse.Namespace) -> int:
 
     try:
         d = find_stack(args.run)
+    except UnsafeStack as exc:
+        print(f"puppet capture: error: {exc}", file=sys.stderr)
+        return 2
     except NoStack:
-        d = run_dir(args.run or "default")
-        d.mkdir(parents=True, exist_ok=True)
+        try:
+            d = create_run_dir(args.run or "default")
+        except UnsafeStack as exc:
+            print(f"puppet capture: error: {exc}", file=sys.stderr)
+            return 2
     spec = NodeSpec(name=node.name, type="capture", run_dir=str(d), config=table)
     bridge = setup_logging(spec.name, spec.log_level)
     runner = Runner(node, spec)

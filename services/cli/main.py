@@ -54,10 +54,15 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    from services.runtime.paths import UnsafeRunDir
+
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except UnsafeRunDir as exc:  # a run dir another local user could write to: one line, refused
+        print(f"puppet: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

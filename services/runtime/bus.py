@@ -47,6 +47,7 @@ import zmq
 from protocol import codec
 from protocol import frames as f
 from services.runtime.config import ConfigError, CurveSpec
+from services.runtime.paths import ensure_private_dir, prepare_run_dir, write_private
 
 log = logging.getLogger("services.bus")
 
@@ -79,13 +80,12 @@ class Announcement(msgspec.Struct, omit_defaults=True):
 
 def announce(run_dir: Path, name: str, endpoint: str, curve_public: str = "") -> Path:
     """Write (atomically) the peer file for ``name``."""
-    peers = run_dir / "peers"
-    # Run directories are private to their user (peer files and sockets live there).
-    peers.mkdir(mode=0o700, parents=True, exist_ok=True)
+    # Run directories are private to their user (peer files and sockets live there): refused
+    # (UnsafeRunDir) if another user could write to them.
+    prepare_run_dir(run_dir)
+    peers = ensure_private_dir(run_dir / "peers")
     path = peers / f"{name}.json"
-    tmp = peers / f".{name}.{os.getpid()}.tmp"
-    tmp.write_bytes(msgspec.json.encode(Announcement(name, endpoint, os.getpid(), curve_public)))
-    os.replace(tmp, path)
+    write_private(path, msgspec.json.encode(Announcement(name, endpoint, os.getpid(), curve_public)))
     return path
 
 
@@ -437,7 +437,7 @@ class Bus:
         if transport == "ipc" and self.run_dir is not None:
             path = self.run_dir / f"{self.name}.sock"
             if len(str(path)) <= _MAX_IPC_PATH:
-                self.run_dir.mkdir(parents=True, exist_ok=True)
+                prepare_run_dir(self.run_dir)  # refused if another user could replace the socket
                 if path.exists():
                     path.unlink()  # a stale socket from a killed predecessor
                 ep = f"ipc://{path}"

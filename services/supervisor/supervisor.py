@@ -65,6 +65,7 @@ from protocol.codec import FrameDecoder
 from services.runtime.bus import Bus, CurveKeys
 from services.runtime.config import NodeSpec
 from services.runtime.node import PERMANENT_EXIT_CODES
+from services.runtime.paths import UnsafeRunDir, ensure_private_dir, prepare_run_dir, write_private
 from services.runtime.paths import run_dir as default_run_dir
 from services.supervisor.launch import LaunchFile, ServiceDef
 from services.supervisor.standby import MAX_DEAD_STANDBYS, Standby, preload_modules
@@ -263,9 +264,8 @@ def _describe_exit(code: int) -> str:
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    # 0600: specs hold the launch text and key paths; supervisor.json the stack's pids.
+    write_private(path, data)
 
 
 # -- the supervisor --------------------------------------------------------------------------
@@ -435,9 +435,14 @@ class Supervisor:
     # -- setup ----------------------------------------------------------------------------------
 
     def _prepare(self) -> None:
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        (self.run_dir / "specs").mkdir(exist_ok=True)
-        lock = open(self.run_dir / "supervisor.lock", "wb")  # noqa: SIM115 - held for the run
+        try:
+            # Refuse a run dir (or run base) another local user could write to (issue 17 item 2).
+            prepare_run_dir(self.run_dir)
+            ensure_private_dir(self.run_dir / "specs")
+        except UnsafeRunDir as exc:
+            raise SupervisorError(str(exc)) from None
+        fd = os.open(self.run_dir / "supervisor.lock", os.O_WRONLY | os.O_CREAT, 0o600)
+        lock = os.fdopen(fd, "wb")  # held for the run
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -453,7 +458,7 @@ class Supervisor:
             except FileNotFoundError:
                 pass
         if self.log_dir is not None:
-            self.log_dir.mkdir(parents=True, exist_ok=True)
+            self.log_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
         self._bus = Bus(
             BUS_NAME,
             self.run_dir,
