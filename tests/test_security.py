@@ -566,3 +566,90 @@ def test_zap_handler_start_waits_for_the_address_its_predecessor_still_holds() -
     finally:
         auth.stop()
         ctx.term()  # would hang on a socket left open by a failed attempt
+
+
+# -- the E-stop on a secured stack (issue 17 item 3) ----------------------------------------------
+
+
+def _estop(env: dict[str, str], *args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli.main", "servo", "estop", "--run", "secure", *args],
+        check=False, cwd=REPO, env=env, capture_output=True, text=True, timeout=60,
+    )
+
+
+def test_estop_reaches_a_force_curve_servo_and_is_acknowledged(tmp: Path, keys_dir: Path) -> None:
+    """A servo on a ``force_curve`` stack subscribes only to CURVE publishers: the E-stop must be
+    one (with the stack's keys), and the command reports the servo's acknowledgement."""
+    launch = tmp / "secure.toml"
+    launch.write_text(
+        textwrap.dedent(
+            """
+            [launch]
+            heartbeat_s = 0.2
+            heartbeat_timeout_s = 2.0
+            start_timeout_s = 15.0
+            stop_timeout_s = 6.0
+            wait_subscribers_s = 2.0
+            warm_standby = false
+            [bus]
+            force_curve = true
+            curve = { server_secret = "keys/stack.key_secret", authorized_dir = "keys/authorized" }
+            [services.servo]
+            type = "servo"
+            config = { fakebus = 12 }
+            """
+        )
+    )
+    env = dict(os.environ, PUPPET_RUN_BASE=str(tmp / "run"))
+    env.pop("PUPPET_CURVE_SECRET", None)
+    sup = subprocess.Popen(
+        [sys.executable, "-m", "services.supervisor", str(launch), "--no-table"],
+        cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )
+    status = tmp / "run" / "secure" / "supervisor.json"
+
+    def servo_state() -> str:
+        try:
+            return str(msgspec.json.decode(status.read_bytes())["services"]["servo"]["state"])
+        except (OSError, ValueError, KeyError, TypeError):
+            return ""
+
+    try:
+        wait_for(lambda: servo_state() == "running", 30.0, "the servo running")
+        res = _estop(env, "--reason", "test")
+        assert res.returncode == 0, res.stderr
+        assert "E-stop engaged (acknowledged by servo.state; over CurveZMQ" in res.stdout, res.stdout
+        res = _estop(env, "--release")
+        assert res.returncode == 0 and "E-stop released" in res.stdout, res.stderr
+        # with the keys gone (no readable specs, no $PUPPET_CURVE_SECRET), never a silent failure
+        for p in (tmp / "run" / "secure" / "specs").glob("*.json"):
+            p.rename(p.with_suffix(".hidden"))
+        res = _estop(env, "--timeout", "1")
+        assert res.returncode != 0
+        assert "secured with CurveZMQ" in res.stderr and "PUPPET_CURVE_SECRET" in res.stderr, res.stderr
+        # ... and with the machine's stack key in the environment it works again
+        res = _estop(dict(env, PUPPET_CURVE_SECRET=str(keys_dir / "stack.key_secret")))
+        assert res.returncode == 0 and "E-stop engaged" in res.stdout, res.stderr
+    finally:
+        sup.terminate()
+        try:
+            sup.wait(30)
+        except subprocess.TimeoutExpired:
+            sup.kill()
+
+
+def test_estop_without_a_servo_fails_loudly(tmp: Path) -> None:
+    launch = tmp / "secure.toml"  # the name gives the stack name "secure"
+    launch.write_text('[launch]\nwait_subscribers_s = 2.0\n[services.tick]\ntype = "test.ticker"\n')
+    env = dict(os.environ, PUPPET_RUN_BASE=str(tmp / "run"))
+    sup = subprocess.Popen([sys.executable, "-m", "services.supervisor", str(launch), "--no-table"],
+                           cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_for(lambda: (tmp / "run" / "secure" / "peers" / "tick.json").exists(), 20.0, "the stack")
+        res = _estop(env, "--timeout", "0.5")
+        assert res.returncode == 1
+        assert "NOT delivered: no servo service subscribes to sys.estop" in res.stderr, res.stderr
+    finally:
+        sup.terminate()
+        sup.wait(30)

@@ -18,6 +18,8 @@ import argparse
 import select
 import sys
 import time
+from pathlib import Path
+from typing import Any
 
 from hw.dynamixel.bus import (
     ADDR_BUS_WATCHDOG,
@@ -180,22 +182,109 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _stack_specs(run_dir: Path) -> list[Any]:
+    """The service specs the stack's supervisor wrote (``specs/*.json``; unreadable ones skipped)."""
+    import msgspec
+
+    from services.runtime.config import NodeSpec
+
+    out = []
+    for p in sorted((run_dir / "specs").glob("*.json")):
+        try:
+            out.append(msgspec.json.decode(p.read_bytes(), type=NodeSpec))
+        except (OSError, msgspec.DecodeError, msgspec.ValidationError):
+            continue
+    return out
+
+
+def estop_keys(run_dir: Path, specs: list[Any]) -> tuple[Any, str]:
+    """CurveZMQ keys for the E-stop publisher, and where they came from ("" for plain).
+
+    A secured stack (its specs carry ``[bus] curve``, or a peer announces a CURVE key) only
+    subscribes to secured publishers (with ``force_curve`` even on loopback), so the E-stop must
+    be a CURVE server with a key the servo trusts: the stack's own keys from its specs (this
+    user's private run dir), else ``$PUPPET_CURVE_SECRET`` (the machine's stack key). A secured
+    stack without either is an error, never a plain E-stop the servo would ignore.
+    """
+    import os
+
+    from services.runtime.bus import CURVE_SECRET_ENV, CurveKeys, read_peers
+    from services.runtime.config import CurveSpec
+
+    curve = next((s.curve for s in specs if s.type == "servo" and s.curve is not None), None)
+    curve = curve or next((s.curve for s in specs if s.curve is not None), None)
+    if curve is not None:
+        return CurveKeys.load(curve), "the stack's [bus] curve keys"
+    secured = any(p.curve_public for p in read_peers(run_dir))
+    env = os.environ.get(CURVE_SECRET_ENV)
+    if env:
+        return CurveKeys.load(CurveSpec(server_secret=env, force=secured)), f"${CURVE_SECRET_ENV}"
+    if secured:
+        raise RuntimeError(
+            f"stack {run_dir.name} is secured with CurveZMQ and no key is available for the E-stop: "
+            f"set {CURVE_SECRET_ENV} to the stack's secret key file (puppet keys list)"
+        )
+    return None, ""
+
+
 def cmd_estop(args: argparse.Namespace) -> int:
+    """Publish ``sys.estop`` and wait until every servo service of the stack acknowledges it
+    (its ``servo.state`` shows the new state). Exit 1, with what is missing, otherwise: the E-stop
+    is the one command that must never fail silently."""
     from protocol import frames as f
+    from protocol.codec import FrameDecoder
+    from protocol.topics import with_namespace
     from services.cli.stack import find_stack, tool_name
     from services.runtime.bus import Bus
 
-    bus = Bus(tool_name("estop"), find_stack(args.run), [])
+    what = "release" if args.release else "E-stop"
+    d = find_stack(args.run)
+    specs = _stack_specs(d)
+    servos = {s.name: with_namespace(str(s.config.get("namespace", "") or ""), "servo.state")
+              for s in specs if s.type == "servo"}
+    keys, source = estop_keys(d, specs)
+    state_topics = sorted(set(servos.values()) or {"servo.state"})
+    bus = Bus(tool_name("estop"), d, state_topics, curve=keys)
     try:
-        missing = bus.wait_for_subscribers({"sys.estop": 1}, args.timeout)
+        expected = {"sys.estop": max(1, len(servos))}
+        missing = bus.wait_for_subscribers(expected, args.timeout, names=list(servos))
         if missing:
-            print(f"no service subscribes to sys.estop within {args.timeout:g} s: is a servo service running?",
-                  file=sys.stderr)
+            via = f" over CurveZMQ ({source})" if keys is not None else ""
+            refused = "; ".join(f"{ep}: {why}" for ep, why in bus.refused.items())
+            print(f"puppet servo estop: {what} NOT delivered: no servo service subscribes to sys.estop{via} "
+                  f"within {args.timeout:g} s (expected {', '.join(servos) or 'a servo service'} in stack {d.name}); "
+                  f"is the servo running?{' Refused: ' + refused if refused else ''}", file=sys.stderr)
             return 1
         frame = f.EStop(t_ns=time.monotonic_ns(), engage=not args.release, origin=tool_name("cli"),
                         reason=args.reason)
         bus.publish("sys.estop", frame)
-        print("E-stop released" if args.release else "E-stop engaged")
+        # Acknowledgement: each servo publishes its state at once on an E-stop (and at its
+        # telemetry rate anyway). Publish again until every one shows the wanted state.
+        want_estop = not args.release
+        decoder = FrameDecoder()
+        acked: set[str] = set()
+        topics_left = {t for t in servos.values()} or {"servo.state"}
+        deadline = time.monotonic() + args.timeout
+        next_send = time.monotonic() + 0.5
+        while topics_left and time.monotonic() < deadline:
+            bus.refresh_peers()
+            bus.sub.poll(50)
+            for topic, payload in bus.recv_all():
+                st = decoder.decode(topic, payload) if topic else None
+                if isinstance(st, f.ServoState) and (st.state == "estop") == want_estop and topic in topics_left:
+                    topics_left.discard(topic)
+                    acked.add(topic)
+            if topics_left and time.monotonic() >= next_send:
+                bus.publish("sys.estop", frame)  # idempotent: a servo ignores a repeat
+                next_send = time.monotonic() + 0.5
+        if topics_left:
+            print(f"puppet servo estop: {what} sent but NOT acknowledged within {args.timeout:g} s by "
+                  f"{', '.join(sorted(topics_left))} (acknowledged: {', '.join(sorted(acked)) or 'none'}); "
+                  "check the servo service's log, cut the puppet's power if it still moves", file=sys.stderr)
+            return 1
+        print(("E-stop released" if args.release else "E-stop engaged")
+              + f" (acknowledged by {', '.join(sorted(acked))}"
+              + (f"; over CurveZMQ with {source})" if keys is not None else ")"))
     finally:
         bus.close()
     return 0
