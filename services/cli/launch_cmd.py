@@ -191,6 +191,16 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"puppet launch: error: {exc}", file=sys.stderr)
         return 2
+    except UnicodeDecodeError:
+        print(f"puppet launch: error: {args.file} is not a launch file (not UTF-8 text)", file=sys.stderr)
+        return 2
+    from services.cli.preflight import check_launch
+
+    problems = check_launch(launch)
+    for p in problems:
+        print(f"puppet launch: error: {args.file}: {p}", file=sys.stderr)
+    if problems:
+        return 2
     table = not args.no_table and sys.stdout.isatty()
     log_dir: Path | None = args.log_dir
     sup = Supervisor(launch, log_dir=log_dir)

@@ -46,10 +46,13 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
+    from services.replay.node import check_replayable, selected_topics
+
     try:
-        RecordingReader(args.file).close()  # fail early, with the reader's message
+        with RecordingReader(args.file) as reader:  # fail early, with the reader's message
+            check_replayable(reader, selected_topics(reader, args.topics or []))
         d = _run_dir(args.run, create=True)
-    except (RecordingError, NoStack) as exc:
+    except (RecordingError, NoStack, ValueError) as exc:
         print(f"puppet replay: error: {exc}", file=sys.stderr)
         return 2
     config = {

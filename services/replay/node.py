@@ -60,6 +60,15 @@ def selected_topics(reader: RecordingReader, wanted: list[str]) -> list[str]:
     return [t for t in present if not split_namespace(t)[1].startswith("sys.") and is_known(t)]
 
 
+def check_replayable(reader: RecordingReader, topics: list[str]) -> None:
+    """ValueError unless at least one message on ``topics`` can be read (not all damaged)."""
+    if not topics:
+        raise ValueError(f"{reader.path} holds no replayable topics (only sys.* or unknown ones)")
+    if next(reader.messages(topics), None) is None:
+        damaged = f" ({reader.damaged_chunks} damaged chunks skipped)" if reader.damaged_chunks else ""
+        raise ValueError(f"{reader.path} holds no readable messages on {', '.join(topics)}{damaged}")
+
+
 class ReplayNode(Node):
     """Publishes a recording's messages at their recorded pace (or as fast as possible)."""
 
@@ -86,6 +95,7 @@ class ReplayNode(Node):
     def declare(cls, config: Any) -> Declaration:
         with RecordingReader(config.file) as reader:
             topics = selected_topics(reader, config.topics)
+            check_replayable(reader, topics)
         return Declaration(outputs=topics, nodrop=bool(config.max), tick_hz=0.0)
 
     def _restart(self, now_ns: int) -> None:

@@ -47,7 +47,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import msgspec
 import numpy as np
@@ -85,7 +85,7 @@ class StageConfig(msgspec.Struct, forbid_unknown_fields=True):
     sidecar: str = ""
     profile: str = ""
     host: str = "127.0.0.1"
-    port: int = 8470
+    port: Annotated[int, msgspec.Meta(ge=0, le=65535)] = 8470
     namespace: str = ""
     url_file: str = ""
     stall_timeout_s: float = 10.0  # a client whose socket has not drained this long is dropped
