@@ -33,7 +33,15 @@ rotations; the bone's world rotation is ``parent_world @ C @ M @ C^-1`` and its 
 given in the world frame of the rest pose, where every rotation is the identity). A ``tx ty tz``
 dof moves the bone's start by ``parent_world @ C @ t``; an ``l`` dof adds to its length. The
 root is a zero-length bone at ``position + (TX, TY, TZ)`` whose ``orientation`` plays the part of
-a bone's ``axis``; every HDM05 and CMU file sets both to zero.
+a bone's ``axis``; every HDM05 and CMU file sets both to zero. The three ``axis`` angles are
+taken one per letter of its order (``axis a b c ZYX``: ``a`` about z first); readers differ
+there, but only for orders other than ``XYZ``, which no HDM05 or CMU file uses.
+
+The fixed-axis reading is checked on the data: with it the ankles of all 52 HDM05 squats stay
+within 0.05-0.17 m horizontally (the root translation comes from the markers, the feet from the
+chain of joint angles), the forearm keeps its length although its ``lwrist`` part twists (dof
+``ry`` is then a turn about the bone itself) and a squat's asymmetric Euler triples give a
+symmetric pose; the moving-axes reading (``R1 @ R2 @ R3``) lets the ankles wander 0.17-1.7 m.
 
 Nodes: node ``i`` is the END of bone ``i`` (the joint at its tip), named like the bone, and
 node ``root`` is the root's position; a bone's start is its parent's node. So ``lfemur`` is the
@@ -43,8 +51,9 @@ Units: per the ASF specification the local unit is the inch and ``:units length 
 file holds ``L`` file units per inch (its example: ``length 2.54``, data in cm), so metres =
 value / L * 0.0254. The HDM05 and CMU files give ``length 0.45``: 1 unit = 1/0.45 in =
 0.05644 m (the CMU FAQ's factor); the rest poses of the five HDM05 actors then measure
-1.59-1.76 m from the toes to the end of the head bone, adult sizes. Root translations are in
-the same unit.
+1.59-1.76 m from the toes to the end of the head bone, adult sizes. (Multiplying by ``L``
+instead, as some tutorials read it, makes them 0.3 m tall.) Root translations are in the same
+unit.
 
 Joint map (:data:`ACCLAIM_MAP`, ``acclaim``; the bone names of the Vicon model that HDM05 and
 CMU share). The 15 stack joints are bone ends:
@@ -831,7 +840,7 @@ def parse_amc_lines(
     if frame_no is None:
         raise PerformanceImportError(path, None, "no frames in the AMC file")
     close_frame()
-    values = np.frombuffer(flat, dtype=np.float64).reshape(count, ncols).copy()
+    values = np.frombuffer(flat, dtype=np.float64).reshape(count, ncols)  # no copy: peak memory
     return AmcMotion(
         values,
         degrees=(skeleton.angle_unit == "deg") if degrees is None else degrees,
