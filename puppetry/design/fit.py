@@ -84,6 +84,11 @@ Progress = Callable[[str, float], None]
 ROM_REST_S = 0.5
 #: Relative fps difference under which a take counts as recorded at the clip's rate.
 _FPS_TOL = 1e-3
+#: Largest |coordinate| of a take (metres from the sensor): beyond it the units are wrong.
+MAX_TAKE_POSITION_M = 100.0
+#: Least motion a ROM or cycle take must show: the largest per-joint standard deviation of
+#: position over the take (metres). A designer mimicking a motion moves far more than this.
+MIN_TAKE_MOTION_M = 0.01
 #: Stage weights of the overall progress fraction (roughly their share of a fit's time).
 _STAGES: tuple[tuple[str, float], ...] = (
     ("load", 0.04), ("warp", 0.06), ("features", 0.04), ("mapping", 0.06),
@@ -281,7 +286,26 @@ class _Take:
 def _read(take: TakeSpec) -> _Take:
     perf = _crop(load_take(take.file, take.topic), take)
     pos, missing = condition_positions(perf)
+    check_take(take, pos)
     return _Take(take, pos, perf.fps, missing)
+
+
+def check_take(take: TakeSpec, pos: FloatArray) -> None:
+    """Refuse a take with absurd positions, or a ROM/cycle take in which nobody moves."""
+    reach = float(np.max(np.abs(pos))) if pos.size else 0.0
+    if not reach <= MAX_TAKE_POSITION_M:
+        raise DesignError(
+            f"{take.label()}: joint positions reach {reach:g} m from the sensor, beyond "
+            f"MAX_TAKE_POSITION_M = {MAX_TAKE_POSITION_M:g} m: is the take in the wrong units?"
+        )
+    if take.kind in ("rom", "cycle"):
+        motion = float(np.max(pos.std(axis=0))) if pos.shape[0] > 1 else 0.0
+        if not motion >= MIN_TAKE_MOTION_M:
+            raise DesignError(
+                f"{take.label()}: the performer does not move (largest joint motion "
+                f"{motion * 1000:.2g} mm, a {take.kind} take needs at least "
+                f"MIN_TAKE_MOTION_M = {MIN_TAKE_MOTION_M * 1000:g} mm): wrong file or a frozen sensor?"
+            )
 
 
 def _resampled(take: _Take, fps: float) -> FloatArray:
@@ -683,6 +707,11 @@ def fit_profile(
         y, ref = rom_mapped[s0:s1, i], rom_values[s0:s1, i]
         corr[d.name] = (
             float(np.corrcoef(y, ref)[0, 1]) if y.std() > 1e-12 and ref.std() > 1e-12 else math.nan
+        )
+    if not any(math.isfinite(v) for v in corr.values()):
+        raise DesignError(
+            "the direct mapping's output does not vary over the ROM takes on any DOF (no "
+            "correlation can be computed): do the ROM takes move?"
         )
     report = FitReport(
         creature=creature.name,
