@@ -595,6 +595,14 @@ def test_amc_errors_name_file_and_line(tmp_path: Path) -> None:
     )
     bad = [*good[:4], "root " + "0 " * 3000, *good[5:]]
     assert error(bad) == f"{p}:5: line longer than 4096 characters"
+    # Absurd sizes after conversion: the limits every importer applies.
+    bad = [line.replace("root 10 20 30", "root 1e300 20 30") for line in good]
+    assert error(bad) == (
+        f"{p}: frame 1: a translation of 5.64444e+298 m, beyond MAX_POSITION_M = 1000 m "
+        "(wrong units?)"
+    )
+    with pytest.raises(PerformanceImportError, match="MAX_FPS"):
+        load_amc(amc_with(good), asf, fps=1e6)
     # Files.
     with pytest.raises(PerformanceImportError) as e:
         load_amc(tmp_path / "none.amc", asf)

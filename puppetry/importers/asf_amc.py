@@ -90,7 +90,8 @@ the vertical and a translation, never a mirror. The ASF rest pose has the perfor
 +x and facing +z, a right-handed figure, so left stays left.
 
 Every defect raises :class:`~puppetry.importers.errors.PerformanceImportError` naming the file
-and the line. Sizes are bounded: an ASF of at most :data:`MAX_ASF_BYTES` and
+and the line; the result passes :func:`puppetry.importers.limits.check_performance` (positions,
+rate) like every importer's. Sizes are bounded: an ASF of at most :data:`MAX_ASF_BYTES` and
 :data:`MAX_BONES` bones, an AMC read line by line (at most :data:`MAX_LINE_CHARS` a line) with at
 most :data:`MAX_AMC_FRAMES` frames. A UTF-8 byte order mark is accepted, undecodable bytes (the
 Latin-1 comments of HDM05) are replaced.
@@ -110,6 +111,7 @@ from puppetry.human import INDEX, JOINTS, NUM_JOINTS, PARENT_INDEX
 from puppetry.importers.bvh import heading_of
 from puppetry.importers.errors import PerformanceImportError
 from puppetry.importers.joint_maps import JointMap, ResolvedMap, get_joint_map
+from puppetry.importers.limits import MAX_POSITION_M, check_performance
 from puppetry.performance import Performance
 
 #: Frame rate assumed for AMC files, which carry none (HDM05 and CMU record at 120 Hz).
@@ -941,6 +943,28 @@ def _map_positions(world: np.ndarray, resolved: ResolvedMap) -> np.ndarray:
     return out
 
 
+def _check_translations(skeleton: AsfSkeleton, motion: AmcMotion, scale: float) -> None:
+    """Refuse translation and length values beyond MAX_POSITION_M before the FK loses precision."""
+    cols = [
+        skeleton.column(i) + k
+        for i, b in enumerate(skeleton.bones)
+        for k, d in enumerate(b.dof)
+        if d[0] in "tl"
+    ]
+    if not cols or motion.num_frames == 0:
+        return
+    far = np.abs(motion.values[:, cols]) * scale > MAX_POSITION_M
+    if far.any():
+        frame, c = (int(v) for v in np.argwhere(far)[0])
+        raise PerformanceImportError(
+            motion.path,
+            None,
+            f"frame {motion.first_frame + frame}: a translation of "
+            f"{abs(float(motion.values[frame, cols[c]])) * scale:g} m, beyond MAX_POSITION_M = "
+            f"{MAX_POSITION_M:g} m (wrong units?)",
+        )
+
+
 def acclaim_to_performance(
     skeleton: AsfSkeleton,
     motion: AmcMotion,
@@ -989,6 +1013,7 @@ def acclaim_to_performance(
     else:
         jm = get_joint_map(joint_map)
     resolved = jm.resolve(skeleton.names, skeleton.path)
+    _check_translations(skeleton, motion, scale)
 
     # Forward kinematics in chunks; only the 15 joints and each frame's lowest point are kept.
     n = motion.num_frames
@@ -1037,7 +1062,7 @@ def acclaim_to_performance(
         "amc_fps": f"{fps:g}",
         "amc_fps_from": "given (AMC files carry no frame rate)",
     }
-    return Performance(
+    perf = Performance(
         times_s=np.arange(n, dtype=np.float64) / fps,
         positions=j15,
         conf=np.ones((n, NUM_JOINTS)),
@@ -1046,6 +1071,7 @@ def acclaim_to_performance(
         performer=performer,
         info=info,
     )
+    return check_performance(perf, motion.path)  # the limits every importer applies
 
 
 def load_amc(
