@@ -942,7 +942,7 @@ class RecordingReader:
         if len(head) == _RECORD_HEADER.size:
             length = _RECORD_HEADER.unpack(head)[1]
             if length > MAX_RECORD_BYTES:
-                raise _ChunkDamaged(_over_limit("record", length, "MAX_RECORD_BYTES", MAX_RECORD_BYTES))
+                raise _ChunkDamaged(_over_limit("record holds", length, "MAX_RECORD_BYTES", MAX_RECORD_BYTES))
         if opcode == Opcode.MESSAGE:
             body = self._record_at(ref.offset, Opcode.MESSAGE)
             if body is None:
@@ -1016,7 +1016,7 @@ class RecordingReader:
             if opcode == Opcode.CHUNK:
                 self._scanned_chunks += 1
             if length > MAX_RECORD_BYTES:
-                what = _over_limit("record", length, "MAX_RECORD_BYTES", MAX_RECORD_BYTES)
+                what = _over_limit("record holds", length, "MAX_RECORD_BYTES", MAX_RECORD_BYTES)
                 if opcode == Opcode.CHUNK:
                     self.damaged[offset] = what
                     continue
@@ -1109,7 +1109,7 @@ def _parse(cls: type[R], body: bytes) -> R:
 
 def _over_limit(what: str, size: int, name: str, limit: int) -> str:
     return (
-        f"{what} of {_human_size(size)} ({size} bytes) is over the reader's limit "
+        f"{what} {_human_size(size)} ({size} bytes), over the reader's limit "
         f"{name} = {_human_size(limit)}; a recorder never writes one this large (corrupt or "
         "hostile file)"
     )
@@ -1120,7 +1120,7 @@ def _decompress(chunk: Chunk) -> bytes:
     declared = chunk.uncompressed_size
     if declared > MAX_CHUNK_UNCOMPRESSED_BYTES:
         raise _ChunkDamaged(
-            _over_limit("chunk declaring", declared, "MAX_CHUNK_UNCOMPRESSED_BYTES", MAX_CHUNK_UNCOMPRESSED_BYTES)
+            _over_limit("chunk declares", declared, "MAX_CHUNK_UNCOMPRESSED_BYTES", MAX_CHUNK_UNCOMPRESSED_BYTES)
         )
     if chunk.compression == "":
         data = bytes(chunk.data)
@@ -1150,8 +1150,8 @@ def _decompress(chunk: Chunk) -> bytes:
     else:
         raise _ChunkDamaged(f"unknown chunk compression {chunk.compression!r}")
     if len(data) != declared:
-        more = "more" if len(data) > declared else f"{len(data)} bytes,"
-        raise _ChunkDamaged(f"chunk decompresses to {more} not the {declared} bytes it declares")
+        got = "more" if len(data) > declared else f"{len(data)} bytes, less"
+        raise _ChunkDamaged(f"chunk decompresses to {got} than the {declared} bytes it declares")
     return data
 
 

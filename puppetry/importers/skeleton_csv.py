@@ -171,9 +171,41 @@ def _cells(text: str, delimiter: str, path: Path, line: int) -> list[str]:
         raise PerformanceImportError(path, line, f"not a CSV row ({e})") from None
 
 
+def _prescan(path: Path) -> None:
+    """Refuse an over-long line or too many rows before parsing anything (constant memory)."""
+    try:
+        with path.open("rb") as fb:
+            rows = 0
+            no = 0
+            while True:
+                raw = fb.readline(MAX_LINE_CHARS + 1)
+                if not raw:
+                    return
+                no += 1
+                if len(raw) > MAX_LINE_CHARS and not raw.endswith(b"\n"):
+                    # bytes >= characters in UTF-8: a line this many bytes may still be short
+                    # enough in characters; only a line that is also long in text is refused.
+                    if len(raw.decode("utf-8", errors="replace")) > MAX_LINE_CHARS:
+                        raise PerformanceImportError(
+                            path, no,
+                            f"line is longer than {MAX_LINE_CHARS} characters (MAX_LINE_CHARS): not a skeleton CSV row",
+                        )
+                    while raw and not raw.endswith(b"\n"):  # the rest of this line
+                        raw = fb.readline(MAX_LINE_CHARS + 1)
+                if raw.strip():
+                    rows += 1
+                    if rows > MAX_ROWS + 1:  # + the header
+                        raise PerformanceImportError(
+                            path, no, f"more than {MAX_ROWS} data rows (MAX_ROWS): split the file"
+                        )
+    except OSError as e:
+        raise PerformanceImportError(path, None, f"cannot read: {e.strerror or e}") from None
+
+
 def _read_rows(path: Path) -> tuple[list[str], int, str, Iterator[tuple[int, list[str]]], io.TextIOBase]:
     """Header, its line number, the delimiter, an iterator of the non-blank data rows with their
     line numbers, and the open file (the caller closes it)."""
+    _prescan(path)
     try:
         fh = path.open(encoding="utf-8-sig", errors="replace", newline="")
     except OSError as e:
