@@ -216,6 +216,9 @@ class Heartbeat(Frame, tag="heartbeat"):
     loop_lag_ms: float = 0.0  # worst lag of the loop behind its schedule over the last second
     rate_hz: float = 0.0  # outputs per second over the last second (inputs for a sink)
     latency_ms: float = -1.0  # now - src_t_ns of the newest output, -1 when unknown
+    #: Valid frames the service refused by their meaning (late, stale, implausible time...),
+    #: as opposed to ``rejected`` (frames that did not decode or validate).
+    refused: NonNeg = 0
 
     def __post_init__(self) -> None:
         _check_finite("heartbeat", [self.loop_lag_ms, self.rate_hz, self.latency_ms])

@@ -7,7 +7,10 @@ model, so a short dropout continues the motion and a long one settles instead of
 After ``max_extrapolate_s`` the joint holds its last estimate and the frame is flagged stale;
 when every joint is missing the performer is lost. Nothing here ever returns NaN.
 
-Pure: the caller passes frame times; no clock.
+Pure: the caller passes frame times; no clock. Frame times that go back, or jump ahead by more
+than ``MAX_TIME_GAP_S`` (one frame with an absurd capture time, issue 17 item 1), forget the
+history (:meth:`JointConditioner.reset`) instead of extrapolating over a negative or enormous
+age: the next frames are conditioned as for a new performer.
 """
 
 from __future__ import annotations
@@ -34,6 +37,9 @@ class ConditionerConfig:
     max_speed_mps: float = 5.0  # extrapolation velocity is clamped to a plausible speed
 
 
+#: A jump ahead in frame time longer than this forgets the history (as does any step back).
+MAX_TIME_GAP_S = 10.0
+
 # The reductions without ndarray.min/sum's Python wrappers (a few hundred ns a call at 15 joints).
 _MIN = np.minimum.reduce
 _SUM = np.add.reduce
@@ -55,8 +61,19 @@ class JointConditioner:
         self.config = config or ConditionerConfig()
         self.reset()
 
+    def _clock(self, t_s: float) -> None:
+        """Forget the history when the frame time goes back or jumps far ahead."""
+        prev = self._prev_t
+        self._prev_t = t_s
+        if prev is not None and (t_s < prev or t_s - prev > MAX_TIME_GAP_S):
+            self.reset()
+            self._prev_t = t_s
+            self.time_resets += 1
+
     def reset(self) -> None:
         """Forget all history (new performer)."""
+        self._prev_t: float | None = None
+        self.time_resets = getattr(self, "time_resets", 0)  # frame-time discontinuities seen
         self._last = np.full((NUM_JOINTS, 3), np.nan)
         self._vel = np.zeros((NUM_JOINTS, 3))
         self._last_t = np.full(NUM_JOINTS, np.nan)  # time of the last valid observation
@@ -133,6 +150,7 @@ class JointConditioner:
         What the mapping and classify cores use: with ``conf`` a list (a frame's field), the
         all-tracked test runs on it directly and no confidence array is made.
         """
+        self._clock(t_s)
         if self._t_all is not None and type(conf) is list and len(conf) == NUM_JOINTS:
             # A finite sum means every confidence is finite; then min() is the true minimum.
             total = sum(conf)
@@ -146,6 +164,7 @@ class JointConditioner:
 
     def step(self, t_s: float, positions: FloatArray | list[float], conf: FloatArray | list[float]) -> tuple[FloatArray, FloatArray, int]:
         """Condition one frame: returns (positions (15,3) without NaN, conf (15,), flags)."""
+        self._clock(t_s)
         cfg = self.config
         p = np.array(positions, dtype=np.float64).reshape(NUM_JOINTS, 3)  # a copy: returned
         c = np.array(conf, dtype=np.float64).reshape(NUM_JOINTS)

@@ -24,6 +24,7 @@ NODE_TYPES: dict[str, str] = {
     # Test-only node types (supervisor tests); importable wherever the repository is.
     "test.ticker": "tests.nodes_for_tests:TickerNode",
     "test.sink": "tests.nodes_for_tests:SinkNode",
+    "test.relay": "tests.nodes_for_tests:RelayNode",
 }
 
 

@@ -5,6 +5,8 @@
   stops heartbeating) after N ticks, or to finish (exit code 0) after its frames.
 - ``test.sink`` subscribes to ``capture.skeleton`` (every frame, not latest-only) and appends
   each received ``seq`` to a file, flushing each line; it can finish after N frames.
+- ``test.relay`` republishes each input frame on another topic, and can stop publishing after N
+  frames while it goes on receiving and heartbeating (a stalled service).
 
 Both can append ``start NAME T_NS`` / ``close NAME T_NS`` lines (CLOCK_MONOTONIC, comparable
 across processes) to an events file, so tests can check start and stop order.
@@ -154,3 +156,32 @@ class SinkNode(Node):
             self._fh = None
         _event(self.cfg.events, "close", self.name, now_ns)
         return None
+
+
+class RelayConfig(msgspec.Struct, forbid_unknown_fields=True):
+    """``test.relay`` options."""
+
+    topic: str = "capture.skeleton"
+    out: str = "r/capture.skeleton"
+    stall_after: int = -1  # publish nothing more after this many frames; -1 = never
+
+
+class RelayNode(Node):
+    """Republishes its input; with ``stall_after`` it stalls (alive, heartbeating, silent)."""
+
+    Config = RelayConfig
+
+    def __init__(self, name: str, config: RelayConfig, launch_text: str = "") -> None:
+        super().__init__(name, config, launch_text)
+        self.cfg = config
+        self.received = 0
+
+    @classmethod
+    def declare(cls, config: RelayConfig) -> Declaration:
+        return Declaration(inputs={config.topic: "all"}, outputs=[config.out])
+
+    def on_frame(self, topic: str, frame: f.Frame, now_ns: int) -> Outputs:
+        self.received += 1
+        if 0 <= self.cfg.stall_after < self.received:
+            return None
+        return [(self.cfg.out, skeleton(self.received - 1, now_ns))]

@@ -539,6 +539,45 @@ def test_silent_child_is_killed_and_restarted(base: Path, stacks: list[Stack], h
     s.assert_all_gone(timeout=1.0)
 
 
+def test_stalled_service_is_shown_and_restarted_by_its_policy(base: Path, stacks: list[Stack]) -> None:
+    """Issue 17 item 1: alive and heartbeating, inputs flowing, no output: *stalled*. Shown as
+    such; restarted under ``on-failure``, only shown under ``never``."""
+    s = Stack(
+        base,
+        "stall",
+        COLD
+        + """
+        [services.tick]
+        type = "test.ticker"
+        config = { rate_hz = 50 }
+        [services.keep]
+        type = "test.relay"
+        restart = "never"
+        stall_timeout_s = 1.0
+        config = { out = "k/capture.skeleton", stall_after = 10 }
+        [services.fix]
+        type = "test.relay"
+        stall_timeout_s = 1.0
+        config = { out = "f/capture.skeleton", stall_after = 10 }
+        [services.fine]
+        type = "test.relay"
+        stall_timeout_s = 1.0
+        config = { out = "g/capture.skeleton" }
+        """,
+    )
+    stacks.append(s)
+    keep = s.wait_state("keep", "stalled", timeout=15.0)
+    assert "stalled: no output for" in keep["reason"], keep
+    first_fix = s.wait_state("fix", "running")["pid"]
+    v = wait_for(lambda: (v := s.svc("fix")) and v["restarts"] >= 1 and v, 15.0, "fix restarted for its stall")
+    assert "stalled" in v["reason"], v
+    wait_for(lambda: not pid_alive(first_fix), 5.0, "the stalled process to be dead")
+    assert s.svc("keep")["pid"] == keep["pid"] and s.svc("keep")["state"] == "stalled"  # never: left alone
+    assert s.svc("fine")["state"] == "running" and s.svc("fine")["restarts"] == 0  # a working relay is not stalled
+    s.proc.send_signal(signal.SIGINT)
+    assert s.wait_exit() == 0, s.stderr()
+
+
 def test_max_restarts_then_failed_and_critical_stops_stack(base: Path, stacks: list[Stack]) -> None:
     ev = base / "events.txt"
     s = Stack(

@@ -12,6 +12,17 @@ both inputs) is later than the last emitted pose's: then the source has restarte
 starts over (``restarts`` counted) and frames from before the restart are discarded as late.
 Without this the blend would drop every frame until the new ``seq`` caught up with the old one.
 Frames without a source time (``src_t_ns`` 0) are never taken for a restart.
+
+One valid frame with an absurd time or ``seq`` (issue 17 item 1: ``seq=0, src_t_ns=2**63-1``
+took the output to 0 Hz for good) must not stop the output:
+
+- a source time cannot run ahead of this process's clock: a frame whose ``src_t_ns`` is later
+  than the last emitted pose's by more than the local time since then (plus
+  ``TIME_SLACK_NS``) is refused (``implausible-time``), never taken for a restart;
+- whatever else goes wrong (an absurd first frame, a source on another machine whose clock
+  jumped), a run of refusals lasting ``RESYNC_NS`` (at least ``RESYNC_MIN`` frames, none
+  accepted in between) resynchronises: the join starts over at the current frame
+  (``resyncs`` counted).
 """
 
 from __future__ import annotations
@@ -32,6 +43,11 @@ log = logging.getLogger("services.blend")
 
 #: Skeleton flags that make the output unreliable: downstream should hold.
 _HOLD_FLAGS = f.SKEL_LOST | f.SKEL_STALE
+#: How far a source time may run ahead of the local time elapsed since the last emitted pose.
+TIME_SLACK_NS = 500_000_000
+#: A run of refused frames this long (and at least RESYNC_MIN of them) resynchronises the join.
+RESYNC_NS = 200_000_000
+RESYNC_MIN = 3
 
 
 class BlendConfig(msgspec.Struct, forbid_unknown_fields=True):
@@ -64,6 +80,13 @@ class BlendCore:
         self.restarts = 0  # upstream restarts seen (seq started over with later source times)
         self.last_src_ns = 0  # src_t_ns of the last emitted pose
         self.epoch_src_ns = 0  # src_t_ns of the first frame since the last restart
+        self.last_emit_ns: int | None = None  # local time the last pose was emitted
+        self.implausible = 0  # refused: source time ahead of the local clock (counted)
+        self.resyncs = 0  # runs of refusals that resynchronised the join
+        self._refusing_since: int | None = None  # local time of the first refusal of the run
+        self._refused_run = 0
+        #: Called with (reason, frame) for every refused frame (the node counts it).
+        self.on_refuse: Any = None
         self._mask_src: list[float] = []  # the last coupled mask seen, and it clipped to 0..1
         self._mask = np.zeros(0)
 
@@ -82,32 +105,68 @@ class BlendCore:
             return False
         return True
 
-    def _late(self, frame: f.DirectPose | f.CoupledPose) -> bool:
-        """True if ``frame`` comes too late (counted); starts the join over on a source restart."""
+    def _judge(self, frame: f.DirectPose | f.CoupledPose, now_ns: int) -> str | None:
+        """Why ``frame`` is refused (``late``, ``implausible-time``), or None; starts the join
+        over on a plausible source restart."""
         src = frame.src_t_ns
         if src and src < self.epoch_src_ns:
-            self.late += 1  # in flight from before the source restarted
-            return True
+            return "late"  # in flight from before the source restarted
+        if src and self.last_src_ns and src > self.last_src_ns and self.last_emit_ns is not None:
+            ahead = (src - self.last_src_ns) - (now_ns - self.last_emit_ns)
+            if ahead > TIME_SLACK_NS:
+                return "implausible-time"  # the source's clock cannot run ahead of ours
         if frame.seq > self.last_seq:
-            return False
+            return None
         if src and self.last_src_ns and src > self.last_src_ns:
             self.restarts += 1
             log.warning(
                 "seq went back from %d to %d with a later source time: the source restarted; "
                 "the join starts over (%d restarts so far)", self.last_seq, frame.seq, self.restarts,
             )
-            self.direct.clear()
-            self.coupled.clear()
-            self.last_seq = -1
-            self.epoch_src_ns = src
+            self._start_over(src)
+            return None
+        return "late"
+
+    def _start_over(self, src: int) -> None:
+        self.direct.clear()
+        self.coupled.clear()
+        self.last_seq = -1
+        self.epoch_src_ns = src
+
+    def _late(self, frame: f.DirectPose | f.CoupledPose, now_ns: int) -> bool:
+        """True if ``frame`` is refused (counted); see the module docstring for the rules."""
+        reason = self._judge(frame, now_ns)
+        if reason is None:
+            self._refusing_since = None
+            self._refused_run = 0
             return False
-        self.late += 1
+        if self._refusing_since is None:
+            self._refusing_since = now_ns
+        self._refused_run += 1
+        if self._refused_run >= RESYNC_MIN and now_ns - self._refusing_since >= RESYNC_NS:
+            self.resyncs += 1
+            log.warning(
+                "%d frames refused over %.0f ms (last: %s, seq %d, src_t_ns %d): resynchronising "
+                "the join at this frame (%d resyncs so far)", self._refused_run,
+                (now_ns - self._refusing_since) / 1e6, reason, frame.seq, frame.src_t_ns, self.resyncs,
+            )
+            self._start_over(frame.src_t_ns)
+            self.last_src_ns = 0
+            self._refusing_since = None
+            self._refused_run = 0
+            return False
+        if reason == "late":
+            self.late += 1
+        else:
+            self.implausible += 1
+        if self.on_refuse is not None:
+            self.on_refuse(reason, frame)
         return True
 
     def add_direct(self, frame: f.DirectPose, now_ns: int) -> list[f.CreaturePose]:
         if not self._ok(frame):
             return []
-        if self._late(frame):
+        if self._late(frame, now_ns):
             return []
         self.direct[frame.seq] = (now_ns, frame)
         return self.flush(now_ns)
@@ -118,7 +177,7 @@ class BlendCore:
             return []
         if not self._ok(frame):
             return []
-        if self._late(frame):
+        if self._late(frame, now_ns):
             return []
         self.coupled[frame.seq] = frame
         while len(self.coupled) > self.max_pending:
@@ -140,6 +199,7 @@ class BlendCore:
                 break  # keep order: later frames wait for this one
             del self.direct[seq]
             out.append(self._blend(d, c))
+            self.last_emit_ns = now_ns
         for s in [s for s in self.coupled if s <= self.last_seq]:
             del self.coupled[s]
         return out
@@ -181,6 +241,8 @@ class BlendNode(Node):
         self.t_direct = with_namespace(ns, "mapping.direct")
         self.t_coupled = with_namespace(ns, "classify.coupled")
         self.t_out = with_namespace(ns, "creature.pose")
+        self.core.on_refuse = lambda reason, frame: self.refuse(
+            reason, type(frame).__name__, f"seq {frame.seq}, src_t_ns {frame.src_t_ns}")
 
     @classmethod
     def declare(cls, config: Any) -> Declaration:

@@ -67,7 +67,7 @@ def status_fields(st: ServiceState) -> dict[str, str]:
     hb = st.last_hb
     return {
         "service": st.name,
-        "state": st.state,
+        "state": st.shown_state,  # "stalled": running, but no output while inputs flow
         "pid": str(st.pid) if st.proc is not None else "-",
         "restarts": str(st.restarts),
         "rate_hz": _num(hb.rate_hz) if hb else "-",
@@ -77,7 +77,7 @@ def status_fields(st: ServiceState) -> dict[str, str]:
         "out": str(hb.frames_out) if hb else "-",
         "rejected": str(hb.rejected) if hb else "-",
         "dropped": str(hb.dropped) if hb else "-",
-        "info": st.reason if st.state not in ("running", "starting") else st.last_log,
+        "info": st.reason if st.shown_state not in ("running", "starting") else st.last_log,
     }
 
 
@@ -111,10 +111,10 @@ def _table(sup: Supervisor) -> Any:
         ("info", "left"),
     ):
         table.add_column(col, justify=justify)  # type: ignore[arg-type]
-    colors = {"running": "green", "failed": "red", "backoff": "yellow", "starting": "cyan"}
+    colors = {"running": "green", "failed": "red", "backoff": "yellow", "starting": "cyan", "stalled": "red"}
     for st in sup.services:
         s = status_fields(st)
-        state = f"[{colors[st.state]}]{st.state}[/]" if st.state in colors else st.state
+        state = f"[{colors[s['state']]}]{s['state']}[/]" if s["state"] in colors else s["state"]
         table.add_row(
             s["service"],
             state,

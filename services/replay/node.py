@@ -33,6 +33,8 @@ from services.runtime.node import Declaration, Node, Output
 
 log = logging.getLogger("services.replay")
 
+_U64 = 2**64 - 1  # the largest frame time or seq msgpack carries
+
 
 class ReplayConfig(msgspec.Struct, forbid_unknown_fields=True):
     """``[services.<name>.config]`` of a replay service."""
@@ -146,8 +148,12 @@ class ReplayNode(Node):
         shift = now_ns - frame.t_ns
         frame.t_ns = now_ns
         # A frame without a source time (a synthetic take starting at 0) counts as captured now.
-        frame.src_t_ns = max(0, frame.src_t_ns + shift) if frame.src_t_ns else now_ns
-        seq = frame.seq + self._seq_offset.get(msg.topic, 0)
+        # The shifted time is kept in the u64 range: an absurd time recorded from a hostile frame
+        # (issue 17 item 1) would otherwise fail to encode and crash-loop a looping replay; the
+        # consumers cope with the absurd time itself.
+        frame.src_t_ns = min(max(0, frame.src_t_ns + shift), _U64) if frame.src_t_ns else now_ns
+        # Sequence numbers wrap in the u64 range (a recorded seq near 2**64 plus the loop offset).
+        seq = (frame.seq + self._seq_offset.get(msg.topic, 0)) & _U64
         self._seq_max[msg.topic] = max(self._seq_max.get(msg.topic, -1), seq)
         frame.seq = seq
         return (msg.topic, frame)

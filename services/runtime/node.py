@@ -12,6 +12,7 @@ keeper, the 1 Hz heartbeat, log forwarding, and a ``close()`` that always runs.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import ctypes
 import logging
@@ -83,6 +84,23 @@ class Node:
         self.config = config
         self.launch_text = launch_text
         self.exit_code: int | None = None  # set to finish the service by itself
+        #: Valid frames refused by their meaning, per reason (:meth:`refuse`; in the heartbeat).
+        self.refusals: collections.Counter[str] = collections.Counter()
+        self._refusal_log: dict[str, float] = {}
+
+    def refuse(self, reason: str, topic: str, detail: str = "") -> None:
+        """Count a valid frame refused for what it says (``late``, ``stale``,
+        ``implausible-time``, ...): the heartbeat's ``refused`` total, and a warning per reason
+        at most every 5 s. Decoding failures are counted by the runner's decoder instead."""
+        self.refusals[reason] += 1
+        now = time.monotonic()
+        last = self._refusal_log.get(reason)
+        if last is None or now - last >= 5.0:
+            self._refusal_log[reason] = now
+            logging.getLogger(f"services.{type(self).__name__}").warning(
+                "refused frame on %s: %s%s [%d %s so far]", topic, reason, f": {detail[:200]}" if detail else "",
+                self.refusals[reason], reason,
+            )
 
     @classmethod
     def declare(cls, config: Any) -> Declaration:
@@ -225,6 +243,7 @@ class Runner:
             if window_s > 0
             else 0.0,
             latency_ms=statistics.median(lat) if lat else -1.0,
+            refused=sum(getattr(self.node, "refusals", {}).values()),
         )
         self.hb_seq += 1
         self.stats.out_window = 0

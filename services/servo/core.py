@@ -25,6 +25,13 @@ Decisions:
   not a pose; values a little out of range are just clamped by the tick limits), or when it is
   older than the newest accepted one: ``seq`` not above the last one *and* ``t_ns`` not later.
   A smaller ``seq`` with a later ``t_ns`` is a restarted publisher and is accepted.
+- One pose with an absurd time must not freeze the puppet (issue 17 item 1: one ``t_ns = 2**63``
+  made every later pose stale). A publisher's clock cannot run ahead of this process's: a pose
+  whose ``t_ns`` is later than the newest accepted one's by more than the local time since then
+  (plus ``TIME_SLACK_NS``) is refused (``implausible``). And a run of refusals (stale or
+  implausible, at least ``RESYNC_MIN`` poses over ``RESYNC_NS``, none accepted in between)
+  resynchronises: the current pose is accepted as from a new publisher (``resyncs``). Neither
+  compares times of two machines' clocks, so a blend on another machine works the same.
 - Interpolation: goals move linearly from the previous pose's ticks to the newest pose's ticks
   over the interval between the two poses, starting when the newest arrives. This adds one pose
   interval of latency (33 ms at 30 Hz) and turns 30 Hz steps into smooth 100 Hz motion; with
@@ -50,6 +57,12 @@ FloatArray = NDArray[np.float64]
 
 _MIN_INTERVAL_NS = 5_000_000
 _MAX_INTERVAL_NS = 200_000_000
+#: How far a pose's ``t_ns`` may run ahead of the local time elapsed since the newest accepted.
+TIME_SLACK_NS = 500_000_000
+#: A run of refused poses this long (and at least RESYNC_MIN of them) resynchronises: well
+#: inside the hold time T1, so one absurd pose does not even make the puppet hold.
+RESYNC_NS = 100_000_000
+RESYNC_MIN = 3
 
 
 @dataclass
@@ -62,11 +75,13 @@ class PoseCounters:
     non_finite: int = 0
     out_of_range: int = 0
     stale: int = 0  # older than the newest accepted pose
+    implausible: int = 0  # t_ns ahead of the local clock's progress since the newest accepted
     restarts: int = 0  # publisher restarts detected (seq went back, time went on)
+    resyncs: int = 0  # runs of refused poses that resynchronised (see the module docstring)
 
     @property
     def refused(self) -> int:
-        return self.wrong_rig + self.non_finite + self.out_of_range + self.stale
+        return self.wrong_rig + self.non_finite + self.out_of_range + self.stale + self.implausible
 
 
 @dataclass
@@ -109,6 +124,10 @@ class ServoCore:
         self.last_fresh_ns: int | None = None
         self.last_seq = -1
         self.last_t_ns = -1
+        self.last_accept_ns: int | None = None  # local time the newest pose was accepted
+        self._refusing_since: int | None = None
+        self._refused_run = 0
+        self.last_refusal = ""  # reason of the newest refusal (the node counts it)
         self.held = False
         self.prev_target = self.map.rest.copy()
         self.cur_target = self.map.rest.copy()
@@ -142,27 +161,32 @@ class ServoCore:
         c = self.counters
         if pose.dof_set != self.dof_set or len(pose.values) != len(self.dof_names):
             c.wrong_rig += 1
+            self.last_refusal = "wrong_rig"
             return False
         values = np.asarray(pose.values, dtype=np.float64)
         if not np.all(np.isfinite(values)):
             c.non_finite += 1
+            self.last_refusal = "non_finite"
             return False
         if np.any(values < self._sane_lo) or np.any(values > self._sane_hi):
             c.out_of_range += 1
+            self.last_refusal = "out_of_range"
             return False
-        if pose.seq <= self.last_seq:
-            if pose.t_ns and self.last_t_ns >= 0 and pose.t_ns > self.last_t_ns:
-                c.restarts += 1
-            else:
-                c.stale += 1
+        reason = self._order(pose, now_ns)
+        if reason:
+            if self._refusing_since is None:
+                self._refusing_since = now_ns
+            self._refused_run += 1
+            if self._refused_run < RESYNC_MIN or now_ns - self._refusing_since < RESYNC_NS:
+                setattr(c, reason, getattr(c, reason) + 1)
+                self.last_refusal = reason
                 return False
-        elif pose.t_ns and 0 <= pose.t_ns < self.last_t_ns:
-            # seq moved on but the publisher's clock went back: an out-of-order mix of two
-            # publishers, or garbage. Newest time wins.
-            c.stale += 1
-            return False
+            c.resyncs += 1  # a lasting run of refusals: follow the stream as it is now
+        self._refusing_since = None
+        self._refused_run = 0
         self.last_seq = pose.seq
         self.last_t_ns = pose.t_ns if pose.t_ns else self.last_t_ns
+        self.last_accept_ns = now_ns
         c.accepted += 1
         if pose.flags & f.POSE_HOLD:
             c.held += 1
@@ -187,6 +211,23 @@ class ServoCore:
         self.cur_src_ns = pose.src_t_ns
         self.last_fresh_ns = now_ns
         return True
+
+    def _order(self, pose: f.CreaturePose, now_ns: int) -> str:
+        """"stale" or "implausible" if ``pose`` is out of order or impossible in time, else ""."""
+        if pose.t_ns and self.last_t_ns >= 0 and self.last_accept_ns is not None:
+            ahead = (pose.t_ns - self.last_t_ns) - (now_ns - self.last_accept_ns)
+            if ahead > TIME_SLACK_NS:
+                return "implausible"
+        if pose.seq <= self.last_seq:
+            if pose.t_ns and self.last_t_ns >= 0 and pose.t_ns > self.last_t_ns:
+                self.counters.restarts += 1
+                return ""
+            return "stale"
+        if pose.t_ns and 0 <= pose.t_ns < self.last_t_ns:
+            # seq moved on but the publisher's clock went back: an out-of-order mix of two
+            # publishers, or garbage. Newest time wins.
+            return "stale"
+        return ""
 
     def engage_estop(self, engage: bool, now_ns: int) -> None:
         """E-stop on/off. After a torque-off E-stop the node resyncs the servos' positions

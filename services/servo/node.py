@@ -46,7 +46,7 @@ from protocol import frames as f
 from protocol.topics import with_namespace
 from services.runtime.config import ConfigError
 from services.runtime.node import Declaration, Node, Output
-from services.servo.core import ServoCore, dof_set_for
+from services.servo.core import RESYNC_NS, ServoCore, dof_set_for
 
 log = logging.getLogger("services.servo")
 
@@ -273,11 +273,16 @@ class ServoNode(Node):
 
     def on_frame(self, topic: str, frame: f.Frame, now_ns: int) -> list[Output]:
         if topic == self.t_pose and isinstance(frame, f.CreaturePose):
-            self.core.on_pose(frame, now_ns)
             c = self.core.counters
+            resyncs = c.resyncs
+            if not self.core.on_pose(frame, now_ns):
+                self.refuse(self.core.last_refusal or "refused", topic, f"seq {frame.seq}, t_ns {frame.t_ns}")
+            elif c.resyncs != resyncs:
+                log.warning("poses refused for %.0f ms: following the stream from seq %d, t_ns %d (%d resyncs)",
+                            RESYNC_NS / 1e6, frame.seq, frame.t_ns, c.resyncs)
             if c.refused in (1, 10, 100) or (c.refused and c.refused % 1000 == 0):
-                log.warning("poses refused so far: %d wrong rig, %d non-finite, %d out of range, %d stale",
-                            c.wrong_rig, c.non_finite, c.out_of_range, c.stale)
+                log.warning("poses refused so far: %d wrong rig, %d non-finite, %d out of range, %d stale, "
+                            "%d implausible time", c.wrong_rig, c.non_finite, c.out_of_range, c.stale, c.implausible)
             return []
         if topic == "sys.estop" and isinstance(frame, f.EStop):
             return self._estop(frame, now_ns)

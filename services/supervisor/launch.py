@@ -133,6 +133,7 @@ class _ServiceTable(msgspec.Struct, forbid_unknown_fields=True):
     host: str | None = None
     port: Annotated[int, Meta(ge=0, le=65535)] = 0
     connect: list[str] = []
+    stall_timeout_s: _NonNegFloat = 5.0
     config: dict[str, Any] = {}
 
 
@@ -158,6 +159,9 @@ class ServiceDef:
     host: str | None = None  # own bind address (tcp); None: the [bus] settings
     port: int = 0  # own tcp port; 0: any free port
     connect: tuple[str, ...] = ()  # publisher endpoints on top of [bus] static_peers
+    #: Alive but no output for this long while valid inputs arrive: *stalled* (0: never);
+    #: shown, and handled as a failure (restarted unless ``restart = "never"``).
+    stall_timeout_s: float = 5.0
 
 
 @dataclass(frozen=True)
@@ -456,6 +460,7 @@ def parse_launch(text: str, path: Path) -> LaunchFile:
             host=st.host,
             port=st.port,
             connect=tuple(st.connect),
+            stall_timeout_s=st.stall_timeout_s,
         )
     order = start_order(services)
     if not order:

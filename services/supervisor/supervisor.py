@@ -21,6 +21,12 @@ Behaviour (defaults come from the launch file, see :mod:`services.supervisor.lau
   a capped exponential backoff (``backoff_initial_s`` doubling up to ``backoff_max_s``; reset
   after ``backoff_reset_s`` of stable running). More than ``max_restarts`` restarts within
   ``restart_window_s`` mark the service *failed*.
+- **Stalls.** A running service that declares inputs and outputs, keeps heartbeating, and
+  publishes nothing for ``stall_timeout_s`` (default 5 s, 0: never) while valid frames keep
+  arriving (``frames_in - rejected`` grows: garbage does not count) is *stalled*: shown as
+  ``stalled`` (table, ``supervisor.json``), logged, and handled as a failure: SIGKILLed and
+  restarted, unless ``restart = "never"`` (then only shown). Issue 17 item 1: one frame with an
+  absurd time once left the blend "running, 0.0 Hz" for good.
 - **Warm standby.** While every service is up, one extra process waits with its imports done
   (``services.runtime.standby``); the next restart of any service adopts it, so a restart
   costs the service's own start, not a new interpreter (1 s budget: measured 0.08-0.33 s warm
@@ -292,10 +298,21 @@ class ServiceState:
     reason: str = ""  # why it is finished/failed/in backoff
     last_log: str = ""
     spawn_count: int = 0
+    #: Stall watch: supervisor time and valid input count when the output last advanced.
+    progress_ns: int = 0
+    progress_in: int = 0
+    progress_out: int = -1
+    stalled: bool = False
 
     @property
     def name(self) -> str:
         return self.svc.name
+
+    @property
+    def shown_state(self) -> str:
+        """The state as shown (table, ``supervisor.json``): ``stalled`` for a running service
+        that produces nothing while its inputs flow."""
+        return "stalled" if self.stalled and self.state == "running" else self.state
 
     @property
     def restarts(self) -> int:
@@ -515,6 +532,7 @@ class Supervisor:
             return  # another stack's service, or the last words of a previous process
         st.last_hb = hb
         st.last_hb_ns = now
+        self._watch_stall(st, hb, now)
         if st.state == "starting":
             st.state = "running"
             st.started_ns = now
@@ -522,6 +540,37 @@ class Supervisor:
             st.ever_started = True
             self._dirty = True
             log.info("%s: started (pid %d)", st.name, st.pid)
+
+    def _watch_stall(self, st: ServiceState, hb: f.Heartbeat, now: int) -> None:
+        """The stall rule (module docstring): outputs stopped while valid inputs arrive."""
+        decl = st.svc.declaration
+        limit = st.svc.stall_timeout_s
+        if limit <= 0 or not decl.inputs or not decl.outputs:
+            return
+        valid_in = hb.frames_in - hb.rejected
+        if hb.frames_out != st.progress_out or st.progress_ns == 0 or valid_in < st.progress_in:
+            if st.stalled:
+                log.warning("%s: output resumed (no longer stalled)", st.name)
+                st.stalled = False
+                self._dirty = True
+            st.progress_ns, st.progress_in, st.progress_out = now, valid_in, hb.frames_out
+            return
+        inputs = valid_in - st.progress_in
+        quiet_s = (now - st.progress_ns) / 1e9
+        if quiet_s < limit or inputs < max(3, int(limit)):  # inputs flow: about 1 Hz or more
+            return
+        if not st.stalled:
+            st.stalled = True
+            self._dirty = True
+            why = (f"stalled: no output for {quiet_s:.1f} s while {inputs} valid frames arrived "
+                   f"({hb.refused} refused so far)")
+            st.reason = why
+            if st.svc.restart == "never":
+                log.error("%s: %s (restart = never: left running)", st.name, why)
+            elif not st.kill_reason and st.proc is not None:
+                st.kill_reason = why
+                log.warning("%s: %s; killing pid %d", st.name, why, st.pid)
+                _killpg(st.pid, signal.SIGKILL)
 
     def _on_log(self, frame: f.Log) -> None:
         st = self.states.get(frame.service)
@@ -683,6 +732,8 @@ class Supervisor:
         st.spawned_ns = time.monotonic_ns()
         st.started_ns = 0
         st.kill_reason = ""
+        st.stalled = False
+        st.progress_ns, st.progress_in, st.progress_out = 0, 0, -1
         st.exit_code = None
         st.last_hb = None
         st.spawn_count += 1
@@ -802,7 +853,7 @@ class Supervisor:
             "services": {
                 st.name: {
                     "type": st.svc.type,
-                    "state": st.state,
+                    "state": st.shown_state,
                     "pid": st.pid,
                     "restarts": st.restarts,
                     "spawns": st.spawn_count,
