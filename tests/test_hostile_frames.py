@@ -18,6 +18,7 @@ from typing import Any
 
 import msgspec
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -260,3 +261,51 @@ def test_recorder_records_and_a_looping_replay_replays_absurd_times(tmp_path: Pa
             assert codec.FrameDecoder().decode(topic, codec.encode(frame)) is not None
             sent += 1
     assert rep.loops >= 3 and sent >= 12
+
+
+# -- the same on a running stack ------------------------------------------------------------------
+
+
+def test_running_stack_keeps_publishing_after_a_hostile_skeleton(monkeypatch: pytest.MonkeyPatch) -> None:
+    """replay -> mapping, classify -> blend as processes; one ``seq=0, src_t_ns=2**63-1``
+    skeleton injected on the bus; creature.pose keeps flowing and the blend counts the refusal.
+    Waits are on counts with generous bounds, never fixed sleeps."""
+    import shutil
+    import tempfile
+    import time
+
+    from services.runtime.bus import Bus
+    from tests.faultstack import Watcher, pipeline_launch
+    from tests.test_supervisor import Stack
+
+    base = Path(tempfile.mkdtemp(prefix="ph-", dir="/tmp"))
+    monkeypatch.setenv("PUPPET_RUN_BASE", str(base / "run"))
+    stack = Stack(base, "hostile", pipeline_launch(None, name="hostile", heartbeat_s=0.25, heartbeat_timeout_s=3.0))
+    watch = Watcher(stack.run_dir, ["creature.pose", "sys.heartbeat"])
+    inject: Bus | None = None
+    try:
+        poses = watch.topics["creature.pose"]
+        watch.wait(lambda: len(poses.t_ns) >= 30, 60.0, lambda: f"creature poses\n{stack.stderr()[-3000:]}")
+        inject = Bus("_inject", stack.run_dir, [])
+        missing = inject.wait_for_subscribers({"capture.skeleton": 2}, 20.0, names=["mapping", "classify"])
+        assert not missing, missing
+        sk = msgspec.structs.replace(INPUT[0], seq=0, t_ns=time.monotonic_ns(), src_t_ns=2**63 - 1)
+        t_inject = time.monotonic_ns()
+        inject.publish("capture.skeleton", sk)
+        # Pumped until 3 s after the injection (bounded): then the second and third seconds after it
+        # must hold nearly all their poses (30 Hz), from the same blend process (no restart: the
+        # supervisor's stall rule would only bring it back after 5 s).
+        t1, t3 = t_inject + 1_000_000_000, t_inject + 3_000_000_000
+        watch.wait(lambda: time.monotonic_ns() > t3, 30.0, "3 s after the injection")
+        flowing = sum(1 for t in poses.t_ns if t1 < t <= t3)
+        assert flowing >= 45, f"{flowing} creature poses in the 2 s from 1 s after the injection"
+        watch.wait(lambda: (hb := watch.last_hb.get("blend")) is not None and hb.refused >= 1, 10.0,
+                   "the blend's heartbeat to count the refused frames")
+        st = stack.status()
+        assert st is not None and st["services"]["blend"]["restarts"] == 0, st
+    finally:
+        if inject is not None:
+            inject.close()
+        watch.close()
+        stack.cleanup()
+        shutil.rmtree(base, ignore_errors=True)
