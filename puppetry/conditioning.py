@@ -59,6 +59,8 @@ class JointConditioner:
 
     def __init__(self, config: ConditionerConfig | None = None) -> None:
         self.config = config or ConditionerConfig()
+        self._prev_t: float | None = None  # the previous frame's time
+        self.time_resets = 0  # frame-time discontinuities that forgot the history
         self.reset()
 
     def _clock(self, t_s: float) -> None:
@@ -72,8 +74,7 @@ class JointConditioner:
 
     def reset(self) -> None:
         """Forget all history (new performer)."""
-        self._prev_t: float | None = None
-        self.time_resets = getattr(self, "time_resets", 0)  # frame-time discontinuities seen
+        self._prev_t = None
         self._last = np.full((NUM_JOINTS, 3), np.nan)
         self._vel = np.zeros((NUM_JOINTS, 3))
         self._last_t = np.full(NUM_JOINTS, np.nan)  # time of the last valid observation
