@@ -309,3 +309,24 @@ def test_running_stack_keeps_publishing_after_a_hostile_skeleton(monkeypatch: py
         watch.close()
         stack.cleanup()
         shutil.rmtree(base, ignore_errors=True)
+
+
+def test_a_late_delivery_does_not_make_the_next_frames_look_early() -> None:
+    """The time rule compares lags (local time - frame time) with the smallest seen, so a frame
+    delivered 0.6 s late (a stalled loop), with nothing after it for a while (dropped), does not
+    get the prompt frames after that refused."""
+    p = Pipeline.make()
+    now = T0
+    poses = []
+    for k in range(50):
+        if 21 <= k <= 35:
+            continue  # lost after the late one (latest-value drops, a pause upstream)
+        t = T0 + k * FRAME_NS
+        now = max(now, t + 2_000_000 + (600_000_000 if k == 20 else 0))  # pose 20 arrives 0.6 s late
+        pose = f.CreaturePose(seq=k, t_ns=t, src_t_ns=t, dof_set=PROFILE.dof_set, values=[0.0] * len(PROFILE.dof_names))
+        poses.append(p.servo.on_pose(pose, now))
+        d = f.DirectPose(seq=k, t_ns=t, src_t_ns=t, dof_set=PROFILE.dof_set, values=[0.0] * len(PROFILE.dof_names))
+        p.blend.add_direct(d, now)
+        p.blend.flush(now + p.blend.timeout_ns)
+    assert all(poses) and p.servo.counters.implausible == 0, p.servo.counters
+    assert p.blend.implausible == 0 and p.blend.late == 0

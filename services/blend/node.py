@@ -16,9 +16,12 @@ Frames without a source time (``src_t_ns`` 0) are never taken for a restart.
 One valid frame with an absurd time or ``seq`` (issue 17 item 1: ``seq=0, src_t_ns=2**63-1``
 took the output to 0 Hz for good) must not stop the output:
 
-- a source time cannot run ahead of this process's clock: a frame whose ``src_t_ns`` is later
-  than the last emitted pose's by more than the local time since then (plus
-  ``TIME_SLACK_NS``) is refused (``implausible-time``), never taken for a restart;
+- a source time cannot run ahead of this process's clock: the lag ``now - src_t_ns`` of a
+  frame (capture to here) is never much below the smallest lag seen so far, so a frame whose
+  lag is more than ``TIME_SLACK_NS`` below it is refused (``implausible-time``), never taken
+  for a restart. (A minimum, not the last frame's lag: a frame delivered late, after a stall,
+  must not make the next, prompt ones look early. Only differences of one clock are compared,
+  so a capture on another machine works the same.);
 - whatever else goes wrong (an absurd first frame, a source on another machine whose clock
   jumped), a run of refusals lasting ``RESYNC_NS`` (at least ``RESYNC_MIN`` frames, none
   accepted in between) resynchronises: the join starts over at the current frame
@@ -43,7 +46,7 @@ log = logging.getLogger("services.blend")
 
 #: Skeleton flags that make the output unreliable: downstream should hold.
 _HOLD_FLAGS = f.SKEL_LOST | f.SKEL_STALE
-#: How far a source time may run ahead of the local time elapsed since the last emitted pose.
+#: How far below the smallest lag seen (local time - src_t_ns) a frame's lag may be.
 TIME_SLACK_NS = 500_000_000
 #: A run of refused frames this long (and at least RESYNC_MIN of them) resynchronises the join.
 RESYNC_NS = 200_000_000
@@ -80,7 +83,7 @@ class BlendCore:
         self.restarts = 0  # upstream restarts seen (seq started over with later source times)
         self.last_src_ns = 0  # src_t_ns of the last emitted pose
         self.epoch_src_ns = 0  # src_t_ns of the first frame since the last restart
-        self.last_emit_ns: int | None = None  # local time the last pose was emitted
+        self.min_lag_ns: int | None = None  # smallest now - src_t_ns of a frame taken so far
         self.implausible = 0  # refused: source time ahead of the local clock (counted)
         self.resyncs = 0  # runs of refusals that resynchronised the join
         self._refusing_since: int | None = None  # local time of the first refusal of the run
@@ -111,11 +114,10 @@ class BlendCore:
         src = frame.src_t_ns
         if src and src < self.epoch_src_ns:
             return "late"  # in flight from before the source restarted
-        if src and self.last_src_ns and src > self.last_src_ns and self.last_emit_ns is not None:
-            ahead = (src - self.last_src_ns) - (now_ns - self.last_emit_ns)
-            if ahead > TIME_SLACK_NS:
-                return "implausible-time"  # the source's clock cannot run ahead of ours
+        if src and self.min_lag_ns is not None and now_ns - src < self.min_lag_ns - TIME_SLACK_NS:
+            return "implausible-time"  # the source's clock cannot run ahead of ours
         if frame.seq > self.last_seq:
+            self._took(frame, now_ns)
             return None
         if src and self.last_src_ns and src > self.last_src_ns:
             self.restarts += 1
@@ -124,8 +126,14 @@ class BlendCore:
                 "the join starts over (%d restarts so far)", self.last_seq, frame.seq, self.restarts,
             )
             self._start_over(src)
+            self._took(frame, now_ns)
             return None
         return "late"
+
+    def _took(self, frame: f.DirectPose | f.CoupledPose, now_ns: int) -> None:
+        if frame.src_t_ns:
+            lag = now_ns - frame.src_t_ns
+            self.min_lag_ns = lag if self.min_lag_ns is None else min(self.min_lag_ns, lag)
 
     def _start_over(self, src: int) -> None:
         self.direct.clear()
@@ -152,6 +160,8 @@ class BlendCore:
             )
             self._start_over(frame.src_t_ns)
             self.last_src_ns = 0
+            self.min_lag_ns = None  # perhaps another clock now: learnt again from this frame
+            self._took(frame, now_ns)
             self._refusing_since = None
             self._refused_run = 0
             return False
@@ -199,7 +209,6 @@ class BlendCore:
                 break  # keep order: later frames wait for this one
             del self.direct[seq]
             out.append(self._blend(d, c))
-            self.last_emit_ns = now_ns
         for s in [s for s in self.coupled if s <= self.last_seq]:
             del self.coupled[s]
         return out

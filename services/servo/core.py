@@ -26,9 +26,10 @@ Decisions:
   older than the newest accepted one: ``seq`` not above the last one *and* ``t_ns`` not later.
   A smaller ``seq`` with a later ``t_ns`` is a restarted publisher and is accepted.
 - One pose with an absurd time must not freeze the puppet (issue 17 item 1: one ``t_ns = 2**63``
-  made every later pose stale). A publisher's clock cannot run ahead of this process's: a pose
-  whose ``t_ns`` is later than the newest accepted one's by more than the local time since then
-  (plus ``TIME_SLACK_NS``) is refused (``implausible``). And a run of refusals (stale or
+  made every later pose stale). A publisher's clock cannot run ahead of this process's: the lag
+  ``now - t_ns`` of a pose is never much below the smallest lag of the poses accepted so far, so
+  one more than ``TIME_SLACK_NS`` below it is refused (``implausible``; a minimum, so a pose
+  delivered late after a stall does not make the next ones look early). And a run of refusals (stale or
   implausible, at least ``RESYNC_MIN`` poses over ``RESYNC_NS``, none accepted in between)
   resynchronises: the current pose is accepted as from a new publisher (``resyncs``). Neither
   compares times of two machines' clocks, so a blend on another machine works the same.
@@ -57,7 +58,7 @@ FloatArray = NDArray[np.float64]
 
 _MIN_INTERVAL_NS = 5_000_000
 _MAX_INTERVAL_NS = 200_000_000
-#: How far a pose's ``t_ns`` may run ahead of the local time elapsed since the newest accepted.
+#: How far below the smallest lag seen (local time - t_ns) a pose's lag may be.
 TIME_SLACK_NS = 500_000_000
 #: A run of refused poses this long (and at least RESYNC_MIN of them) resynchronises: well
 #: inside the hold time T1, so one absurd pose does not even make the puppet hold.
@@ -124,7 +125,7 @@ class ServoCore:
         self.last_fresh_ns: int | None = None
         self.last_seq = -1
         self.last_t_ns = -1
-        self.last_accept_ns: int | None = None  # local time the newest pose was accepted
+        self.min_lag_ns: int | None = None  # smallest now - t_ns of an accepted pose
         self._refusing_since: int | None = None
         self._refused_run = 0
         self.last_refusal = ""  # reason of the newest refusal (the node counts it)
@@ -182,11 +183,14 @@ class ServoCore:
                 self.last_refusal = reason
                 return False
             c.resyncs += 1  # a lasting run of refusals: follow the stream as it is now
+            self.min_lag_ns = None  # perhaps another clock now: learnt again from this pose
         self._refusing_since = None
         self._refused_run = 0
         self.last_seq = pose.seq
         self.last_t_ns = pose.t_ns if pose.t_ns else self.last_t_ns
-        self.last_accept_ns = now_ns
+        if pose.t_ns:
+            lag = now_ns - pose.t_ns
+            self.min_lag_ns = lag if self.min_lag_ns is None else min(self.min_lag_ns, lag)
         c.accepted += 1
         if pose.flags & f.POSE_HOLD:
             c.held += 1
@@ -214,10 +218,8 @@ class ServoCore:
 
     def _order(self, pose: f.CreaturePose, now_ns: int) -> str:
         """"stale" or "implausible" if ``pose`` is out of order or impossible in time, else ""."""
-        if pose.t_ns and self.last_t_ns >= 0 and self.last_accept_ns is not None:
-            ahead = (pose.t_ns - self.last_t_ns) - (now_ns - self.last_accept_ns)
-            if ahead > TIME_SLACK_NS:
-                return "implausible"
+        if pose.t_ns and self.min_lag_ns is not None and now_ns - pose.t_ns < self.min_lag_ns - TIME_SLACK_NS:
+            return "implausible"
         if pose.seq <= self.last_seq:
             if pose.t_ns and self.last_t_ns >= 0 and pose.t_ns > self.last_t_ns:
                 self.counters.restarts += 1
