@@ -19,9 +19,9 @@ took the output to 0 Hz for good) must not stop the output:
 - a source time cannot run ahead of this process's clock: the lag ``now - src_t_ns`` of a
   frame (capture to here) is never much below the smallest lag seen so far, so a frame whose
   lag is more than ``TIME_SLACK_NS`` below it is refused (``implausible-time``), never taken
-  for a restart. (A minimum, not the last frame's lag: a frame delivered late, after a stall,
-  must not make the next, prompt ones look early. Only differences of one clock are compared,
-  so a capture on another machine works the same.);
+  for a restart. It is a minimum, not the last frame's lag, so a frame delivered late (after
+  a stall) does not make the prompt ones after it look early. Between two machines' clocks
+  the lag is just offset (constant up to drift), so a capture elsewhere works the same;
 - whatever else goes wrong (an absurd first frame, a source on another machine whose clock
   jumped), a run of refusals lasting ``RESYNC_NS`` (at least ``RESYNC_MIN`` frames, none
   accepted in between) resynchronises: the join starts over at the current frame
