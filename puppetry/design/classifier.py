@@ -169,6 +169,10 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
     },
     "robust": {
         "derivative_window": 15,
+        # Measured (2026-12-20): summary_s 0.5 with augment_copies 10 took real new people
+        # (UTD-MHAD s1-s4, arms set, bench/bench_real_people.py) from 63.5 to 71-72 % mean
+        # per-class, but the synthetic Table 5 from 87-95 to 84-93 % and fit time x2-3; kept
+        # as an option ([classifier] in DESIGN.toml), not the default. See the issue-13 note.
         "summary_s": 0.8,
         "normalise_scale": True,
         "subtract_rest": True,

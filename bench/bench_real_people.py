@@ -1,0 +1,127 @@
+"""Recognition of real people who are not the designer (issue 13): leave-one-person-out.
+
+UTD-MHAD (8 people, Kinect v1) with two cycle sets (``utd-arms``: wave, clap, arm curl onto
+the mammoth; ``utd-legs``: jogging and walking in place plus front boxing onto the dinosaur)
+and HDM05 (5 actors, optical mocap; squat, hop, rotate arms, jog). Every person serves once as
+the designer; the others are the naive users. The protocol is
+:mod:`puppetry.design.real_people` (the designer's takes, the users' shuffled sessions, the
+labels), the classifier is the one ``puppet design fit`` trains (``--recipe``, default the
+design phase's default), scoring is ``puppet design evaluate``'s.
+
+Prints per set and designer the mean per-class accuracy (raw decision, both queue rules), the
+pooled Table 5 matrix, false triggers on the other actions and on ReActIdle idle standing,
+onset/offset latencies, and the designer's own held-out repetitions; writes
+``bench/results/real_people.json``.
+
+    OPENBLAS_NUM_THREADS=1 python bench/bench_real_people.py [--quick] [--sets utd-arms,hdm05]
+        [--recipe robust|paper] [--no-self]
+
+``--quick``: designers 1-2 only and no held-out repetitions (a smoke run).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.common import print_table, write_result  # noqa: E402
+from puppetry.design import real_people as rp  # noqa: E402
+from puppetry.design.classifier import ClassifierConfig  # noqa: E402
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="two designers, no held-out repetitions")
+    ap.add_argument("--sets", default="utd-arms,utd-legs,hdm05", help="comma-separated cycle sets")
+    ap.add_argument("--recipe", default="robust", choices=("robust", "paper"))
+    ap.add_argument("--no-self", action="store_true", help="skip the designer's held-out repetitions")
+    ap.add_argument("--data", type=Path, default=DATA, help="folder holding utd-mhad/, hdm05/, reactidle/")
+    args = ap.parse_args(argv)
+
+    t_all = time.perf_counter()
+    trainer = rp.default_trainer(ClassifierConfig(recipe=args.recipe))
+    idle = rp.load_idle(args.data / "reactidle", max_s=60.0)
+    figures: dict[str, dict[str, float]] = {}
+    details: dict[str, object] = {}
+    datasets: dict[str, rp.Dataset] = {}
+    for name in [s.strip() for s in args.sets.split(",") if s.strip()]:
+        cset = rp.CYCLE_SETS[name]
+        if cset.dataset not in datasets:
+            t0 = time.perf_counter()
+            datasets[cset.dataset] = rp.load_dataset(cset.dataset, args.data)
+            print(f"loaded {cset.dataset}: {len(datasets[cset.dataset].clips)} clips "
+                  f"in {time.perf_counter() - t0:.1f} s", flush=True)
+        ds = datasets[cset.dataset]
+        designers = ds.people[:2] if args.quick else ds.people
+        res = rp.run_lopo(ds, cset, trainer, designers=designers, idle=idle,
+                          progress=lambda m: print("  " + m, flush=True))
+        summ = res.summary()
+        pooled = summ["pooled"]
+        row: dict[str, float] = {
+            "class_acc_raw_pct": pooled["class_accuracy_raw"],
+            "class_acc_fast_pct": pooled["class_accuracy_fast"],
+            "class_acc_paper_pct": pooled["class_accuracy_paper"],
+            "false_other_pct": pooled["false_trigger_other_pct"],
+            "false_idle_pct": pooled["false_trigger_idle_pct"],
+            "onset_fast_s": pooled["onset_s_fast"] if pooled["onset_s_fast"] is not None else float("nan"),
+            "offset_fast_s": pooled["offset_s_fast"] if pooled["offset_s_fast"] is not None else float("nan"),
+            "train_s": pooled["train_s_mean"],
+        }
+        if not (args.quick or args.no_self):
+            own = rp.run_designer_self(ds, cset, trainer, designers=designers,
+                                       progress=lambda m: print("  " + m, flush=True))
+            row["designer_own_reps_pct"] = round(own.class_accuracy("raw"), 2)
+            summ["designer_own_reps"] = {
+                "class_accuracy_raw": round(own.class_accuracy("raw"), 2),
+                "table_raw_pct": np.round(own.table_pct("raw"), 1).tolist(),
+                "labels": own.labels,
+            }
+        if name == "utd-arms" and not args.quick:
+            # The robust recipe's summary window and augmentation count were chosen on this set
+            # with people s1-s4 only (designers and users); s5-s8 among themselves never took
+            # part in that choice: the honest figure for this set.
+            held = ds.people[4:]
+            res_h = rp.run_lopo(ds, cset, trainer, designers=held, users=held, idle=())
+            ph = res_h.summary()["pooled"]
+            row["heldout_s5_s8_raw_pct"] = ph["class_accuracy_raw"]
+            row["heldout_s5_s8_false_other_pct"] = ph["false_trigger_other_pct"]
+            summ["heldout_s5_s8"] = ph
+        figures[name] = row
+        details[name] = summ
+        print(f"\n{name} pooled Table 5 (raw, % of each true class; rows true, columns decided):")
+        labels = pooled["labels"]
+        print("            " + " ".join(f"{lab:>9}" for lab in labels))
+        for lab, r in zip(labels, pooled["table_raw_pct"]):
+            print(f"  {lab:>9} " + " ".join(f"{v:9.1f}" for v in r))
+        print(flush=True)
+
+    print_table(figures, f"Real people, leave-one-person-out ({args.recipe} recipe; "
+                         "mean per-class accuracy %, false triggers % of none frames)")
+    path = write_result("real_people", {
+        "figures": figures,
+        "params": {"recipe": args.recipe, "quick": args.quick, "fps": rp.FPS,
+                   "margin_s": rp.MARGIN_S, "settle_s": rp.SETTLE_S, "rest_s": rp.REST_S,
+                   "motion_speed_m_s": rp.MOTION_SPEED,
+                   "targets": {"class_acc_raw_pct": 90, "false_other_pct": 3, "false_idle_pct": 1,
+                               "designer_own_reps_pct": 95}},
+        "sets": details,
+        "total_s": round(time.perf_counter() - t_all, 1),
+    })
+    print(f"wrote {path} ({time.perf_counter() - t_all:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

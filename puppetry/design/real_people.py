@@ -1,0 +1,525 @@
+"""Real people as the acceptance test of recognition: UTD-MHAD and HDM05, leave-one-person-out.
+
+The synthetic naive users come from the project's own generator; they are a development aid,
+not a stand-in for people. This module turns two real multi-person data sets into the paper's
+Table 5 protocol, with one real person as the designer and the others as naive users:
+
+- **Designer** (every person once): one cycle take per class, their repetitions of the cycle
+  action joined, each cropped to its *core* (:func:`core_span`: the motion, less the raise
+  into it and the lowering out of it, as a designer crops a mimic take); a rest take (their
+  standing frames: the first :data:`REST_S` of every clip that starts standing); free-motion
+  takes (``mimics = "none"``): all repetitions of a few other actions fixed per set
+  (:attr:`CycleSet.designer_none`), never chosen by looking at the users' scores.
+- **Naive user** (every other person): one session that joins their clips of every action in a
+  shuffled order (seeded per user). A cycle clip is labelled with its class over its core,
+  ``ignore`` over the raise and lowering (:data:`MARGIN_S` at each end of the motion) and
+  ``none`` where the person stands; every other action is ``none`` throughout. The user is
+  calibrated on their own standing frames, as ``puppet design evaluate --rest`` does.
+- **Scores** (:func:`run_lopo`): the Table 5 matrix and mean per-class accuracy (raw decision
+  and per queue rule), false triggers (% of a none frame given a cycle) on the other actions
+  and on idle standing (ReActIdle), onset/offset latency, and the designer's own held-out
+  repetitions (leave one repetition out, :func:`run_designer_self`).
+
+Decisions, fixed before any score was looked at: the motion of a clip starts at the first and
+ends after the last frame whose fastest joint (root coordinates) moves faster than
+:data:`MOTION_SPEED` (0.5 m/s); frames that follow a label change by less than ``settle_s``
+(0.4 s: the classifier's windows still hold the previous motion) are not scored.
+
+Data (``../shared/data``; research use, cite the papers, never shipped in the package):
+UTD-MHAD (Chen, Jafari, Kehtarnavaz, ICIP 2015; Kinect v1 CSV, 30 Hz, 8 people x 27 actions x
+4 repetitions) and HDM05 (Mueller et al., Universitaet Bonn CG-2007-2; ASF/AMC, 120 Hz, 5
+actors), resampled to :data:`FPS`.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from puppetry.design.classifier import NONE, ClassifierConfig, MotionClassifier, train_classifier
+from puppetry.design.evaluate import Evaluation, Segment, evaluate
+from puppetry.features.kinematics import to_root
+
+FloatArray = NDArray[np.float64]
+
+#: The classifier's rate for every data set (UTD-MHAD's own; HDM05 is resampled from 120 Hz).
+FPS = 30.0
+#: A joint faster than this (m/s, root coordinates) means the person is moving.
+MOTION_SPEED = 0.5
+#: Raise into / lowering out of a cycle's motion: not scored, not trained on (seconds).
+MARGIN_S = 0.4
+#: Standing frames taken from the start of each clip for the rest take (seconds).
+REST_S = 0.2
+#: Frames after a label change that are not scored (seconds).
+SETTLE_S = 0.4
+#: Repetition folds of the designer's own held-out test: a clip's fold is its rank among the
+#: person's clips of that action, modulo this (UTD-MHAD: the repetition t1..t4 itself).
+REP_FOLDS = 4
+
+
+@dataclass(frozen=True)
+class Clip:
+    """One repetition of one action by one person, at :data:`FPS`."""
+
+    person: str
+    action: str
+    rep: int
+    positions: FloatArray
+    #: The clip starts with the person standing (their rest take may use its first frames).
+    starts_standing: bool = True
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """Clips of several people."""
+
+    name: str
+    clips: tuple[Clip, ...]
+
+    @property
+    def people(self) -> list[str]:
+        return sorted({c.person for c in self.clips}, key=_natural)
+
+    def of(self, person: str, action: str | None = None) -> list[Clip]:
+        """The person's clips (of one action), in repetition order."""
+        out = [c for c in self.clips if c.person == person and (action is None or c.action == action)]
+        return sorted(out, key=lambda c: (c.action, c.rep))
+
+
+@dataclass(frozen=True)
+class CycleSet:
+    """Which actions of a data set are cycles (action -> class) and the designer's none takes."""
+
+    name: str
+    dataset: str
+    cycles: Mapping[str, str]
+    designer_none: tuple[str, ...]
+    #: The creature whose cycles the classes stand for, and class -> that creature's cycle.
+    creature: str = ""
+    cycle_of: Mapping[str, str] = field(default_factory=dict)
+    #: Raise into / lowering out of the motion at each end of a clip (not scored, not trained).
+    margin_s: float = MARGIN_S
+    #: A user's repetitions of one action play back to back as one block (clips cut from one
+    #: continuous take, HDM05) rather than one clip at a time (UTD-MHAD: each repetition
+    #: starts and ends standing).
+    join_reps: bool = False
+    #: Actions whose first frames make the rest take (empty: every clip that starts standing).
+    rest_actions: tuple[str, ...] = ()
+
+    @property
+    def classes(self) -> list[str]:
+        return list(self.cycles.values())
+
+
+UTD_ACTIONS: dict[int, str] = {
+    1: "swipe_left", 2: "swipe_right", 3: "wave", 4: "clap", 5: "throw", 6: "arm_cross",
+    7: "basketball_shoot", 8: "draw_x", 9: "draw_circle_cw", 10: "draw_circle_ccw",
+    11: "draw_triangle", 12: "bowling", 13: "boxing", 14: "baseball_swing", 15: "tennis_swing",
+    16: "arm_curl", 17: "tennis_serve", 18: "push", 19: "knock", 20: "catch",
+    21: "pickup_throw", 22: "jog", 23: "walk", 24: "sit_to_stand", 25: "stand_to_sit",
+    26: "lunge", 27: "squat",
+}
+
+#: The cycle sets of the benchmark. The designer's none actions were fixed with the sets.
+CYCLE_SETS: dict[str, CycleSet] = {
+    "utd-arms": CycleSet(
+        "utd-arms", "utd-mhad", {"wave": "wave", "clap": "clap", "arm_curl": "curl"},
+        ("swipe_right", "arm_cross", "baseball_swing", "push", "lunge"),
+        "mammoth", {"wave": "ear_flap", "clap": "trunk_swing", "curl": "walk"},
+    ),
+    "utd-legs": CycleSet(
+        "utd-legs", "utd-mhad", {"jog": "jog", "walk": "walk", "boxing": "boxing"},
+        ("swipe_right", "arm_cross", "baseball_swing", "push", "lunge"),
+        "dinosaur", {"walk": "walk", "jog": "run", "boxing": "roar"},
+    ),
+    "hdm05": CycleSet(
+        "hdm05", "hdm05",
+        {"squat1Reps": "squat", "hopBothLegs1hops": "hop",
+         "rotateArmsBothBackward1Reps": "rotate_arms", "jogLeftCircle4StepsRstart": "jog"},
+        ("elbowToKnee1RepsLelbowStart", "kickLFront1Reps"),
+        # Each HDM05 file is one repetition cut from a take of several, all motion: no margin;
+        # a squat starts standing upright (the other clips start mid-motion).
+        margin_s=0.0, join_reps=True, rest_actions=("squat1Reps",),
+    ),
+}
+
+
+def _natural(s: str) -> tuple[Any, ...]:
+    return tuple(int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s))
+
+
+def load_utd_mhad(root: str | Path, people: Iterable[int] | None = None,
+                  actions: Iterable[int] | None = None) -> Dataset:
+    """UTD-MHAD skeleton CSVs (``a<A>_s<S>_t<T>.csv``, Kinect SDK space) through the CSV importer."""
+    from puppetry.importers.skeleton_csv import read_skeleton_csv
+
+    base = Path(root)
+    if not base.is_dir():
+        raise FileNotFoundError(f"UTD-MHAD not found at {base} (see ../shared/data/utd-mhad/SOURCE.md)")
+    want_p = set(people) if people is not None else None
+    want_a = set(actions) if actions is not None else None
+    clips = []
+    for path in sorted(base.glob("a*_s*_t*.csv")):
+        m = re.fullmatch(r"a(\d+)_s(\d+)_t(\d+)", path.stem)
+        if m is None:
+            continue
+        a, s, t = (int(g) for g in m.groups())
+        if (want_p is not None and s not in want_p) or (want_a is not None and a not in want_a):
+            continue
+        perf = read_skeleton_csv(path, mirror_x=True)
+        pos = np.where(perf.valid[..., None], perf.positions, np.nan).astype(np.float64)
+        # Sit to stand starts seated: its first frames are no rest pose.
+        clips.append(Clip(f"s{s}", UTD_ACTIONS.get(a, f"a{a}"), t, pos, starts_standing=a != 24))
+    if not clips:
+        raise FileNotFoundError(f"no UTD-MHAD clip (a<A>_s<S>_t<T>.csv) in {base}")
+    return Dataset("utd-mhad", tuple(clips))
+
+
+#: HDM05 actions that do not start standing upright (no rest frames from them).
+_HDM05_NOT_STANDING = ("lieDownFloor", "depositFloorR")
+
+
+def load_hdm05(root: str | Path, people: Iterable[str] | None = None,
+               actions: Iterable[str] | None = None) -> Dataset:
+    """HDM05 ASF/AMC clips (``amc/HDM_<actor>_<class>_<nnn>_120.amc``) through the AMC importer,
+    resampled from 120 Hz to :data:`FPS`."""
+    from puppetry.importers.asf_amc import load_amc
+
+    base = Path(root)
+    amc_dir = base / "amc"
+    if not amc_dir.is_dir():
+        raise FileNotFoundError(f"HDM05 not found at {base} (see ../shared/data/hdm05/SOURCE.md)")
+    want_p = set(people) if people is not None else None
+    want_a = set(actions) if actions is not None else None
+    clips = []
+    for path in sorted(amc_dir.glob("HDM_*_*_*_120.amc")):
+        m = re.fullmatch(r"HDM_([a-z]+)_(.+)_(\d+)_120", path.stem)
+        if m is None:
+            continue
+        who, act, num = m.group(1), m.group(2), int(m.group(3))
+        if (want_p is not None and who not in want_p) or (want_a is not None and act not in want_a):
+            continue
+        perf = load_amc(path, base / "asf" / f"HDM_{who}.asf", 120.0).resample(FPS)
+        pos = np.where(perf.valid[..., None], perf.positions, np.nan).astype(np.float64)
+        clips.append(Clip(who, act, num, pos, starts_standing=act not in _HDM05_NOT_STANDING))
+    if not clips:
+        raise FileNotFoundError(f"no HDM05 clip (HDM_<actor>_<class>_<nnn>_120.amc) in {amc_dir}")
+    return Dataset("hdm05", tuple(clips))
+
+
+def load_dataset(name: str, data_root: str | Path, **kw: Any) -> Dataset:
+    """``utd-mhad`` or ``hdm05`` from ``data_root`` (the folder holding both)."""
+    root = Path(data_root)
+    if name == "utd-mhad":
+        return load_utd_mhad(root / "utd-mhad", **kw)
+    if name == "hdm05":
+        return load_hdm05(root / "hdm05", **kw)
+    raise ValueError(f"unknown data set {name!r}: utd-mhad or hdm05")
+
+
+# -- spans and takes ---------------------------------------------------------------------------
+
+
+def active_span(positions: FloatArray, fps: float = FPS) -> tuple[int, int]:
+    """[start, stop) of a clip's motion: from the first to after the last frame whose fastest
+    joint (root coordinates) moves faster than :data:`MOTION_SPEED`; (0, 0) if it never does."""
+    r = to_root(np.nan_to_num(np.asarray(positions, dtype=np.float64)))
+    if r.shape[0] < 2:
+        return 0, 0
+    speed = np.linalg.norm(np.diff(r, axis=0), axis=-1).max(axis=1) * fps
+    on = np.flatnonzero(speed > MOTION_SPEED)
+    if on.size == 0:
+        return 0, 0
+    return int(on[0]), int(on[-1]) + 2
+
+
+def core_span(positions: FloatArray, fps: float = FPS, margin_s: float = MARGIN_S) -> tuple[int, int]:
+    """The motion less ``margin_s`` at each end (possibly empty: start == stop)."""
+    i, j = active_span(positions, fps)
+    m = round(margin_s * fps)
+    return i + m, max(i + m, j - m)
+
+
+def rest_take(ds: Dataset, person: str, actions: Sequence[str] = ()) -> FloatArray:
+    """The person's standing frames: the first :data:`REST_S` of every clip that starts
+    standing (of ``actions`` only, if given)."""
+    n = max(2, round(REST_S * FPS))
+    parts = [c.positions[:n] for c in ds.of(person)
+             if c.starts_standing and (not actions or c.action in actions)]
+    if not parts:
+        raise ValueError(f"{ds.name}: person {person} has no clip that starts standing")
+    return np.concatenate(parts)
+
+
+@dataclass
+class DesignerTakes:
+    """What a designer gives the design phase: cycle takes, a rest take and none takes."""
+
+    cycles: dict[str, FloatArray]
+    rest: FloatArray
+    none: list[FloatArray]
+
+
+def _in_fold(ds: Dataset, person: str, action: str, fold: int | None, keep: bool) -> list[Clip]:
+    clips = ds.of(person, action)
+    if fold is None:
+        return clips if not keep else []
+    return [c for k, c in enumerate(clips) if (k % REP_FOLDS == fold) == keep]
+
+
+def designer_takes(ds: Dataset, cset: CycleSet, person: str,
+                   exclude_fold: int | None = None) -> DesignerTakes:
+    """The designer's takes (module docstring); ``exclude_fold`` leaves one repetition fold
+    (:data:`REP_FOLDS`) of every action out."""
+    cycles = {}
+    for action, cls in cset.cycles.items():
+        reps = _in_fold(ds, person, action, exclude_fold, keep=False)
+        cores = [c.positions[slice(*core_span(c.positions, FPS, cset.margin_s))] for c in reps]
+        cores = [p for p in cores if p.shape[0] > 0]
+        if not cores:
+            raise ValueError(f"{ds.name}: designer {person} has no usable {action!r} repetition")
+        cycles[cls] = np.concatenate(cores)
+    none = []
+    for action in cset.designer_none:
+        reps = [c.positions for c in _in_fold(ds, person, action, exclude_fold, keep=False)]
+        if reps:
+            none.append(np.concatenate(reps))
+    return DesignerTakes(cycles, rest_take(ds, person, cset.rest_actions), none)
+
+
+@dataclass
+class UserSession:
+    """A naive user's labelled session: positions, segments, rest take; per-frame kind."""
+
+    positions: FloatArray
+    segments: list[Segment]
+    rest: FloatArray
+    #: Per frame: the action of the clip it belongs to.
+    actions: list[str]
+
+
+def clip_segments(positions: FloatArray, start: int, cls: str | None, margin_s: float = MARGIN_S,
+                  fps: float = FPS) -> list[Segment]:
+    """Labels of one clip (T, 15, 3) placed at frame ``start`` (module docstring)."""
+    n = positions.shape[0]
+    if cls is None:
+        return [(start / fps, (start + n) / fps, "none")]
+    if margin_s <= 0:
+        return [(start / fps, (start + n) / fps, cls)]
+    i, j = active_span(positions, fps)
+    a, b = core_span(positions, fps, margin_s)
+    out: list[Segment] = []
+    for lo, hi, lab in ((0, i, "none"), (i, a, "ignore"), (a, b, cls), (b, j, "ignore"), (j, n, "none")):
+        if hi > lo:
+            out.append(((start + lo) / fps, (start + hi) / fps, lab))
+    return out
+
+
+def user_session(ds: Dataset, cset: CycleSet, person: str, seed: int = 0,
+                 clips: Sequence[Clip] | None = None) -> UserSession:
+    """All of the person's clips (or ``clips``) in a shuffled order (seeded), labelled."""
+    chosen = list(ds.of(person) if clips is None else clips)
+    if cset.join_reps:
+        by_action: dict[str, list[FloatArray]] = {}
+        for c in chosen:
+            by_action.setdefault(c.action, []).append(c.positions)
+        blocks = [(a, np.concatenate(ps)) for a, ps in by_action.items()]
+    else:
+        blocks = [(c.action, c.positions) for c in chosen]
+    rng = np.random.default_rng([seed, *(ord(ch) for ch in person)])
+    order = rng.permutation(len(blocks))
+    pos, segs, acts = [], [], []
+    start = 0
+    for k in order:
+        action, p = blocks[int(k)]
+        segs += clip_segments(p, start, cset.cycles.get(action), cset.margin_s)
+        pos.append(p)
+        acts += [action] * p.shape[0]
+        start += p.shape[0]
+    return UserSession(np.concatenate(pos), segs, rest_take(ds, person, cset.rest_actions), acts)
+
+
+# -- training and scoring -----------------------------------------------------------------------
+
+Trainer = Callable[[DesignerTakes], MotionClassifier]
+
+
+def default_trainer(config: ClassifierConfig | None = None, seed: int = 0) -> Trainer:
+    """The design phase's classifier step (:func:`train_classifier`) as ``puppet design fit``
+    calls it: cycle takes, rest take, none takes, the recipe, one seed."""
+
+    def train(t: DesignerTakes) -> MotionClassifier:
+        return train_classifier(t.cycles, t.rest, FPS, config, np.random.default_rng(seed),
+                                none_takes=t.none or None)
+
+    return train
+
+
+@dataclass
+class LopoResult:
+    """Leave-one-person-out scores of one cycle set."""
+
+    cycle_set: str
+    per_designer: dict[str, Evaluation]
+    #: Per designer: [none frames of other actions given a cycle, none frames of other actions].
+    false_other: dict[str, list[int]]
+    #: Per designer: [idle frames given a cycle, idle frames] (empty when no idle data given).
+    false_idle: dict[str, list[int]]
+    train_s: list[float]
+
+    def pooled(self) -> Evaluation:
+        evs = list(self.per_designer.values())
+        out = evs[0]
+        for e in evs[1:]:
+            out = out.merged(e)
+        return out
+
+    @staticmethod
+    def _pct(v: Iterable[list[int]]) -> float:
+        a = np.array(list(v), dtype=np.float64).reshape(-1, 2).sum(axis=0)
+        return float(100.0 * a[0] / a[1]) if a[1] > 0 else math.nan
+
+    def false_trigger_pct(self) -> tuple[float, float]:
+        """Pooled false triggers (%): on the other actions, on idle standing."""
+        return self._pct(self.false_other.values()), self._pct(self.false_idle.values())
+
+    def summary(self, rules: Sequence[str] = ("paper", "fast")) -> dict[str, Any]:
+        """JSON-ready figures: per designer and pooled."""
+        def one(ev: Evaluation, fo: list[list[int]], fi: list[list[int]]) -> dict[str, Any]:
+            d: dict[str, Any] = {
+                "class_accuracy_raw": round(ev.class_accuracy("raw"), 2),
+                "per_class_raw": dict(zip(ev.labels, [round(float(x), 2) for x in np.diag(ev.table_pct("raw"))])),
+                "table_raw_pct": np.round(ev.table_pct("raw"), 1).tolist(),
+                "labels": ev.labels,
+                "false_trigger_other_pct": round(self._pct(fo), 2),
+                "false_trigger_idle_pct": round(self._pct(fi), 2) if fi else None,
+            }
+            for r in rules:
+                d[f"class_accuracy_{r}"] = round(ev.class_accuracy(r), 2)
+                on, off = ev.mean_latency(r)
+                d[f"onset_s_{r}"] = None if math.isnan(on) else round(on, 3)
+                d[f"offset_s_{r}"] = None if math.isnan(off) else round(off, 3)
+            return d
+
+        per = {p: one(ev, [self.false_other[p]], [self.false_idle[p]] if self.false_idle.get(p) else [])
+               for p, ev in self.per_designer.items()}
+        pooled = one(self.pooled(), list(self.false_other.values()),
+                     [v for v in self.false_idle.values() if v])
+        pooled["train_s_mean"] = round(float(np.mean(self.train_s)), 2)
+        return {"cycle_set": self.cycle_set, "pooled": pooled, "per_designer": per}
+
+
+def _false_counts(dec: NDArray[np.int64], true: NDArray[np.int64], mask: NDArray[np.bool_]) -> list[int]:
+    sel = mask & (true == NONE)
+    return [int(np.sum(dec[sel] != NONE)), int(np.sum(sel))]
+
+
+def run_lopo(
+    ds: Dataset,
+    cset: CycleSet,
+    trainer: Trainer | None = None,
+    designers: Sequence[str] | None = None,
+    users: Sequence[str] | None = None,
+    idle: Sequence[tuple[FloatArray, FloatArray]] = (),
+    settle_s: float = SETTLE_S,
+    rules: Sequence[str] = ("paper", "fast"),
+    progress: Callable[[str], None] | None = None,
+) -> LopoResult:
+    """Every designer in turn, scored on every other user (module docstring).
+
+    ``idle`` holds (positions, rest) pairs of idle standing people (false triggers on idle).
+    """
+    import time
+
+    from puppetry.design.evaluate import frame_labels
+
+    train = trainer or default_trainer()
+    people = ds.people
+    who = list(designers) if designers is not None else people
+    per: dict[str, Evaluation] = {}
+    f_other: dict[str, list[int]] = {}
+    f_idle: dict[str, list[int]] = {}
+    train_s = []
+    sessions: dict[str, UserSession] = {}
+    for d in who:
+        t0 = time.perf_counter()
+        clf = train(designer_takes(ds, cset, d))
+        train_s.append(time.perf_counter() - t0)
+        merged: Evaluation | None = None
+        fo = [0, 0]
+        for u in users if users is not None else people:
+            if u == d:
+                continue
+            if u not in sessions:
+                sessions[u] = user_session(ds, cset, u)
+            s = sessions[u]
+            clf.calibrate(s.rest)
+            dec = clf.predict(s.positions)
+            ev = evaluate(clf, s.positions, s.segments, fps=FPS, rules=rules, settle_s=settle_s,
+                          decisions=dec)
+            merged = ev if merged is None else merged.merged(ev)
+            true = frame_labels(s.segments, s.positions.shape[0], FPS, clf.classes)
+            other = np.array([a not in cset.cycles for a in s.actions])
+            c = _false_counts(dec, true, other)
+            fo = [fo[0] + c[0], fo[1] + c[1]]
+        fi = [0, 0]
+        for pos, rest in idle:
+            clf.calibrate(rest)
+            dec = clf.predict(pos)
+            fi = [fi[0] + int(np.sum(dec != NONE)), fi[1] + int(dec.size)]
+        assert merged is not None, "need at least one user besides the designer"
+        per[d], f_other[d], f_idle[d] = merged, fo, (fi if idle else [])
+        if progress is not None:
+            progress(f"{cset.name}: designer {d}: {merged.class_accuracy('raw'):.1f} %")
+    return LopoResult(cset.name, per, f_other, f_idle, train_s)
+
+
+def run_designer_self(
+    ds: Dataset,
+    cset: CycleSet,
+    trainer: Trainer | None = None,
+    designers: Sequence[str] | None = None,
+    settle_s: float = SETTLE_S,
+    progress: Callable[[str], None] | None = None,
+) -> Evaluation:
+    """The designer's own held-out repetitions: train without repetition fold r, score a
+    session of every clip of fold r (each fold in turn), pooled over designers."""
+    train = trainer or default_trainer()
+    out: Evaluation | None = None
+    for d in designers if designers is not None else ds.people:
+        actions = sorted({c.action for c in ds.of(d)})
+        for r in range(REP_FOLDS):
+            clips = [c for a in actions for c in _in_fold(ds, d, a, r, keep=True)]
+            if not any(c.action in cset.cycles for c in clips):
+                continue
+            clf = train(designer_takes(ds, cset, d, exclude_fold=r))
+            s = user_session(ds, cset, d, seed=r, clips=clips)
+            clf.calibrate(rest_take(ds, d, cset.rest_actions))
+            ev = evaluate(clf, s.positions, s.segments, fps=FPS, settle_s=settle_s)
+            out = ev if out is None else out.merged(ev)
+        if progress is not None and out is not None:
+            progress(f"{cset.name}: designer {d} own repetitions: {out.class_accuracy('raw'):.1f} % so far")
+    assert out is not None, "no designer repetition to hold out"
+    return out
+
+
+def load_idle(root: str | Path, max_s: float = 60.0) -> list[tuple[FloatArray, FloatArray]]:
+    """ReActIdle idle standing (BVH, 24 fps) at :data:`FPS`: (positions, rest = first second)."""
+    from puppetry.importers import load_performance
+
+    base = Path(root)
+    out = []
+    for path in sorted(base.glob("*.bvh")):
+        perf = load_performance(path, rate=FPS)
+        pos = np.where(perf.valid[..., None], perf.positions, np.nan)[: round(max_s * FPS)]
+        out.append((pos.astype(np.float64), pos[: round(FPS)].astype(np.float64)))
+    if not out:
+        raise FileNotFoundError(f"no ReActIdle .bvh in {base}")
+    return out

@@ -1,0 +1,128 @@
+"""Recognition of real people (issue 13): the leave-one-person-out protocol and a regression
+test on a small UTD-MHAD subset (real Kinect v1 skeletons of people the designer is not).
+
+The full benchmark is ``bench/bench_real_people.py`` (``make bench``); this keeps CI honest:
+the thresholds sit a little below the figures measured on the same subset, so a change that
+makes real people fall into None (or triggers on their other actions) fails here.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from puppetry.design import real_people as rp
+from puppetry.design.evaluate import IGNORE, frame_labels
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+#: The subset: three people, the arms-only cycles and the designer's none actions, plus two
+#: other right-arm actions the users do (false triggers).
+PEOPLE = (1, 2, 3)
+ACTIONS = (3, 4, 16, 2, 6, 14, 18, 26, 9, 19)
+
+
+def _need(p: Path) -> Path:
+    if not p.exists():
+        pytest.fail(f"shared test data missing: {p} (expected at <repo>/../shared/data)")
+    return p
+
+
+@pytest.fixture(scope="module")
+def utd() -> rp.Dataset:
+    _need(DATA / "utd-mhad")
+    return rp.load_utd_mhad(DATA / "utd-mhad", people=PEOPLE, actions=ACTIONS)
+
+
+@pytest.fixture(scope="module")
+def lopo(utd: rp.Dataset) -> rp.LopoResult:
+    return rp.run_lopo(utd, rp.CYCLE_SETS["utd-arms"], designers=["s1", "s2"])
+
+
+def test_spans_find_the_motion_and_its_core(utd: rp.Dataset) -> None:
+    clip = utd.of("s1", "wave")[0]
+    n = clip.positions.shape[0]
+    i, j = rp.active_span(clip.positions)
+    a, b = rp.core_span(clip.positions)
+    # The person stands at the start and the end of a UTD-MHAD clip.
+    assert 0 < i < a < b < j <= n
+    assert a - i == round(rp.MARGIN_S * rp.FPS) and j - b == round(rp.MARGIN_S * rp.FPS)
+    still = np.zeros((20, 15, 3)) + clip.positions[:1]
+    assert rp.active_span(still) == (0, 0)
+
+
+def test_designer_takes_hold_the_cores_and_leave_a_fold_out(utd: rp.Dataset) -> None:
+    cset = rp.CYCLE_SETS["utd-arms"]
+    full = rp.designer_takes(utd, cset, "s1")
+    assert list(full.cycles) == ["wave", "clap", "curl"]
+    reps = utd.of("s1", "wave")
+    cores = sum(np.subtract(*rp.core_span(c.positions)[::-1]) for c in reps)
+    assert full.cycles["wave"].shape[0] == cores
+    assert len(full.none) == len(cset.designer_none)
+    held = rp.designer_takes(utd, cset, "s1", exclude_fold=0)
+    first = reps[0]
+    assert held.cycles["wave"].shape[0] == cores - np.subtract(*rp.core_span(first.positions)[::-1])
+
+
+def test_a_user_session_holds_every_clip_labelled(utd: rp.Dataset) -> None:
+    cset = rp.CYCLE_SETS["utd-arms"]
+    s = rp.user_session(utd, cset, "s2")
+    clips = utd.of("s2")
+    assert s.positions.shape[0] == sum(c.positions.shape[0] for c in clips) == len(s.actions)
+    labels = frame_labels(s.segments, s.positions.shape[0], rp.FPS, cset.classes)
+    # Every cycle clip contributes its core to its class and its raise/lowering to ignore.
+    for k, cls in enumerate(cset.classes):
+        want = sum(np.subtract(*rp.core_span(c.positions)[::-1]) for c in clips
+                   if cset.cycles.get(c.action) == cls)
+        assert int(np.sum(labels == k)) == want
+    other = np.array([a not in cset.cycles for a in s.actions])
+    assert np.all(labels[other] == -1)
+    assert np.any(labels == IGNORE)
+    # The order is shuffled (not the sorted clip order) and reproducible.
+    assert s.actions != [a for c in clips for a in [c.action] * c.positions.shape[0]]
+    again = rp.user_session(utd, cset, "s2")
+    assert again.actions == s.actions
+
+
+def test_real_people_regression(lopo: rp.LopoResult) -> None:
+    """Two UTD-MHAD designers, each scored on the two other people (raw decision).
+
+    Measured figures are beside the bounds (below); the bounds sit a few points under them.
+    """
+    pooled = lopo.pooled()
+    acc = pooled.class_accuracy("raw")
+    per_class = dict(zip(pooled.labels, np.diag(pooled.table_pct("raw"))))
+    false_other, _ = lopo.false_trigger_pct()
+    assert acc >= ACC_MIN, f"mean per-class accuracy {acc:.1f} % < {ACC_MIN} % ({per_class})"
+    for cls in ("wave", "clap", "curl"):
+        assert per_class[cls] >= CLASS_MIN, f"{cls}: {per_class[cls]:.1f} % < {CLASS_MIN} %"
+    assert false_other <= FALSE_MAX, f"false triggers on other actions {false_other:.1f} % > {FALSE_MAX} %"
+    # The fast queue rule must not lose what the raw decision finds.
+    assert pooled.class_accuracy("fast") >= ACC_MIN - 5.0
+
+
+#: Bounds of :func:`test_real_people_regression`, measured on this subset (robust recipe,
+#: 2026-12-20): mean per-class 75.5 % (wave 98.9, clap 58.0, curl 66.7, none 78.5), fast rule
+#: 77.3 %, false triggers on the other actions 17.8 % (the subset holds draw-circle and knock,
+#: the right-arm actions most often taken for a wave). Deterministic (fixed seeds, one BLAS
+#: thread), so the margin is for BLAS builds, not for chance.
+ACC_MIN = 71.0
+CLASS_MIN = 52.0
+FALSE_MAX = 22.0
+
+
+def test_hdm05_actor_imports_through_the_amc_importer() -> None:
+    _need(DATA / "hdm05")
+    ds = rp.load_hdm05(DATA / "hdm05", people=["bd"], actions=["squat1Reps", "hopBothLegs1hops"])
+    assert ds.people == ["bd"]
+    squats = ds.of("bd", "squat1Reps")
+    assert len(squats) > 5 and all(c.positions.shape[1:] == (15, 3) for c in squats)
+    cset = rp.CYCLE_SETS["hdm05"]
+    # HDM05 clips are one repetition each, all motion: labelled whole (no margin).
+    s = rp.user_session(ds, cset, "bd")
+    labels = frame_labels(s.segments, s.positions.shape[0], rp.FPS, cset.classes)
+    assert int(np.sum(labels == cset.classes.index("squat"))) == sum(c.positions.shape[0] for c in squats)
+    # Repetitions of one action play back to back (one block per action).
+    changes = sum(1 for a, b in zip(s.actions, s.actions[1:]) if a != b)
+    assert changes == 1
