@@ -87,7 +87,7 @@ def _zstd_zeros(n: int) -> bytes:
     import zstandard
 
     cctx = zstandard.ZstdCompressor(level=3)
-    chunks = []
+    chunks: list[bytes] = []
     with cctx.stream_writer(_Sink(chunks), size=n, closefd=False) as w:
         block = bytes(8 * MiB)
         left = n
@@ -248,6 +248,9 @@ def main(argv: list[str] | None = None) -> int:
             r["outcome"] = str(r["outcome"])[:200]
             bombs[label] = r
             print(f"{label}: {r['time_s']} s, {r['peak_rss_mb']} MB peak RSS: {r['outcome'][:100]}", flush=True)
+    for r in bombs.values():
+        r["time_s"] = round(float(r["time_s"]), 3)
+        r["peak_rss_mb"] = round(float(r["peak_rss_mb"]), 1)
     base = bombs["baseline (imports only)"]["peak_rss_mb"]
     for r in bombs.values():
         r["rss_over_baseline_mb"] = round(float(r["peak_rss_mb"]) - float(base), 1)
