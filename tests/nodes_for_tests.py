@@ -22,7 +22,7 @@ from typing import IO
 import msgspec
 
 from protocol import frames as f
-from services.runtime.node import Declaration, Node, Outputs
+from services.runtime.node import Declaration, InputPolicy, Node, Outputs
 
 
 def _event(path: str, what: str, name: str, now_ns: int) -> None:
@@ -164,6 +164,7 @@ class RelayConfig(msgspec.Struct, forbid_unknown_fields=True):
     topic: str = "capture.skeleton"
     out: str = "r/capture.skeleton"
     stall_after: int = -1  # publish nothing more after this many frames; -1 = never
+    also: str = ""  # a second input, taken in but never relayed (like a blend's coupled input)
 
 
 class RelayNode(Node):
@@ -178,9 +179,14 @@ class RelayNode(Node):
 
     @classmethod
     def declare(cls, config: RelayConfig) -> Declaration:
-        return Declaration(inputs={config.topic: "all"}, outputs=[config.out])
+        inputs: dict[str, InputPolicy] = {config.topic: "all"}
+        if config.also:
+            inputs[config.also] = "all"
+        return Declaration(inputs=inputs, outputs=[config.out])
 
     def on_frame(self, topic: str, frame: f.Frame, now_ns: int) -> Outputs:
+        if topic != self.cfg.topic:
+            return None
         self.received += 1
         if 0 <= self.cfg.stall_after < self.received:
             return None

@@ -563,6 +563,10 @@ def test_stalled_service_is_shown_and_restarted_by_its_policy(base: Path, stacks
         type = "test.relay"
         stall_timeout_s = 1.0
         config = { out = "g/capture.skeleton" }
+        [services.half]
+        type = "test.relay"
+        stall_timeout_s = 1.0
+        config = { topic = "k/capture.skeleton", also = "capture.skeleton", out = "h/capture.skeleton" }
         """,
     )
     stacks.append(s)
@@ -574,6 +578,8 @@ def test_stalled_service_is_shown_and_restarted_by_its_policy(base: Path, stacks
     wait_for(lambda: not pid_alive(first_fix), 5.0, "the stalled process to be dead")
     assert s.svc("keep")["pid"] == keep["pid"] and s.svc("keep")["state"] == "stalled"  # never: left alone
     assert s.svc("fine")["state"] == "running" and s.svc("fine")["restarts"] == 0  # a working relay is not stalled
+    # one input flowing (tick), the other's producer stalled (keep): waiting, not stalled
+    assert s.svc("half")["state"] == "running" and s.svc("half")["restarts"] == 0, s.svc("half")
     s.proc.send_signal(signal.SIGINT)
     assert s.wait_exit() == 0, s.stderr()
 

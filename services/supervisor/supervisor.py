@@ -23,7 +23,9 @@ Behaviour (defaults come from the launch file, see :mod:`services.supervisor.lau
   ``restart_window_s`` mark the service *failed*.
 - **Stalls.** A running service that declares inputs and outputs, keeps heartbeating, and
   publishes nothing for ``stall_timeout_s`` (default 5 s, 0: never) while valid frames keep
-  arriving (``frames_in - rejected`` grows: garbage does not count) is *stalled*: shown as
+  arriving (``frames_in - rejected`` grows: garbage does not count), and every input that a
+  service of the launch produces has a running producer with a non-zero rate (a blend without
+  its mapping is waiting, not stalled), is *stalled*: shown as
   ``stalled`` (table, ``supervisor.json``), logged, and handled as a failure: SIGKILLed and
   restarted, unless ``restart = "never"`` (then only shown). Issue 17 item 1: one frame with an
   absurd time once left the blend "running, 0.0 Hz" for good.
@@ -555,6 +557,11 @@ class Supervisor:
                 self._dirty = True
             st.progress_ns, st.progress_in, st.progress_out = now, valid_in, hb.frames_out
             return
+        if not self._inputs_flow(st):
+            # Waiting on an input whose producers are down or silent (a blend without its
+            # mapping): not stalled, and a restart would not help. The window starts again.
+            st.progress_ns, st.progress_in, st.progress_out = now, valid_in, hb.frames_out
+            return
         inputs = valid_in - st.progress_in
         quiet_s = (now - st.progress_ns) / 1e9
         if quiet_s < limit or inputs < max(3, int(limit)):  # inputs flow: about 1 Hz or more
@@ -571,6 +578,19 @@ class Supervisor:
                 st.kill_reason = why
                 log.warning("%s: %s; killing pid %d", st.name, why, st.pid)
                 _killpg(st.pid, signal.SIGKILL)
+
+    def _inputs_flow(self, st: ServiceState) -> bool:
+        """Every input topic that services of this launch produce has a producer running, not
+        stalled, with a non-zero output rate (topics from outside the launch are not known)."""
+        for topic in st.svc.declaration.inputs:
+            producers = [o for o in self.states.values()
+                         if o is not st and topic in o.svc.declaration.outputs and o.svc.enabled]
+            if producers and not any(
+                o.state == "running" and not o.stalled and o.last_hb is not None and o.last_hb.rate_hz > 0
+                for o in producers
+            ):
+                return False
+        return True
 
     def _on_log(self, frame: f.Log) -> None:
         st = self.states.get(frame.service)
