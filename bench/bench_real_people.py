@@ -34,9 +34,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.common import print_table, write_result  # noqa: E402
-from puppetry.design import real_people as rp  # noqa: E402
-from puppetry.design.classifier import ClassifierConfig  # noqa: E402
+from bench.common import print_table, write_result
+from puppetry.design import real_people as rp
+from puppetry.design.classifier import ClassifierConfig
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 

@@ -286,11 +286,11 @@ def designer_takes(ds: Dataset, cset: CycleSet, person: str,
         if not cores:
             raise ValueError(f"{ds.name}: designer {person} has no usable {action!r} repetition")
         cycles[cls] = np.concatenate(cores)
-    none = []
+    none: list[FloatArray] = []
     for action in cset.designer_none:
-        reps = [c.positions for c in _in_fold(ds, person, action, exclude_fold, keep=False)]
-        if reps:
-            none.append(np.concatenate(reps))
+        takes = [c.positions for c in _in_fold(ds, person, action, exclude_fold, keep=False)]
+        if takes:
+            none.append(np.concatenate(takes))
     return DesignerTakes(cycles, rest_take(ds, person, cset.rest_actions), none)
 
 
