@@ -19,7 +19,7 @@ import select
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from hw.dynamixel.bus import (
     ADDR_BUS_WATCHDOG,
@@ -42,12 +42,16 @@ from hw.dynamixel.puppet_file import (
     update_servo_limits,
 )
 
+if TYPE_CHECKING:
+    from hw.dynamixel.sdk_bus import DynamixelBus
+
 
 def _signed(v: int | None) -> int | None:
     return None if v is None else (v - (1 << 32) if v >= 1 << 31 else v)
 
 
-def _open(args: argparse.Namespace, puppet: Puppet | None = None):  # type: ignore[no-untyped-def]
+def _open(args: argparse.Namespace, puppet: Puppet | None = None) -> DynamixelBus:
+    """The bus for ``--port``/``--baud`` or the puppet file's ``[bus]``, not yet opened."""
     from hw.dynamixel.sdk_bus import DynamixelBus
 
     if puppet is None and getattr(args, "puppet", None):
@@ -57,9 +61,9 @@ def _open(args: argparse.Namespace, puppet: Puppet | None = None):  # type: igno
         raise BusError("no port: pass --port DEVICE (or --puppet FILE with a [bus] port)")
     baud = args.baud or (puppet.bus.baud if puppet else 1_000_000)
     latency = puppet.bus.latency_timer_ms if puppet else 16.0
-    bus = DynamixelBus(port, baud, latency_timer_ms=latency)
-    bus.open()
-    return bus
+    # Not opened here: every caller opens it with ``with _open(...) as bus`` (``__enter__``), and a
+    # second open of the same port would find it locked, by this very process.
+    return DynamixelBus(port, baud, latency_timer_ms=latency)
 
 
 def _model(m: int) -> str:
