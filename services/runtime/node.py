@@ -78,6 +78,10 @@ class Node:
     #: The stack (launch) this node runs in and its run directory; set by :func:`build_node`.
     run_name: str = ""
     run_dir: str = ""
+    #: Set when the stop is hurried (a second stop signal, or SIGUSR1 from the supervisor after a
+    #: second Ctrl-C): ``close()`` skips what only makes the stop graceful (the servo's ease to
+    #: rest) but still does what makes it safe (torque to its safe state, files closed).
+    hurry: bool = False
 
     def __init__(self, name: str, config: Any, launch_text: str = "") -> None:
         self.name = name
@@ -195,15 +199,27 @@ class Runner:
         )
         self.decoder = FrameDecoder(logging.getLogger(f"{spec.name}.decode"))
         self.stop_requested = False
+        self.closing = False  # close() has begun: signals only hurry it from here on
         self.stats = _Stats()
         self.hb_seq = 0
         self.log_seq = 0
         self.bridge: Any = None
 
     def request_stop(self, *_: object) -> None:
-        """Signal handler: the first signal asks for an orderly stop; a second one, while
-        the loop is stuck (a hung tick), raises SystemExit so ``close()`` still runs."""
+        """Signal handler: the first signal asks for an orderly stop; a second one hurries it
+        (:attr:`Node.hurry`), and, while the loop is stuck (a hung tick), raises SystemExit so
+        ``close()`` still runs. Once ``close()`` has begun no signal interrupts it."""
         if self.stop_requested:
+            self.node.hurry = True
+            if not self.closing:
+                raise SystemExit(1)
+            return
+        self.stop_requested = True
+
+    def request_hurried_stop(self, *_: object) -> None:
+        """SIGUSR1 handler (the supervisor after a second Ctrl-C): stop, hurried."""
+        self.node.hurry = True
+        if self.stop_requested and not self.closing:
             raise SystemExit(1)
         self.stop_requested = True
 
@@ -361,6 +377,7 @@ class Runner:
             log.exception("service failed")
             code = 1
         finally:
+            self.closing = True
             now = clock()
             try:
                 self.publish(self.node.close(now), now)
@@ -421,6 +438,7 @@ def run_node(spec: NodeSpec) -> int:
     runner.bridge = bridge
     signal.signal(signal.SIGINT, runner.request_stop)
     signal.signal(signal.SIGTERM, runner.request_stop)
+    signal.signal(signal.SIGUSR1, runner.request_hurried_stop)
     if spec.supervisor_pid:
         _orphan_guard(runner, spec.supervisor_pid, grace_s=10.0)
     return runner.run()

@@ -15,7 +15,9 @@ Wiring around :class:`services.servo.core.ServoCore` (the pure step) and a
   ``stay_off``. A servo that stops answering is excluded after 5 missed reads and pinged every
   2 s; when it answers again it is configured and re-enabled.
 - ``close`` (SIGTERM, SIGINT, error): ease to rest at ``rest_speed_tps`` (at most
-  ``close_timeout_s``), then torque off, whatever happens in between.
+  ``close_timeout_s``), then torque off, whatever happens in between. A hurried stop (a second
+  Ctrl-C: :attr:`Node.hurry`) cuts the ease short and goes straight to the safe state: torque
+  off, or, with ``[safety] estop = "hold"``, hold where they are.
 
 For demos and tests without hardware, ``fakebus = 12`` starts the fake servo bus emulator as a
 child process and drives its pty.
@@ -461,13 +463,16 @@ class ServoNode(Node):
                     self._ease_to_rest()
                 finally:
                     ids = [s.spec.id for s in self.servos if s.status not in ("absent", "wrong_model")]
-                    failed = self.bus.set_torque(ids, False)
-                    self.bus.set_bus_watchdog([i for i in ids if i not in failed], 0)
-                    if failed:
-                        log.error("torque off not confirmed by servos %s", failed)
+                    if self.hurry and self.puppet.safety.estop == "hold":
+                        self._hold_where_they_are(ids)
                     else:
-                        log.info("torque off on %d servos", len(ids))
-                    self.core.state = "off"
+                        failed = self.bus.set_torque(ids, False)
+                        self.bus.set_bus_watchdog([i for i in ids if i not in failed], 0)
+                        if failed:
+                            log.error("torque off not confirmed by servos %s", failed)
+                        else:
+                            log.info("torque off on %d servos", len(ids))
+                        self.core.state = "off"
                     outs.append((self.t_state, self._state_frame(time.monotonic_ns())))
                     lat = sorted(self.latency.samples)
                     if lat:
@@ -479,16 +484,39 @@ class ServoNode(Node):
             self._stack.close()
         return outs
 
+    def _hold_where_they_are(self, ids: list[int]) -> None:
+        """A hurried stop on a puppet whose safe state is ``estop = "hold"``: each servo's goal
+        is its present position, torque stays on (the bus watchdog, still armed, stops any
+        motion once this process is gone)."""
+        assert self.bus is not None
+        present = self.bus.read_positions(ids)
+        if present:
+            self.bus.write_goals(present)
+        missing = [i for i in ids if i not in present]
+        if missing:
+            log.error("hold: present position not read from servos %s; their last goal stands", missing)
+        log.info("holding %d servos where they are, torque on (estop = \"hold\")", len(ids))
+        self.core.state = "estop"
+
     def _ease_to_rest(self) -> None:
         """Bounded ease to rest at the rest speed (skipped while a torque-off E-stop holds)."""
         assert self.bus is not None
         if self.core.estop_engaged and self.puppet.safety.estop == "torque_off":
             return
+        safe = "holding" if self.puppet.safety.estop == "hold" else "torque off"
+        if self.hurry:
+            log.warning("hurried stop (second Ctrl-C): skipping the ease to rest; servos %s", safe)
+            return
         self.core.begin_close()
         period_ns = int(1e9 / self.puppet.loop.rate_hz)
-        deadline = time.monotonic_ns() + int(self.puppet.safety.close_timeout_s * 1e9)
+        t0 = time.monotonic_ns()
+        deadline = t0 + int(self.puppet.safety.close_timeout_s * 1e9)
         nxt = time.monotonic_ns()
         while time.monotonic_ns() < deadline:
+            if self.hurry:
+                log.warning("hurried stop (second Ctrl-C): ease to rest cut short after %.1f s; servos %s",
+                            (time.monotonic_ns() - t0) / 1e9, safe)
+                return
             ids = self._ok_ids()
             if not ids:
                 return

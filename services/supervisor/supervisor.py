@@ -36,8 +36,11 @@ Behaviour (defaults come from the launch file, see :mod:`services.supervisor.lau
 - **Stop.** On SIGINT/SIGTERM, when an ``on_exit = "shutdown"`` service ends for good, when a
   ``critical`` service fails for good, or when every service has ended: services are stopped one
   at a time in reverse start order: SIGINT to the process group, up to ``stop_timeout_s``, then
-  SIGKILL to the group. A second SIGINT/SIGTERM skips the waits. The exit code is 0 unless a
-  service failed (1).
+  SIGKILL to the group. A second SIGINT/SIGTERM hurries the stop: each service left gets
+  SIGUSR1 (its ``close()`` runs without grace periods: the servo skips its ease to rest but
+  still switches torque to its safe state, the recorder closes its file) and up to
+  ``HURRY_TIMEOUT_S`` before SIGKILL; a third one SIGKILLs at once. The log says which. The
+  exit code is 0 unless a service failed (1).
 - **No orphans.** Children set PR_SET_PDEATHSIG (SIGTERM) against the supervisor's pid, so even a
   SIGKILLed supervisor takes its services with it. PDEATHSIG fires when the *thread* that
   spawned the child exits, so children are spawned only from the thread running :meth:`run`.
@@ -90,6 +93,9 @@ TERMINAL: frozenset[str] = frozenset({"finished", "failed", "stopped"})
 BUS_NAME = "_supervisor"
 #: How often the supervisor rescans the peer directory (new services' endpoints).
 PEER_REFRESH_NS = 50_000_000
+#: After a second Ctrl-C: how long a service may take to close without grace periods (servo
+#: torque off: a few bus transactions; recorder: its last chunk and summary) before SIGKILL.
+HURRY_TIMEOUT_S = 2.0
 
 
 class SupervisorError(RuntimeError):
@@ -370,7 +376,12 @@ class Supervisor:
         self.stop_reason = ""
         self.phase = "starting"
         self.exit_code: int | None = None
-        self._hurry = False
+        self._hurry = False  # a second signal: close without grace periods (SIGUSR1)
+        self._force = False  # a third one: SIGKILL
+        self._hurry_signal = "SIGINT"
+        self._announced = 0
+        self._signals = 0  # SIGINT/SIGTERM received
+        self._hurry_timeout_s = min(HURRY_TIMEOUT_S, self.launch.stop_timeout_s)
         self._dirty = True
         self._bus: Bus | None = None
         self._poller = zmq.Poller()
@@ -446,10 +457,15 @@ class Supervisor:
                 for signum, handler in old_handlers.items():
                     signal.signal(signum, handler)
         if failed:
-            log.error("stopped (%s); failed: %s", self.stop_reason, ", ".join(failed))
+            log.error("stopped (%s); failed: %s", self.stop_reason + self._escalated(), ", ".join(failed))
         else:
-            log.info("stopped (%s)", self.stop_reason)
+            log.info("stopped (%s)", self.stop_reason + self._escalated())
         return self.exit_code
+
+    def _escalated(self) -> str:
+        if self._force:
+            return f"; killed by a {self._nth()} {self._hurry_signal}"
+        return f"; hurried by a {self._nth()} {self._hurry_signal}" if self._hurry else ""
 
     # -- setup ----------------------------------------------------------------------------------
 
@@ -492,11 +508,32 @@ class Supervisor:
         self._flush_status()
 
     def _on_signal(self, signum: int, _frame: object) -> None:
-        # A second signal (the operator pressing Ctrl-C again) means: no more grace periods.
-        # Only signals escalate; several internal stop reasons in one step must not.
+        # A signal while stopping (the operator pressing Ctrl-C again) hurries the stop: no more
+        # grace periods, but every service still closes (servo torque to its safe state, the
+        # recorder's file). A third one kills. Only signals escalate; several internal stop
+        # reasons in one step must not. Logged from the loop (_escalation), not from here.
+        self._signals += 1
         if self.stop_reason:
+            if self._hurry:
+                self._force = True
             self._hurry = True
+            self._hurry_signal = signal.Signals(signum).name
         self.request_stop(f"{signal.Signals(signum).name} received")
+
+    def _escalation(self) -> None:
+        """Log a hurried or forced stop once, saying what it does."""
+        if self._force and self._announced < 2:
+            self._announced = 2
+            log.warning("%s %s: killing every service left (SIGKILL); the servos' bus watchdog stops "
+                        "them, torque may stay on", self._nth(), self._hurry_signal)
+        elif self._hurry and self._announced < 1:
+            self._announced = 1
+            log.warning("%s %s: hurried stop: skipping the ease to rest; every service left gets "
+                        "SIGUSR1 and %g s to close (servo torque to its safe state, recorder file closed); "
+                        "one more kills them", self._nth(), self._hurry_signal, self._hurry_timeout_s)
+
+    def _nth(self) -> str:
+        return {1: "first", 2: "second", 3: "third"}.get(self._signals, f"{self._signals}th")
 
     # -- the loop -------------------------------------------------------------------------------
 
@@ -825,23 +862,35 @@ class Supervisor:
         st.state = "stopping"
         self._dirty = True
         self._flush_status()
-        deadline = time.monotonic() + self.launch.stop_timeout_s
+
+        def wait(seconds: float, until: Callable[[], bool]) -> None:
+            deadline = time.monotonic() + seconds
+            while not _has_exited(st.pid) and time.monotonic() < deadline and not until():
+                if self._bus is not None:
+                    self._poll(10)
+                else:
+                    time.sleep(0.01)
+                self._escalation()
+                if on_tick is not None:
+                    on_tick(self)
+
+        self._escalation()
+        sent = ""
         if not self._hurry:
+            sent = "SIGINT"
             _killpg(st.pid, signal.SIGINT)
-        while not _has_exited(st.pid) and time.monotonic() < deadline and not self._hurry:
-            if self._bus is not None:
-                self._poll(10)
-            else:
-                time.sleep(0.01)
-            if on_tick is not None:
-                on_tick(self)
+            wait(self.launch.stop_timeout_s, lambda: self._hurry)
+        waited = self.launch.stop_timeout_s
+        if self._hurry and not self._force and not _has_exited(st.pid):
+            sent = "SIGUSR1"
+            _killpg(st.pid, signal.SIGUSR1)  # the runner: close() now, without grace periods
+            wait(self._hurry_timeout_s, lambda: self._force)
+            waited = self._hurry_timeout_s
         killed = not _has_exited(st.pid)
-        if killed:
-            log.warning(
-                "%s: still running %g s after SIGINT; sending SIGKILL",
-                st.name,
-                self.launch.stop_timeout_s,
-            )
+        if killed and self._force:
+            log.warning("%s: killed (%s %s)", st.name, self._nth(), self._hurry_signal)
+        elif killed:
+            log.warning("%s: still running %g s after %s; sending SIGKILL", st.name, waited, sent)
         _killpg(st.pid, signal.SIGKILL)  # the service, if still there, and anything it left
         try:
             code = st.proc.wait(timeout=10.0)
@@ -851,7 +900,10 @@ class Supervisor:
         st.proc = None
         st.exit_code = code
         st.state = "stopped"
-        st.reason = "killed after stop timeout" if killed else _describe_exit(code)
+        if killed:
+            st.reason = f"killed ({self._nth()} {self._hurry_signal})" if self._force else "killed after stop timeout"
+        else:
+            st.reason = _describe_exit(code) + (" (hurried stop)" if sent == "SIGUSR1" else "")
         self._dirty = True
         self._flush_status()
 
