@@ -1,8 +1,9 @@
 """The capture service: a skeleton source onto the bus, one clean stream per performer.
 
 ``source`` picks the adapter (:mod:`hw.sources`): ``openni2`` (NiTE2 user tracker), ``osc``
-(NI mate / OSCeleton), ``file`` (BVH or skeleton CSV in real time) or ``replay`` (a recording's
-skeletons, through the replay service's logic). Each has its own option table
+(NI mate / OSCeleton), ``webcam`` (an RGB camera or a video file through MediaPipe pose, in a
+worker process of its own), ``file`` (BVH or skeleton CSV in real time) or ``replay`` (a
+recording's skeletons, through the replay service's logic). Each has its own option table
 (``[services.capture.config.osc]`` and so on).
 
 Per stream the service:
@@ -46,6 +47,7 @@ from hw.sources.base import EXIT_SOURCE_UNAVAILABLE, RawSkeleton, SkeletonSource
 from hw.sources.file import FileOptions
 from hw.sources.openni2 import OpenNI2Options
 from hw.sources.replay import ReplayOptions
+from hw.sources.webcam import WebcamOptions
 from protocol import frames as f
 from protocol.topics import with_namespace
 from puppetry.conditioning import ConditionerConfig, JointConditioner
@@ -54,7 +56,7 @@ from services.runtime.node import Declaration, Node, Output
 
 log = logging.getLogger("services.capture")
 
-SOURCES = ("openni2", "osc", "file", "replay")
+SOURCES = ("openni2", "osc", "webcam", "file", "replay")
 TOPIC = "capture.skeleton"
 
 
@@ -95,6 +97,7 @@ class CaptureConfig(msgspec.Struct, forbid_unknown_fields=True):
     osc: OscConfig = msgspec.field(default_factory=OscConfig)
     file: FileOptions = msgspec.field(default_factory=FileOptions)
     replay: ReplayOptions = msgspec.field(default_factory=ReplayOptions)
+    webcam: WebcamOptions = msgspec.field(default_factory=WebcamOptions)
 
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
@@ -136,6 +139,10 @@ def make_source(cfg: CaptureConfig) -> SkeletonSource:
         from hw.sources.osc import OscOptions, OscSource
 
         return OscSource(msgspec.convert(msgspec.to_builtins(cfg.osc), OscOptions))
+    if cfg.source == "webcam":
+        from hw.sources.webcam import WebcamSource
+
+        return WebcamSource(cfg.webcam)
     if cfg.source == "file":
         from hw.sources.file import FileSource
 

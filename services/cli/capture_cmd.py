@@ -2,6 +2,8 @@
 
     puppet capture --source openni2 --print          # is the sensor there? what does it see?
     puppet capture --source osc --port 7000 --print  # is NI mate / OSCeleton reaching us?
+    puppet capture --source webcam --print           # the webcam (camera 0) through MediaPipe pose
+    puppet capture --source webcam --video take.mp4 --print   # a video file instead of a camera
     puppet capture --source file --file take.bvh --loop   # a take onto a running stack's bus
     puppet capture --source replay --file rec.mcap
 
@@ -9,8 +11,8 @@ Without ``--print`` the service publishes into the running stack (or the stack n
 ``--run``; a fresh run directory when none is running), as ``puppet replay`` does. With
 ``--print`` nothing is published: each frame is printed as one line (topic, performer, seq,
 tracked joints, flags, head and hand positions). Exit codes: 0 done, 2 bad arguments or
-configuration, 4 (:data:`hw.sources.base.EXIT_SOURCE_UNAVAILABLE`) when a library, NiTE or the
-device is missing -- the message says what, where it looked and what to set.
+configuration, 4 (:data:`hw.sources.base.EXIT_SOURCE_UNAVAILABLE`) when a library, NiTE, the
+pose model or the device is missing -- the message says what, where it looked and what to set.
 """
 
 from __future__ import annotations
@@ -72,6 +74,22 @@ def build_config(args: argparse.Namespace) -> dict[str, Any]:
     elif args.source == "openni2":
         if args.device:
             cfg["openni2"] = {"device": args.device}
+    elif args.source == "webcam":
+        cam: dict[str, Any] = {}
+        if args.video and args.device:
+            raise ConfigError("--source webcam takes --device N or --video FILE, not both")
+        if args.video:
+            cam["video"] = str(args.video)
+            cam["loop"] = args.loop
+        elif args.device:
+            cam["device"] = int(args.device) if args.device.isdigit() else args.device
+        if args.mirror:
+            cam["mirror"] = True
+        if args.fov is not None:
+            cam["hfov_deg"] = args.fov
+        cfg["webcam"] = cam
+        # The worker hands over the newest result; poll often so it is published soon after.
+        cfg["tick_hz"] = 200.0
     elif args.source in ("file", "replay"):
         if not args.file:
             raise ConfigError(f"--source {args.source} needs --file")
@@ -167,14 +185,18 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``puppet capture``."""
-    p.add_argument("--source", required=True, choices=("openni2", "osc", "file", "replay"))
+    p.add_argument("--source", required=True, choices=("openni2", "osc", "webcam", "file", "replay"))
     p.add_argument("--file", type=Path, help="file: a BVH or skeleton CSV; replay: a recording")
     p.add_argument("--port", type=int, help="osc: UDP port (default 7110; NI mate sends to 7000)")
     p.add_argument("--host", default="127.0.0.1", help="osc: address to listen on (0.0.0.0 for any)")
     p.add_argument("--units", default="m", choices=("m", "cm", "mm"), help="osc: coordinate units")
     p.add_argument("--convention", default="openni", choices=("openni", "stack"), help="osc: axes")
-    p.add_argument("--device", help="openni2: device URI or .oni recording (default: any device)")
-    p.add_argument("--loop", action="store_true", help="file/replay: start over at the end")
+    p.add_argument("--device", help="openni2: device URI or .oni recording (default: any device); "
+                   "webcam: camera index N (/dev/videoN) or path (default 0)")
+    p.add_argument("--video", type=Path, help="webcam: track a video file instead of a camera")
+    p.add_argument("--mirror", action="store_true", help="webcam: flip frames (selfie view; mirrored skeleton)")
+    p.add_argument("--fov", type=float, help="webcam: the camera's horizontal field of view, degrees (default 60)")
+    p.add_argument("--loop", action="store_true", help="file/replay/webcam --video: start over at the end")
     p.add_argument("--speed", type=float, default=1.0, help="file/replay: time factor")
     p.add_argument("--performer", default="closest", help="closest, first or a source user id")
     p.add_argument("--performers", type=int, default=0, metavar="N",
