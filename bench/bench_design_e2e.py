@@ -43,8 +43,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import print_table, write_result
+from puppetry.classify.model import MotionClassifier
 from puppetry.creatures import CreatureUnavailableError
-from puppetry.design.classifier import MotionClassifier
 from puppetry.design.evaluate import Evaluation, evaluate, naive_session
 from puppetry.design.fit import fit_profile
 from puppetry.design.spec import load_design

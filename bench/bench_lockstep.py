@@ -64,9 +64,9 @@ def baseline(
     from sklearn.svm import SVC
 
     from puppetry.blending import Blender
+    from puppetry.classify.model import MotionClassifier
     from puppetry.classify.queues import CycleQueues
     from puppetry.conditioning import JointConditioner
-    from puppetry.design.classifier import MotionClassifier
     from puppetry.features.pool import FeaturePool
     from puppetry.profile import load_profile
 

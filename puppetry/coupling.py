@@ -18,9 +18,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from puppetry.classify.features import FeatureExtractor, hold_last
+from puppetry.classify.model import MotionClassifier
 from puppetry.classify.queues import CycleQueues, QueueState
 from puppetry.classify.svm import SvmDecision
-from puppetry.design.classifier import FeatureExtractor, MotionClassifier, hold_last
 from puppetry.human import INDEX, NUM_JOINTS
 from puppetry.profile import Profile, ProfileError
 

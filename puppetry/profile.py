@@ -402,7 +402,7 @@ def _check_usable(profile: Profile, where: str) -> None:
     """Build what the services build (feature evaluator, classifier) once, so a profile whose
     arrays are individually valid but do not fit together is refused here, clearly, instead of
     failing inside a service at start."""
-    from puppetry.design.classifier import MotionClassifier
+    from puppetry.classify.model import MotionClassifier
     from puppetry.features.pool import compile_from_spec
 
     try:

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from puppetry.classify.model import MotionClassifier
 from puppetry.coupling import Coupler
-from puppetry.design.classifier import MotionClassifier
 from puppetry.design.evaluate import evaluate, naive_session
 from puppetry.design.fit import DesignError, FitReport, condition_positions, fit_profile
 from puppetry.design.spec import DesignSpecError, load_design

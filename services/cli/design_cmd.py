@@ -118,7 +118,7 @@ def evaluate_profile(
     The performer is calibrated (rest-pose tuning, paper section 5) on ``rest`` if given, else on
     the performance's first ``rest_s`` seconds (a session starts standing at rest).
     """
-    from puppetry.design.classifier import MotionClassifier
+    from puppetry.classify.model import MotionClassifier
     from puppetry.design.evaluate import evaluate, load_labels
     from puppetry.profile import load_profile
 
