@@ -7,9 +7,23 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 NPM_STAMP := services/stage/web/node_modules/.installed-stamp
 DEMO_LAUNCH ?= launch/demo.toml
-# The demo's profile and performance are generated, not shipped (a few seconds, first run only).
-DEMO_DIR := build/demo
+# The demo's profile and performance are generated, not shipped (a few seconds, first run only),
+# one set per creature: `make demo CREATURE=spider` (dinosaur, mammoth, shark, spider, fox).
+# `make demo TAKE=build/take.mcap` replays another take instead (e.g. `puppet import` output).
+CREATURE ?= mammoth
+TAKE ?=
+DEMO_DIR := build/demo/$(CREATURE)
 PUPPET := $(VENV)/bin/puppet
+# launch/demo.toml is written for the mammoth; other creatures and takes are `--set` overrides.
+DEMO_SETS :=
+ifneq ($(CREATURE),mammoth)
+DEMO_SETS += --set 'services.*.config.profile=$(DEMO_DIR)/profile.puppet'
+DEMO_SETS += --set services.replay.config.file=$(DEMO_DIR)/test-user.mcap
+DEMO_SETS += --set services.servo.enabled=false
+endif
+ifneq ($(TAKE),)
+DEMO_SETS += --set 'services.replay.config.file=$(TAKE)'
+endif
 
 .PHONY: setup demo test bench lint clean
 
@@ -29,12 +43,12 @@ $(NPM_STAMP): services/stage/web/package.json services/stage/web/package-lock.js
 setup: $(STAMP) $(NPM_STAMP)
 
 demo: setup $(DEMO_DIR)/profile.puppet
-	$(PUPPET) launch $(DEMO_LAUNCH) $(DEMO_ARGS)
+	$(PUPPET) launch $(DEMO_LAUNCH) $(DEMO_SETS) $(DEMO_ARGS)
 
 # Synthetic designer takes, DESIGN.toml and a labelled naive-user take (seed 0); the labels
 # file is written last, so it stands for the whole example.
 $(DEMO_DIR)/test-user.labels.csv: | setup
-	OPENBLAS_NUM_THREADS=1 $(PUPPET) design example mammoth -o $(DEMO_DIR) --seed 0
+	OPENBLAS_NUM_THREADS=1 $(PUPPET) design example $(CREATURE) -o $(DEMO_DIR) --seed 0
 
 # Written under a temporary name first, so an interrupted fit never leaves a half profile.
 $(DEMO_DIR)/profile.puppet: $(DEMO_DIR)/test-user.labels.csv

@@ -2,7 +2,9 @@
 
 The supervisor runs in this process (it is the services' parent, so their PDEATHSIG points at
 it). Ctrl-C (or SIGTERM) stops every service in reverse start order; a second Ctrl-C skips the
-grace periods. Exit code: 0 after a clean stop, 1 if a service failed (or the stack is already
+grace periods (the servo's ease to rest) but each service still closes (torque off, files
+closed); a third one kills. ``--set KEY=VALUE`` overrides a value of the launch file
+(:mod:`services.supervisor.overrides`). Exit code: 0 after a clean stop, 1 if a service failed (or the stack is already
 running), 2 for an invalid launch file.
 
 Output: on a terminal, a table refreshed twice a second; services' own output then goes to
@@ -23,6 +25,7 @@ from typing import Any
 
 from services.runtime.config import ConfigError
 from services.supervisor.launch import load_launch
+from services.supervisor.overrides import parse_set
 from services.supervisor.supervisor import ServiceState, Supervisor, SupervisorError
 
 #: Seconds between status lines in line mode.
@@ -38,6 +41,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--no-table",
         action="store_true",
         help="print status lines instead of the live table (the default when not on a TTY)",
+    )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        dest="overrides",
+        help="override a launch-file value, e.g. services.replay.config.file=take.mcap or "
+        "'services.*.config.profile=build/demo/spider/profile.puppet' (VALUE is read as TOML, "
+        "else as a string; repeatable)",
     )
     parser.add_argument(
         "--log-dir",
@@ -187,7 +200,7 @@ def _run_table(sup: Supervisor) -> int:
 def run(args: argparse.Namespace) -> int:
     """Run the launch file named in ``args``; returns the exit code."""
     try:
-        launch = load_launch(args.file)
+        launch = load_launch(args.file, [parse_set(a) for a in getattr(args, "overrides", [])])
     except ConfigError as exc:
         print(f"puppet launch: error: {exc}", file=sys.stderr)
         return 2

@@ -67,6 +67,7 @@ import builtins
 import logging
 import re
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal, cast
@@ -367,13 +368,19 @@ def start_order(services: dict[str, ServiceDef]) -> tuple[str, ...]:
     return tuple(done)
 
 
-def parse_launch(text: str, path: Path) -> LaunchFile:
-    """Validate launch-file ``text`` (read from ``path``); raises :class:`ConfigError`."""
+def parse_launch(text: str, path: Path, overrides: Sequence[tuple[str, Any]] = ()) -> LaunchFile:
+    """Validate launch-file ``text`` (read from ``path``), with ``--set`` ``overrides``
+    (:mod:`services.supervisor.overrides`) applied first; raises :class:`ConfigError`."""
     where_file = str(path)
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{where_file}: not valid TOML: {exc}") from None
+    if overrides:
+        from services.supervisor.overrides import apply_overrides, describe
+
+        apply_overrides(doc, overrides)
+        text += describe(overrides)
     for key in doc:
         if key not in ("launch", "bus", "services"):
             raise ConfigError(
@@ -492,11 +499,12 @@ def parse_launch(text: str, path: Path) -> LaunchFile:
     return launch
 
 
-def load_launch(path: str | Path) -> LaunchFile:
-    """Read and validate the launch file at ``path``; raises :class:`ConfigError`."""
+def load_launch(path: str | Path, overrides: Sequence[tuple[str, Any]] = ()) -> LaunchFile:
+    """Read and validate the launch file at ``path`` (with ``--set`` ``overrides``); raises
+    :class:`ConfigError`."""
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"cannot read launch file {p}: {exc.strerror or exc}") from None
-    return parse_launch(text, p.absolute())
+    return parse_launch(text, p.absolute(), overrides)
