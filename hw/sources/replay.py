@@ -1,8 +1,9 @@
-"""A recording's skeletons as a source, through the replay service's own logic.
+"""A recording's skeletons as a source, through the replay service's own playback.
 
-:class:`ReplaySource` composes :class:`services.replay.node.ReplayNode` (timing at recorded log
-times, speed, loop, restamping so ``src_t_ns`` becomes live time and seq continues across
-loops) and takes the :class:`~protocol.frames.Skeleton` frames it would publish. They then go
+:class:`ReplaySource` plays the recording with :class:`protocol.playback.Playback` (timing at
+recorded log times, speed, loop, restamping so ``src_t_ns`` becomes live time and seq continues
+across loops), as the replay service does, and takes the :class:`~protocol.frames.Skeleton`
+frames it would publish. They then go
 through the capture service like any live source: a joint with ``conf == 0`` was an estimate of
 the recording's conditioner and is handed on as missing (NaN), and a frame flagged
 ``SKEL_LOST`` as a lost user, so a recording replays through the same selection,
@@ -16,6 +17,7 @@ import numpy as np
 
 from hw.sources.base import RawSkeleton
 from protocol import frames as f
+from protocol.playback import Playback
 from protocol.recording import RecordingReader
 from protocol.topics import split_namespace
 from puppetry.human import NUM_JOINTS
@@ -43,52 +45,56 @@ class ReplaySource:
         self.options = options
         self.name = f"replay:{options.path}"
         self.nominal_hz = 30.0
-        self._node: object | None = None
+        self._reader: RecordingReader | None = None
+        self._playback: Playback | None = None
         self._started = False
 
     def open(self) -> None:
         """Open the recording (errors name the file)."""
-        from services.replay.node import ReplayConfig, ReplayNode  # the replay service's logic
-
         if not self.options.path:
             raise ValueError("replay source needs a recording (replay.path or --file)")
         topics = self.options.topics or skeleton_topics(self.options.path)
         if not topics:
             raise ValueError(f"{self.options.path} holds no capture.skeleton topic")
-        cfg = ReplayConfig(
-            file=self.options.path, topics=topics, speed=self.options.speed, loop=self.options.loop, restamp=True
-        )
-        self._node = ReplayNode("capture-replay", cfg)
-        with RecordingReader(self.options.path) as reader:
-            rates = [t.rate_hz for t in reader.info().topics if t.topic in topics and t.rate_hz > 0]
+        if not self.options.speed > 0:
+            raise ValueError(f"replay speed must be positive, got {self.options.speed}")
+        self._reader = RecordingReader(self.options.path)
+        self._playback = Playback(self._reader, topics, speed=self.options.speed,
+                                  loop=self.options.loop, restamp=True)
+        rates = [t.rate_hz for t in self._reader.info().topics if t.topic in topics and t.rate_hz > 0]
         if rates:
             self.nominal_hz = float(max(rates)) * self.options.speed
 
     @property
-    def node(self):  # type: ignore[no-untyped-def]
-        assert self._node is not None, "open() first"
-        return self._node
+    def playback(self) -> Playback:
+        assert self._playback is not None, "open() first"
+        return self._playback
+
+    @property
+    def loops(self) -> int:
+        """Completed passes over the recording (``loop``)."""
+        return self.playback.loops
 
     def due_ns(self) -> int | None:
         if not self._started:
             return None
-        return self.node.due_ns()
+        return self.playback.due_ns()
 
     @property
     def finished(self) -> bool:
-        return self._started and self.node.exit_code is not None
+        return self._started and self.playback.finished
 
     def poll(self, now_ns: int) -> list[RawSkeleton]:
         """Skeleton frames due by ``now_ns``; the first poll starts the clock."""
-        node = self.node
+        pb = self.playback
         if not self._started:
-            node.start(now_ns)
+            pb.start(now_ns)
             self._started = True
-        due = node.due_ns()
+        due = pb.due_ns()
         if due is None or due > now_ns:
             return []
         out: list[RawSkeleton] = []
-        for _topic, frame in node.on_tick(now_ns):
+        for _topic, frame in pb.step(now_ns):
             if not isinstance(frame, f.Skeleton):
                 continue
             pos = np.asarray(frame.pos, dtype=np.float64).reshape(NUM_JOINTS, 3)
@@ -102,5 +108,5 @@ class ReplaySource:
 
     def close(self) -> None:
         """Close the recording."""
-        if self._node is not None:
-            self.node.close(0)
+        if self._reader is not None:
+            self._reader.close()

@@ -46,7 +46,7 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from services.replay.node import check_replayable, selected_topics
+    from protocol.playback import check_replayable, selected_topics
 
     try:
         with RecordingReader(args.file) as reader:  # fail early, with the reader's message
