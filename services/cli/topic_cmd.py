@@ -13,6 +13,7 @@ from collections import defaultdict
 import msgspec
 import zmq
 
+from protocol import frames as f
 from protocol.codec import FrameDecoder
 from protocol.topics import TOPICS, UnknownTopic, spec
 from services.cli.stack import NoStack, find_stack, tool_name
@@ -58,6 +59,26 @@ def cmd_list(args: argparse.Namespace) -> int:
     return 0
 
 
+def format_frame(frame: object, full: bool = False) -> list[str]:
+    """``key: value`` lines of one frame for ``topic echo``; long lists are cut at 12 values
+    unless ``full``. A classifier state names its classes: ``active: 1 (trunk_swing)``,
+    ``decision: -1 (none)``, ``fill: walk 0.12, trunk_swing 0.80``."""
+    data = msgspec.to_builtins(frame)
+    lines = []
+    for k, v in data.items():
+        if isinstance(frame, f.ClassifierState):
+            if k in ("decision", "active") and isinstance(v, int):
+                name = frame.classes[v] if 0 <= v < len(frame.classes) else ("none" if v == -1 else "?")
+                v = f"{v} ({name})"
+            elif k == "fill" and len(frame.fill) == len(frame.classes):
+                v = ", ".join(f"{c} {x:.2f}" for c, x in zip(frame.classes, frame.fill, strict=True)) or "[]"
+        if isinstance(v, list) and len(v) > 12 and not full:
+            shown_v = ", ".join(f"{x:.3f}" if isinstance(x, float) else str(x) for x in v[:12])
+            v = f"[{shown_v}, ... ({len(v)} values)]"
+        lines.append(f"{k}: {v}")
+    return lines
+
+
 def cmd_echo(args: argparse.Namespace) -> int:
     spec(args.topic)  # raises UnknownTopic with the list of topics
     bus = _bus(args.run, [args.topic])
@@ -77,11 +98,8 @@ def cmd_echo(args: argparse.Namespace) -> int:
                     print(json.dumps(data), flush=True)
                 else:
                     print(f"--- {topic}")
-                    for k, v in data.items():
-                        if isinstance(v, list) and len(v) > 12 and not args.full:
-                            shown_v = ", ".join(f"{x:.3f}" if isinstance(x, float) else str(x) for x in v[:12])
-                            v = f"[{shown_v}, ... ({len(v)} values)]"
-                        print(f"{k}: {v}")
+                    for line in format_frame(frame, full=args.full):
+                        print(line)
                     sys.stdout.flush()
                 shown += 1
                 if 0 < args.count <= shown:

@@ -58,6 +58,49 @@ ABSENT_AFTER_MISSES = 5
 ABSENT_PING_S = 2.0
 #: A rebooted servo that does not answer within this long counts as absent.
 REBOOT_TIMEOUT_S = 3.0
+#: The "no goal written ... re-arming the bus watchdog" warning: the first one in full, then one
+#: summary per this many seconds (a loaded machine re-arms dozens of times a minute).
+REARM_SUMMARY_S = 30.0
+
+
+class _RearmLog:
+    """Rate-limited warnings about re-arming the bus watchdog after the loop stalled."""
+
+    ADVICE = ("the servo loop is starved of CPU or the bus is slow: give the stack a core (stop other "
+              "load, or run it with a higher priority), raise [safety] bus_watchdog_ms in the puppet "
+              "file (e.g. 250), or lower [loop] rate_hz")
+
+    def __init__(self, period_s: float = REARM_SUMMARY_S) -> None:
+        self.period_ns = int(period_s * 1e9)
+        self.total = 0
+        self.pending = 0  # re-arms since the last line
+        self.longest_ms = 0.0
+        self.window_start_ns = 0
+
+    def note(self, now_ns: int, gap_ms: float, watchdog_ms: int) -> str | None:
+        """One re-arm after ``gap_ms`` without a goal; returns the line to log, if any."""
+        self.total += 1
+        if self.total == 1:
+            self.window_start_ns = now_ns
+            return (f"no goal written for {gap_ms:.0f} ms (bus watchdog {watchdog_ms} ms): re-arming the "
+                    f"watchdog; {self.ADVICE}. Repeats are summarised every {self.period_ns / 1e9:g} s")
+        self.pending += 1
+        self.longest_ms = max(self.longest_ms, gap_ms)
+        if now_ns - self.window_start_ns >= self.period_ns:
+            return self.summary(now_ns, watchdog_ms)
+        return None
+
+    def summary(self, now_ns: int, watchdog_ms: int) -> str | None:
+        """The summary of the re-arms not yet logged (None if there are none)."""
+        if not self.pending:
+            return None
+        line = (f"bus watchdog re-armed {self.pending} more times in the last "
+                f"{(now_ns - self.window_start_ns) / 1e9:.0f} s ({self.total} in all; longest gap without a "
+                f"goal {self.longest_ms:.0f} ms, watchdog {watchdog_ms} ms): {self.ADVICE}")
+        self.pending = 0
+        self.longest_ms = 0.0
+        self.window_start_ns = now_ns
+        return line
 
 
 class ServoServiceConfig(msgspec.Struct, forbid_unknown_fields=True):
@@ -148,6 +191,7 @@ class ServoNode(Node):
         self._cmd_seq = 0
         self._state_seq = 0
         self._last_write_ns = 0
+        self._rearm_log = _RearmLog()
         self.latency = _Latency()
         self.fakebus_port: str | None = None
 
@@ -353,8 +397,9 @@ class ServoNode(Node):
         if ms and self._last_write_ns and (now_ns - self._last_write_ns) > 0.8 * ms * 1e6:
             # The loop (or the bus) stalled for about the watchdog time: the servos may have
             # stopped and now refuse goals until the watchdog is cleared. Clear and re-arm.
-            log.warning("no goal written for %.0f ms (bus watchdog %d ms): re-arming the watchdog",
-                        (now_ns - self._last_write_ns) / 1e6, ms)
+            line = self._rearm_log.note(now_ns, (now_ns - self._last_write_ns) / 1e6, ms)
+            if line:
+                log.warning("%s", line)
             self.bus.broadcast_watchdog(ms)
             self._last_write_ns = now_ns
         for s in self.servos:
@@ -474,6 +519,9 @@ class ServoNode(Node):
                             log.info("torque off on %d servos", len(ids))
                         self.core.state = "off"
                     outs.append((self.t_state, self._state_frame(time.monotonic_ns())))
+                    line = self._rearm_log.summary(time.monotonic_ns(), self.puppet.safety.bus_watchdog_ms)
+                    if line:
+                        log.warning("%s", line)
                     lat = sorted(self.latency.samples)
                     if lat:
                         log.info("pose -> goal written: median %.1f ms, p99 %.1f ms over %d poses; bus: %s",
