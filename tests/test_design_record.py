@@ -9,6 +9,7 @@ lag), and publishes its rest pose at 30 Hz between takes. Every wait is bounded.
 from __future__ import annotations
 
 import io
+import re
 import threading
 import time
 import tomllib
@@ -272,7 +273,7 @@ def test_session_end_to_end(stack: Path, tmp_path: Path, creature: Creature,
     assert methods["rom"] == "as-is" and methods["cycle:walk"] == "as-is" and methods["cycle:bob"] == "as-is"
     assert report.median_rom_correlation() > 0.9
     assert profile.cycle_names() == ["wave", "walk", "bob"]
-    assert "is ready: puppet design fit" in out.out
+    assert re.search(r"is ready: \S*puppet design fit", out.out), out.out  # the command as it can be typed
 
 
 def test_new_design_partial_rom_lag_and_dtw(stack: Path, tmp_path: Path, creature: Creature,

@@ -268,10 +268,13 @@ def _cmd_example(args: argparse.Namespace) -> int:
         return _fail(str(exc.args[0]) if exc.args else str(exc))
     except OSError as exc:
         return _fail(str(exc))
+    from services.cli.hints import puppet_command
+
     d = Path(args.output)
+    puppet = puppet_command()
     print(f"wrote {len(paths)} files to {d}; try:")
-    print(f"  puppet design fit {d / 'DESIGN.toml'} -o {d / 'profile.puppet'} --report {d / 'report'}")
-    print(f"  puppet design evaluate {d / 'profile.puppet'} --performance {paths['user']} "
+    print(f"  {puppet} design fit {d / 'DESIGN.toml'} -o {d / 'profile.puppet'} --report {d / 'report'}")
+    print(f"  {puppet} design evaluate {d / 'profile.puppet'} --performance {paths['user']} "
           f"--labels {paths['labels']} --rest {paths['user_rest']}")
     return 0
 

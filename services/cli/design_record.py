@@ -836,7 +836,9 @@ def _report_ready(design: Path, out: IO[str]) -> None:
     except DesignSpecError as exc:
         print(f"{design} is not complete yet: {exc}", file=out, flush=True)
         return
-    print(f"{design} is ready: puppet design fit {design} -o profile.puppet", file=out, flush=True)
+    from services.cli.hints import puppet_command
+
+    print(f"{design} is ready: {puppet_command()} design fit {design} -o profile.puppet", file=out, flush=True)
 
 
 def register_record(sub: Any) -> None:
