@@ -80,7 +80,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     if isinstance(loaded, int):
         return loaded
     take, binding = loaded
-    output = args.output or Path(args.recording).with_suffix(".glb")
+    output = Path(args.output or Path(args.recording).with_suffix(".glb"))
+    output.parent.mkdir(parents=True, exist_ok=True)
     path, clip = export_take(
         take, binding, output, fps=args.fps, name=args.name, with_clips=args.with_clips
     )
@@ -129,6 +130,11 @@ def register(subparsers: Any) -> None:
     ep = subparsers.add_parser(
         "export",
         help="write a recorded take as a glTF animation on the creature's rig (for Blender)",
+        description=(
+            "Write a recording's creature.pose as a glTF 2.0 binary (.glb): the creature's skinned "
+            "mesh and rig with the performance as one keyframed animation, to edit in Blender or "
+            "any glTF tool. The creature comes from --profile/--creature, else from the recording."
+        ),
     )
     _common(ep)
     ep.add_argument("-o", "--output", default=None, help=".glb file (default: RECORDING.glb)")
