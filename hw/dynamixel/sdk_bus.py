@@ -516,7 +516,11 @@ class DynamixelBus(ServoBus):
 
     def reboot(self, servo_id: int) -> bool:
         port, ph = self._need()
-        ok, _, _ = self._txn(f"reboot {servo_id}", lambda: (*ph.reboot(port, servo_id), None), check_err=False)
+        def txn() -> tuple[int, int, Any]:
+            comm, err = ph.reboot(port, servo_id)
+            return comm, err, None
+
+        ok, _, _ = self._txn(f"reboot {servo_id}", txn, check_err=False)
         return ok
 
     def set_bus_watchdog(self, ids: Iterable[int], ms: int) -> list[int]:
