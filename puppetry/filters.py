@@ -70,8 +70,8 @@ class OneEuroFilter:
         finite = np.all(np.isfinite(pts), axis=1)
         out = np.full(pts.shape, np.nan)
         dt = t_s - self._t  # NaN where never seen
-        fresh = finite & ~(np.isfinite(dt) & (dt > 0) & (dt <= self.reset_s))
-        same = finite & np.isfinite(dt) & (dt <= 0)  # a repeated or out-of-order time: hold
+        fresh = finite & (~np.isfinite(dt) | (dt > self.reset_s))
+        same = finite & ~fresh & (dt <= 0)  # a repeated or out-of-order time: hold
         run = finite & ~fresh & ~same
         if np.any(fresh):
             self._x[fresh] = pts[fresh]
