@@ -103,13 +103,14 @@ def test_real_people_regression(lopo: rp.LopoResult) -> None:
 
 
 #: Bounds of :func:`test_real_people_regression`, measured on this subset (robust recipe,
-#: 2026-12-20): mean per-class 75.5 % (wave 98.9, clap 58.0, curl 66.7, none 78.5), fast rule
-#: 77.3 %, false triggers on the other actions 17.8 % (the subset holds draw-circle and knock,
+#: 2026-12-20): mean per-class 77.8 % (wave 99.5, clap 57.4, curl 77.1, none 77.3), fast rule
+#: 77.0 %, false triggers on the other actions 18.7 % (the subset holds draw-circle and knock,
 #: the right-arm actions most often taken for a wave). Deterministic (fixed seeds, one BLAS
-#: thread), so the margin is for BLAS builds, not for chance.
-ACC_MIN = 71.0
+#: thread), so the margin is for BLAS builds, not for chance. With the perturbed None motions
+#: (the former default) the same subset measured 75.5 % and 17.8 %.
+ACC_MIN = 73.0
 CLASS_MIN = 52.0
-FALSE_MAX = 22.0
+FALSE_MAX = 23.0
 
 
 def test_hdm05_actor_imports_through_the_amc_importer() -> None:

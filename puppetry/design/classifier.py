@@ -18,7 +18,8 @@ trigger: any real performer lies "many standard deviations" away and falls into 
 **None data** (decisions; the paper gives no numbers). Both recipes: the designer's rest take,
 and "background points": cycle feature vectors (standardized) plus independent Gaussian noise
 of ``background_sigma`` (paper 1.0, robust 1.5) on every dimension, ``background_ratio`` (paper
-1.0, robust 0.5) points per cycle sample. The robust recipe adds "almost but not quite" motions
+1.0, robust 0.5) points per cycle sample. ``perturbed_none`` (off by default since 2026-12-20,
+see below) adds "almost but not quite" motions
 built from the designer's own takes, in body coordinates:
 
 - *static holds*: one frame of a cycle held still (a pose on the cycle's path without motion);
@@ -149,7 +150,12 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         "background_sigma": 1.5,
         "background_ratio": 0.5,
         "augment_copies": 5,
-        "perturbed_none": True,
+        # Off since 2026-12-20: on real new people (bench/bench_real_people.py, leave-one-person-
+        # out; chosen on UTD-MHAD s1-s4, arms set) the perturbed motions took real cycles into
+        # None. Off: utd-arms held-out people s5-s8 63.4 -> 69.5 %, utd-legs 77.2 -> 87.2 %,
+        # HDM05 80.5 -> 83.8 % mean per-class (both never used to choose), false triggers on
+        # other actions 12-27 -> 13-34 %; synthetic Table 5 91.4 -> 89.9 % mean of 4 creatures.
+        "perturbed_none": False,
         "noise_floor_m": 0.05,
         "pose_floor_m": 0.08,
         "log_std": False,
