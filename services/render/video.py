@@ -9,6 +9,8 @@ joint far away does not shrink the figure.
 
 from __future__ import annotations
 
+import math
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,6 +41,8 @@ class RenderOptions:
     samples: int = 4  # multisampling; 0 = none (faster)
     crf: int = 18  # x264 quality (lower = better, larger)
     style: Style = field(default_factory=Style)
+    start_s: float = 0.0  # render from this far into the take (from its first pose)
+    duration_s: float = 0.0  # this much of it (0: to the end)
 
     def validate(self) -> None:
         # yuv420p (what every player decodes) needs even dimensions.
@@ -48,6 +52,29 @@ class RenderOptions:
             )
         if not self.fps > 0:
             raise ValueError(f"fps must be positive, got {self.fps}")
+        if not (math.isfinite(self.start_s) and self.start_s >= 0):
+            raise ValueError(f"start must be 0 or more seconds, got {self.start_s}")
+        if not (math.isfinite(self.duration_s) and self.duration_s >= 0):
+            raise ValueError(f"duration must be 0 (to the end) or more seconds, got {self.duration_s}")
+
+
+def _eta(seconds: float) -> str:
+    s = max(0, round(seconds))
+    return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+def render_times(take: Take, opts: RenderOptions) -> FloatArray:
+    """The frame times (ns) to render: every ``1 / fps`` from ``start_s`` into the take, for
+    ``duration_s`` (0: to its last pose); raises ValueError for a start past the end."""
+    t0, t1 = int(take.pose_t_ns[0]), int(take.pose_t_ns[-1])
+    lo = t0 + round(opts.start_s * 1e9)
+    if lo > t1 + 1e3:
+        raise ValueError(f"start {opts.start_s:g} s is past the end of the take "
+                         f"({(t1 - t0) / 1e9:.2f} s from its first pose)")
+    times = frame_times(lo, t1, opts.fps)
+    if opts.duration_s > 0:
+        times = times[: max(1, math.ceil(opts.duration_s * opts.fps - 1e-6))]
+    return times
 
 
 @dataclass
@@ -145,7 +172,7 @@ def render_take(
     )
 
     values = binding.full_values(take.pose_values)
-    times = frame_times(int(take.pose_t_ns[0]), int(take.pose_t_ns[-1]), opts.fps)
+    times = render_times(take, opts)
     n = len(times)
     pose_i = np.clip(latest_index(take.pose_t_ns, times), 0, None)
     skel_i = latest_index(take.skel_t_ns, times) if take.skel_t_ns.size else np.full(n, -1)
@@ -193,6 +220,9 @@ def render_take(
         )
         with Progress(*columns, disable=not progress, transient=False) as bar:
             task = bar.add_task("render", total=n, rate="")
+            # Not a terminal (a log, CI): no live bar, so a plain line with the ETA now and then.
+            plain = progress and not bar.console.is_terminal
+            next_line = started + 10.0
             for k in range(n):
                 si = int(skel_i[k])
                 skel = take.skel_pos[si] if si >= 0 else None
@@ -212,6 +242,12 @@ def render_take(
                 bar.update(
                     task, advance=1, rate=f"{(k + 1) / elapsed:.1f} fps" if elapsed > 0 else ""
                 )
+                if plain and (time.perf_counter() >= next_line or k + 1 == n):
+                    next_line = time.perf_counter() + 10.0
+                    rate = (k + 1) / elapsed if elapsed > 0 else 0.0
+                    eta = _eta((n - k - 1) / rate) if rate > 0 else "?"
+                    print(f"render: {k + 1}/{n} frames ({100 * (k + 1) / n:.0f} %), {rate:.1f} fps, "
+                          f"ETA {eta}", file=sys.stderr, flush=True)
     finally:
         if writer is not None:
             writer.close()
