@@ -127,3 +127,20 @@ def test_hdm05_actor_imports_through_the_amc_importer() -> None:
     # Repetitions of one action play back to back (one block per action).
     changes = sum(1 for a, b in zip(s.actions, s.actions[1:]) if a != b)
     assert changes == 1
+
+
+def test_the_shipped_none_prior_loads_and_feeds_the_none_class(utd: rp.Dataset) -> None:
+    from importlib import resources
+
+    from puppetry.design.classifier import ClassifierConfig, train_classifier
+    from puppetry.design.priors import none_prior
+
+    takes = none_prior(30.0)
+    assert len(takes) == 3 and all(t.shape[1:] == (15, 3) and t.shape[0] > 1000 for t in takes)
+    assert resources.files("puppetry.data").joinpath("none_prior.LICENSE.txt").read_text().startswith("MIT")
+    # 24 fps source frames resampled: 60 s of prior at 30 Hz is about 1800 frames, at 15 Hz 900.
+    assert abs(none_prior(15.0)[0].shape[0] * 2 - takes[0].shape[0]) <= 2
+    t = rp.designer_takes(utd, rp.CYCLE_SETS["utd-arms"], "s1")
+    off = train_classifier(t.cycles, t.rest, rp.FPS, ClassifierConfig(), none_takes=t.none)
+    on = train_classifier(t.cycles, t.rest, rp.FPS, ClassifierConfig(none_prior=True), none_takes=t.none)
+    assert on.info["n_generated"] >= off.info["n_generated"] + 400

@@ -134,6 +134,7 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         "velocity_std": False,
         "pair_corr": False,
         "gesture_takes": 0,
+        "none_prior": False,
         "balanced": False,
         "augment_joint_gain": 0.0,
         "max_frames_per_take": 240,
@@ -168,6 +169,10 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         # x 10 users (Table-5 protocol), +1.2 points of class accuracy on average over the
         # augmentation alone, most of it free motion kept in None (mammoth, spider).
         "gesture_takes": 6,
+        # The shipped idle prior (puppetry.design.priors) measured on UTD-MHAD s1-s4 (arms):
+        # idle false triggers on ReActIdle people outside it 16.7 -> 9.6 %, but clap 65.8 ->
+        # 55.2 % and the mean per-class 70.4 -> 67.5 %: an option, not the default.
+        "none_prior": False,
         "balanced": False,
         "augment_joint_gain": 0.0,
         "max_frames_per_take": 90,
@@ -205,6 +210,11 @@ class ClassifierConfig:
     gesture_takes: int | None = None
     #: Pass the gesture takes through the conflict filter (like the perturbed motions).
     gesture_filter: bool = True
+    #: Real people's idle standing (the shipped prior, :func:`puppetry.design.priors.none_prior`)
+    #: as None samples, each calibrated to its own rest and scaled to the designer, filtered.
+    none_prior: bool | None = None
+    #: None samples kept from the prior (evenly strided over its frames).
+    prior_frames: int = 600
     #: Training frames kept per source take after warm-up (evenly strided beyond this).
     max_frames_per_take: int | None = None
     #: Generated (perturbed) None samples kept, per cycle-class sample.
@@ -587,6 +597,20 @@ def train_classifier(
         for a in range(0, n, chunk):
             idx = a + _keep(min(chunk, n - a), warm if a == 0 else 0, cap)
             generated.add(feats[idx], NONE, _blocks(idx.astype(np.float64), n, folds))
+    if cfg.none_prior:
+        from puppetry.design.priors import none_prior
+
+        takes = none_prior(fps)
+        total = sum(t.shape[0] for t in takes)
+        stride = max(1, total // max(1, cfg.prior_frames))
+        for take in takes:
+            # Each person calibrated on their own first second (as a naive user is), then in
+            # the designer's body coordinates: how a real other body stands and fidgets.
+            other = ext.clone()
+            other.calibrate(take[: max(2, round(fps))])
+            feats = other.transform(take)
+            idx = np.arange(warm, take.shape[0], stride)
+            generated.add(feats[idx], NONE, _blocks(idx.astype(np.float64), take.shape[0], folds))
 
     x_all, y_all, b_all = samples.arrays()
     scaler = StandardScaler().fit(x_all)

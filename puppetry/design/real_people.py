@@ -510,13 +510,22 @@ def run_designer_self(
     return out
 
 
-def load_idle(root: str | Path, max_s: float = 60.0) -> list[tuple[FloatArray, FloatArray]]:
-    """ReActIdle idle standing (BVH, 24 fps) at :data:`FPS`: (positions, rest = first second)."""
+#: ReActIdle persons of the idle false-trigger test: not in the shipped None prior
+#: (:mod:`puppetry.design.priors` holds persons 000 and 002).
+IDLE_TEST_PEOPLE = ("003", "007", "008")
+
+
+def load_idle(root: str | Path, max_s: float = 60.0,
+              people: Sequence[str] = IDLE_TEST_PEOPLE) -> list[tuple[FloatArray, FloatArray]]:
+    """ReActIdle idle standing (BVH, 24 fps) of ``people`` at :data:`FPS`: (positions, rest =
+    first second) per take."""
     from puppetry.importers import load_performance
 
     base = Path(root)
     out = []
     for path in sorted(base.glob("*.bvh")):
+        if path.stem.split("_")[0] not in people:
+            continue
         perf = load_performance(path, rate=FPS)
         pos = np.where(perf.valid[..., None], perf.positions, np.nan)[: round(max_s * FPS)]
         out.append((pos.astype(np.float64), pos[: round(FPS)].astype(np.float64)))

@@ -1,0 +1,1 @@
+"""Data shipped with the package (see each file's notice)."""
