@@ -23,7 +23,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from puppetry.importers import load_performance  # noqa: E402
+from puppetry.importers import load_performance
 
 #: The ReActIdle takes of the prior (persons 000 and 002).
 TAKES = ("000_genuine", "002_genuine", "002_acted")
