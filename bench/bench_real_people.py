@@ -74,6 +74,7 @@ def main(argv: list[str] | None = None) -> int:
             "class_acc_fast_pct": pooled["class_accuracy_fast"],
             "class_acc_paper_pct": pooled["class_accuracy_paper"],
             "false_other_pct": pooled["false_trigger_other_pct"],
+            "false_other_fastQ_pct": pooled["false_trigger_other_fast_pct"],
             "false_idle_pct": pooled["false_trigger_idle_pct"],
             "onset_fast_s": pooled["onset_s_fast"] if pooled["onset_s_fast"] is not None else float("nan"),
             "offset_fast_s": pooled["offset_s_fast"] if pooled["offset_s_fast"] is not None else float("nan"),

@@ -215,6 +215,8 @@ class ClassifierConfig:
     none_prior: bool | None = None
     #: None samples kept from the prior (evenly strided over its frames).
     prior_frames: int = 600
+    #: Pass the designer's none takes through the conflict filter (like the generated motions).
+    none_filter: bool = True
     #: Training frames kept per source take after warm-up (evenly strided beyond this).
     max_frames_per_take: int | None = None
     #: Generated (perturbed) None samples kept, per cycle-class sample.
@@ -596,7 +598,8 @@ def train_classifier(
         cap = int(cfg.max_frames_per_take)  # type: ignore[arg-type]
         for a in range(0, n, chunk):
             idx = a + _keep(min(chunk, n - a), warm if a == 0 else 0, cap)
-            generated.add(feats[idx], NONE, _blocks(idx.astype(np.float64), n, folds))
+            dst = generated if cfg.none_filter else samples
+            dst.add(feats[idx], NONE, _blocks(idx.astype(np.float64), n, folds))
     if cfg.none_prior:
         from puppetry.design.priors import none_prior
 

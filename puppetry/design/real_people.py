@@ -373,6 +373,8 @@ class LopoResult:
     #: Per designer: [idle frames given a cycle, idle frames] (empty when no idle data given).
     false_idle: dict[str, list[int]]
     train_s: list[float]
+    #: Per designer: as ``false_other``, for the coupling the fast queue rule makes active.
+    false_other_fast: dict[str, list[int]] = field(default_factory=dict)
 
     def pooled(self) -> Evaluation:
         evs = list(self.per_designer.values())
@@ -387,18 +389,20 @@ class LopoResult:
         return float(100.0 * a[0] / a[1]) if a[1] > 0 else math.nan
 
     def false_trigger_pct(self) -> tuple[float, float]:
-        """Pooled false triggers (%): on the other actions, on idle standing."""
+        """Pooled false triggers (%) of the raw decision: on the other actions, on idle standing."""
         return self._pct(self.false_other.values()), self._pct(self.false_idle.values())
 
     def summary(self, rules: Sequence[str] = ("paper", "fast")) -> dict[str, Any]:
         """JSON-ready figures: per designer and pooled."""
-        def one(ev: Evaluation, fo: list[list[int]], fi: list[list[int]]) -> dict[str, Any]:
+        def one(ev: Evaluation, fo: list[list[int]], fi: list[list[int]],
+                ff: list[list[int]]) -> dict[str, Any]:
             d: dict[str, Any] = {
                 "class_accuracy_raw": round(ev.class_accuracy("raw"), 2),
                 "per_class_raw": dict(zip(ev.labels, [round(float(x), 2) for x in np.diag(ev.table_pct("raw"))])),
                 "table_raw_pct": np.round(ev.table_pct("raw"), 1).tolist(),
                 "labels": ev.labels,
                 "false_trigger_other_pct": round(self._pct(fo), 2),
+                "false_trigger_other_fast_pct": round(self._pct(ff), 2) if ff else None,
                 "false_trigger_idle_pct": round(self._pct(fi), 2) if fi else None,
             }
             for r in rules:
@@ -408,10 +412,11 @@ class LopoResult:
                 d[f"offset_s_{r}"] = None if math.isnan(off) else round(off, 3)
             return d
 
-        per = {p: one(ev, [self.false_other[p]], [self.false_idle[p]] if self.false_idle.get(p) else [])
+        per = {p: one(ev, [self.false_other[p]], [self.false_idle[p]] if self.false_idle.get(p) else [],
+                      [self.false_other_fast[p]] if p in self.false_other_fast else [])
                for p, ev in self.per_designer.items()}
         pooled = one(self.pooled(), list(self.false_other.values()),
-                     [v for v in self.false_idle.values() if v])
+                     [v for v in self.false_idle.values() if v], list(self.false_other_fast.values()))
         pooled["train_s_mean"] = round(float(np.mean(self.train_s)), 2)
         return {"cycle_set": self.cycle_set, "pooled": pooled, "per_designer": per}
 
@@ -438,6 +443,7 @@ def run_lopo(
     """
     import time
 
+    from puppetry.classify.queues import CycleQueues
     from puppetry.design.evaluate import frame_labels
 
     train = trainer or default_trainer()
@@ -446,6 +452,7 @@ def run_lopo(
     per: dict[str, Evaluation] = {}
     f_other: dict[str, list[int]] = {}
     f_idle: dict[str, list[int]] = {}
+    f_fast: dict[str, list[int]] = {}
     train_s = []
     sessions: dict[str, UserSession] = {}
     for d in who:
@@ -454,6 +461,7 @@ def run_lopo(
         train_s.append(time.perf_counter() - t0)
         merged: Evaluation | None = None
         fo = [0, 0]
+        ff = [0, 0]
         for u in users if users is not None else people:
             if u == d:
                 continue
@@ -469,16 +477,19 @@ def run_lopo(
             other = np.array([a not in cset.cycles for a in s.actions])
             c = _false_counts(dec, true, other)
             fo = [fo[0] + c[0], fo[1] + c[1]]
+            active, _ = CycleQueues(clf.num_classes, FPS, rule="fast").run(dec)
+            c = _false_counts(np.asarray(active, dtype=np.int64), true, other)
+            ff = [ff[0] + c[0], ff[1] + c[1]]
         fi = [0, 0]
         for pos, rest in idle:
             clf.calibrate(rest)
             dec = clf.predict(pos)
             fi = [fi[0] + int(np.sum(dec != NONE)), fi[1] + int(dec.size)]
         assert merged is not None, "need at least one user besides the designer"
-        per[d], f_other[d], f_idle[d] = merged, fo, (fi if idle else [])
+        per[d], f_other[d], f_idle[d], f_fast[d] = merged, fo, (fi if idle else []), ff
         if progress is not None:
             progress(f"{cset.name}: designer {d}: {merged.class_accuracy('raw'):.1f} %")
-    return LopoResult(cset.name, per, f_other, f_idle, train_s)
+    return LopoResult(cset.name, per, f_other, f_idle, train_s, f_fast)
 
 
 def run_designer_self(
