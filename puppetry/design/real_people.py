@@ -155,6 +155,16 @@ def _natural(s: str) -> tuple[Any, ...]:
     return tuple(int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s))
 
 
+def _observed(perf: Any) -> FloatArray:
+    """A performance's positions (T, 15, 3), NaN where a joint is not observed (as the live
+    path and ``puppet design evaluate`` see them)."""
+    return np.where(perf.valid[..., None], perf.positions, np.nan).astype(np.float64)
+
+
+def _wanted(value: Any, want: set[Any] | None) -> bool:
+    return want is None or value in want
+
+
 def load_utd_mhad(root: str | Path, people: Iterable[int] | None = None,
                   actions: Iterable[int] | None = None) -> Dataset:
     """UTD-MHAD skeleton CSVs (``a<A>_s<S>_t<T>.csv``, Kinect SDK space) through the CSV importer."""
@@ -171,10 +181,10 @@ def load_utd_mhad(root: str | Path, people: Iterable[int] | None = None,
         if m is None:
             continue
         a, s, t = (int(g) for g in m.groups())
-        if (want_p is not None and s not in want_p) or (want_a is not None and a not in want_a):
+        if not (_wanted(s, want_p) and _wanted(a, want_a)):
             continue
         perf = read_skeleton_csv(path, mirror_x=True)
-        pos = np.where(perf.valid[..., None], perf.positions, np.nan).astype(np.float64)
+        pos = _observed(perf)
         # Sit to stand starts seated: its first frames are no rest pose.
         clips.append(Clip(f"s{s}", UTD_ACTIONS.get(a, f"a{a}"), t, pos, starts_standing=a != 24))
     if not clips:
@@ -204,10 +214,10 @@ def load_hdm05(root: str | Path, people: Iterable[str] | None = None,
         if m is None:
             continue
         who, act, num = m.group(1), m.group(2), int(m.group(3))
-        if (want_p is not None and who not in want_p) or (want_a is not None and act not in want_a):
+        if not (_wanted(who, want_p) and _wanted(act, want_a)):
             continue
         perf = load_amc(path, base / "asf" / f"HDM_{who}.asf", 120.0).resample(FPS)
-        pos = np.where(perf.valid[..., None], perf.positions, np.nan).astype(np.float64)
+        pos = _observed(perf)
         clips.append(Clip(who, act, num, pos, starts_standing=act not in _HDM05_NOT_STANDING))
     if not clips:
         raise FileNotFoundError(f"no HDM05 clip (HDM_<actor>_<class>_<nnn>_120.amc) in {amc_dir}")
@@ -538,8 +548,8 @@ def load_idle(root: str | Path, max_s: float = 60.0,
         if path.stem.split("_")[0] not in people:
             continue
         perf = load_performance(path, rate=FPS)
-        pos = np.where(perf.valid[..., None], perf.positions, np.nan)[: round(max_s * FPS)]
-        out.append((pos.astype(np.float64), pos[: round(FPS)].astype(np.float64)))
+        pos = _observed(perf)[: round(max_s * FPS)]
+        out.append((pos, pos[: round(FPS)]))
     if not out:
         raise FileNotFoundError(f"no ReActIdle .bvh in {base}")
     return out
