@@ -22,6 +22,13 @@ from services.runtime.node import Declaration, Node
 
 log = logging.getLogger("services.recorder")
 
+#: The recorder's input bounds: messages waiting in its socket (per publisher), and its
+#: read-ahead queue in messages and payload bytes. A show's whole stack sends a few hundred
+#: messages a second, so the queue holds tens of seconds of it.
+RECV_HWM = 10_000
+QUEUE_MAX = 20_000
+QUEUE_MAX_BYTES = 16 * 2**20
+
 
 class RecorderConfig(msgspec.Struct, forbid_unknown_fields=True):
     """``[services.<name>.config]`` of a recorder."""
@@ -95,7 +102,14 @@ class RecorderNode(Node):
         return Declaration(
             inputs={t: "all" for t in recorded_topics(config)},
             raw_inputs=True,
-            recv_hwm=100_000,
+            # Input is read ahead into a bounded queue (issue 17 item 10: a flood took a
+            # recorder with a 100k-message socket queue from 26 to 115 MB, for good): a burst
+            # the writer cannot take at once waits there, and what does not fit is dropped and
+            # counted (the heartbeat's ``dropped``, a warning at most every 5 s).
+            recv_hwm=RECV_HWM,
+            drain_max=5000,
+            queue_max=QUEUE_MAX,
+            queue_max_bytes=QUEUE_MAX_BYTES,
             tick_hz=2.0,  # lets the writer push out a chunk on time even when traffic is low
         )
 

@@ -634,11 +634,13 @@ class Bus:
                 backoff_s = min(backoff_s * 2.0, 0.002)
                 self.poll_subscriptions()
 
-    def poll_subscriptions(self) -> None:
-        """Read pending subscription messages from the XPUB and update ``sub_counts``."""
+    def poll_subscriptions(self, max_messages: int = 10000) -> None:
+        """Read pending subscription messages from the XPUB and update ``sub_counts`` (at most
+        ``max_messages`` a call: a local process churning subscriptions must not hold up the
+        caller's loop)."""
         if self.pub is None:
             return
-        while True:
+        for _ in range(max_messages):
             try:
                 msg = self.pub.recv(flags=zmq.NOBLOCK)
             except zmq.Again:

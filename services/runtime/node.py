@@ -21,7 +21,7 @@ import signal
 import statistics
 import sys
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Literal
@@ -54,6 +54,15 @@ PERMANENT_EXIT_CODES: dict[int, str] = {
 Output = tuple[str, f.Frame | bytes]
 Outputs = Iterable[Output] | None
 
+#: Default input budget per loop turn (see :class:`Declaration`): messages off the socket, and
+#: milliseconds of handling.
+DRAIN_MAX = 1000
+DRAIN_MS = 5.0
+#: How often the "input queue full" warning may repeat.
+QUEUE_WARN_S = 5.0
+#: Input still handled after a stop request (frames that arrived before it), at most this long.
+FINAL_DRAIN_S = 1.0
+
 
 class EmptyConfig(msgspec.Struct, forbid_unknown_fields=True):
     """For services without options."""
@@ -69,6 +78,25 @@ class Declaration:
     tick_hz: float = 0.0  # call on_tick() at this rate (0 = never)
     recv_hwm: int = 1000
     nodrop: bool = False  # publisher back-pressure instead of dropping (replay --max)
+    #: The input budget of one loop turn (issue 17 item 10): at most ``drain_max`` messages are
+    #: taken off the socket, and their handling stops after ``drain_ms`` or when a tick or the
+    #: heartbeat falls due, whichever comes first (the rest waits for the next turn). A flood
+    #: of input, valid or not, then never delays the node's own schedule by more than about
+    #: ``drain_ms`` plus one frame's handling.
+    drain_max: int = DRAIN_MAX
+    drain_ms: float = DRAIN_MS
+    #: > 0: read input ahead into a queue of at most this many messages and ``queue_max_bytes``
+    #: payload bytes (a sink that must not lose a burst: the recorder). A message that does not
+    #: fit is dropped and counted (``dropped`` in the heartbeat; a warning at most every 5 s).
+    #: 0: input waits in the socket (bounded by ``recv_hwm``) until the node takes it.
+    queue_max: int = 0
+    queue_max_bytes: int = 0
+    #: Read input on the node's own schedule only: the loop sleeps until a tick (or the
+    #: heartbeat) falls due, handles one budget of input, then ticks. For a control loop whose
+    #: input only matters at its tick (the servo): a flood costs at most one budget per tick,
+    #: and the process stays a sleeper that the scheduler wakes on time instead of a busy
+    #: reader it makes wait its turn. Input then waits up to one tick period.
+    pace_input: bool = False
 
 
 class Node:
@@ -204,6 +232,22 @@ class Runner:
         self.hb_seq = 0
         self.log_seq = 0
         self.bridge: Any = None
+        #: The loop's clock (tests drive :meth:`turn` with a fake one).
+        self.clock: Callable[[], int] = time.monotonic_ns
+        #: Input taken off the socket but not handled yet: what a turn's budget left over (at
+        #: most ``drain_max`` messages), or the read-ahead queue (``queue_max``).
+        self.backlog: collections.deque[tuple[str, bytes]] = collections.deque()
+        self.backlog_bytes = 0
+        #: Messages dropped because the read-ahead queue was full.
+        self.queue_drops = 0
+        self._queue_warned_ns: int | None = None
+        self._queue_drops_warned = 0
+        self._latest = frozenset(t for t, p in self.decl.inputs.items() if p == "latest")
+        self._hb: RateKeeper | None = None
+        self._peers: RateKeeper | None = None
+        self._tick: RateKeeper | None = None
+        self._last_hb = 0
+        self._poller: Any = None
 
     def request_stop(self, *_: object) -> None:
         """Signal handler: the first signal asks for an orderly stop; a second one hurries it
@@ -280,41 +324,186 @@ class Runner:
 
     # -- input --------------------------------------------------------------------------------
 
-    def handle_inputs(self, now_ns: int) -> None:
-        msgs = self.bus.recv_all()
-        if not msgs:
+    def handle_inputs(self, now_ns: int, deadline_ns: int | None = None) -> int:
+        """Take input off the socket and hand it to the node, within this turn's budget.
+
+        At most ``drain_max`` messages are read; handling stops once the clock reaches
+        ``deadline_ns`` (default: ``drain_ms`` from now), after at least one message. What is
+        left waits in :attr:`backlog` for the next turn. Latest-value topics keep only their
+        newest frame, also over what the backlog still holds. Returns the messages handled.
+        """
+        decl = self.decl
+        clock = self.clock
+        t0 = clock()
+        if deadline_ns is None:
+            deadline_ns = now_ns + int(decl.drain_ms * 1e6)
+        queued = decl.queue_max > 0
+        room = decl.drain_max if queued else decl.drain_max - len(self.backlog)
+        fresh = self.bus.recv_all(room) if room > 0 else []
+        if fresh:
+            self.stats.frames_in += len(fresh)
+            self.stats.in_window += len(fresh)
+            if self._latest:
+                fresh = self._keep_latest(fresh)
+            if queued:
+                fresh = self._admit(fresh, now_ns)
+            self.backlog.extend(fresh)
+            self.backlog_bytes += sum(len(p) for _, p in fresh)
+        done = 0
+        now = now_ns
+        while self.backlog:
+            topic, payload = self.backlog.popleft()
+            self.backlog_bytes -= len(payload)
+            self._dispatch(topic, payload, now)
+            done += 1
+            now = now_ns + (clock() - t0)  # on the caller's timeline (tests pass made-up times)
+            if now >= deadline_ns:
+                break
+        return done
+
+    def _keep_latest(self, msgs: list[tuple[str, bytes]]) -> list[tuple[str, bytes]]:
+        """Latest-value semantics: of several frames of one topic waiting, keep the newest."""
+        newest: dict[str, int] = {}
+        for i, (t, _) in enumerate(msgs):
+            if t in self._latest:
+                newest[t] = i
+        if not newest:
+            return msgs
+        replaced: set[str] = set()
+        if self.backlog:
+            # A frame of the topic still waiting (at most one: every batch is deduplicated)
+            # takes the newest payload in its place in line; moving it to the back instead
+            # would starve the topic behind a flood of others.
+            for j, (t, old) in enumerate(self.backlog):
+                if t in newest:
+                    payload = msgs[newest[t]][1]
+                    self.backlog[j] = (t, payload)
+                    self.backlog_bytes += len(payload) - len(old)
+                    replaced.add(t)
+        kept = [m for i, m in enumerate(msgs) if m[0] not in newest or (newest[m[0]] == i and m[0] not in replaced)]
+        self.stats.dropped += len(msgs) - len(kept)
+        return kept
+
+    def _admit(self, msgs: list[tuple[str, bytes]], now_ns: int) -> list[tuple[str, bytes]]:
+        """What of ``msgs`` fits in the read-ahead queue; the rest is dropped and counted."""
+        decl = self.decl
+        count, size = len(self.backlog), self.backlog_bytes
+        limit_bytes = decl.queue_max_bytes or (1 << 62)
+        kept: list[tuple[str, bytes]] = []
+        for m in msgs:
+            n = len(m[1])
+            if count >= decl.queue_max or size + n > limit_bytes:
+                continue
+            kept.append(m)
+            count += 1
+            size += n
+        dropped = len(msgs) - len(kept)
+        if dropped:
+            self.queue_drops += dropped
+            self.stats.dropped += dropped
+            self._warn_queue_full(now_ns)
+        return kept
+
+    def _warn_queue_full(self, now_ns: int) -> None:
+        last = self._queue_warned_ns
+        if last is not None and now_ns - last < QUEUE_WARN_S * 1e9:
             return
-        self.stats.frames_in += len(msgs)
-        self.stats.in_window += len(msgs)
-        latest_only = {t for t, p in self.decl.inputs.items() if p == "latest"}
-        if latest_only:
-            # Latest-value semantics: of several frames of one topic waiting, keep the newest.
-            newest: dict[str, int] = {}
-            for i, (t, _) in enumerate(msgs):
-                if t in latest_only:
-                    newest[t] = i
-            kept = [m for i, m in enumerate(msgs) if m[0] not in latest_only or newest[m[0]] == i]
-            self.stats.dropped += len(msgs) - len(kept)
-            msgs = kept
-        for topic, payload in msgs:
-            if not topic:
-                self.decoder.reject("malformed", "?", "message without [topic, payload] parts")
-                continue
-            frame = self.decoder.decode(topic, payload)
-            if frame is None:
-                continue
-            if frame.src_t_ns and not self.decl.outputs:
-                self.stats.latency(now_ns, frame)
-            if self.decl.raw_inputs:
-                self.publish(self.node.on_raw(topic, payload, frame, now_ns), now_ns)
-            else:
-                self.publish(self.node.on_frame(topic, frame, now_ns), now_ns)
+        self._queue_warned_ns = now_ns
+        new = self.queue_drops - self._queue_drops_warned
+        self._queue_drops_warned = self.queue_drops
+        log.warning(
+            "input queue full (%d messages, %.1f MiB; limits %d, %.0f MiB): dropped %d messages%s "
+            "[%d dropped so far]; the service cannot keep up with its input (a flood, or too little CPU)",
+            len(self.backlog), self.backlog_bytes / 2**20, self.decl.queue_max,
+            (self.decl.queue_max_bytes or 0) / 2**20, new,
+            "" if last is None else f" in the last {(now_ns - last) / 1e9:.0f} s", self.queue_drops,
+        )
+
+    def _dispatch(self, topic: str, payload: bytes, now_ns: int) -> None:
+        if not topic:
+            self.decoder.reject("malformed", "?", "message without [topic, payload] parts")
+            return
+        frame = self.decoder.decode(topic, payload)
+        if frame is None:
+            return
+        if frame.src_t_ns and not self.decl.outputs:
+            self.stats.latency(now_ns, frame)
+        if self.decl.raw_inputs:
+            self.publish(self.node.on_raw(topic, payload, frame, now_ns), now_ns)
+        else:
+            self.publish(self.node.on_frame(topic, frame, now_ns), now_ns)
 
     # -- the loop -----------------------------------------------------------------------------
 
+    def begin(self, now: int) -> None:
+        """Start the node and its schedule (heartbeat, peer rescans, ticks) at ``now``."""
+        self.publish(self.node.start(now), now)
+        hb_period = self.spec.heartbeat_s
+        self._hb = RateKeeper(1.0 / hb_period, now - int(hb_period * 1e9))  # first one at once
+        self._peers = RateKeeper(5.0, now)
+        self._tick = RateKeeper(self.decl.tick_hz, now) if self.decl.tick_hz > 0 else None
+        self._last_hb = now
+
+    def next_due_ns(self) -> int:
+        """When the node's schedule (a tick, its own ``due_ns``, the heartbeat) next falls due."""
+        assert self._hb is not None
+        due = self._hb.next_ns
+        if self._tick is not None:
+            due = min(due, self._tick.next_ns)
+        node_due = self.node.due_ns()
+        if node_due is not None:
+            due = min(due, node_due)
+        return due
+
+    def wait(self, timeout_ns: int, poll: bool = True) -> None:
+        """Wait up to ``timeout_ns`` for input (``poll``), or sleep that long (tests replace it
+        to advance a fake clock)."""
+        timeout_ms = max(0.0, timeout_ns / 1e6)
+        if self.bus.inputs and poll:
+            if self._poller is None:
+                import zmq
+
+                self._poller = zmq.Poller()
+                self._poller.register(self.bus.sub, zmq.POLLIN)
+            self._poller.poll(int(timeout_ms))  # what pyzmq does with a float
+        elif timeout_ms > 0:
+            time.sleep(timeout_ms / 1000.0)
+
+    def turn(self) -> None:
+        """One loop turn: wait for input or the next due time, handle input within the budget,
+        then whatever of the schedule is due. The schedule is checked on a fresh clock after
+        the input, and the input stops when it falls due, so input never holds it up by more
+        than about one frame's handling."""
+        hb, peers, tick = self._hb, self._peers, self._tick
+        assert hb is not None and peers is not None
+        clock = self.clock
+        budget_ns = int(self.decl.drain_ms * 1e6)
+        now = clock()
+        due = self.next_due_ns()
+        if self.decl.pace_input:
+            self.wait(min(due, peers.next_ns) - now, poll=False)
+            now = clock()
+            self.handle_inputs(now, now + budget_ns)
+        else:
+            self.wait(0 if self.backlog else min(due, peers.next_ns) - now)
+            now = clock()
+            self.handle_inputs(now, min(now + budget_ns, self.next_due_ns()))
+        now = clock()
+        node_due = self.node.due_ns()
+        if (tick is not None and tick.due(now)) or (node_due is not None and node_due <= now):
+            self.publish(self.node.on_tick(now), now)
+        if peers.due(now):
+            self.bus.refresh_peers()
+            self.bus.poll_subscriptions()
+        if hb.due(now):
+            lag = tick.reset_lag() if tick is not None else hb.reset_lag()
+            self.heartbeat(now, lag, (now - self._last_hb) / 1e9)
+            self._last_hb = now
+            self.forward_logs(now)
+
     def run(self) -> int:
         """The service loop; returns the process exit code."""
-        clock = time.monotonic_ns
+        clock = self.clock
         expected = dict(self.spec.expect_subscribers)
         code = 0
         try:
@@ -329,48 +518,15 @@ class Runner:
                         "their first frames may be lost",
                         ", ".join(f"{t} x{n}" for t, n in sorted(missing.items())),
                     )
-            now = clock()
-            self.publish(self.node.start(now), now)
-            hb_period = self.spec.heartbeat_s
-            hb = RateKeeper(1.0 / hb_period, now - int(hb_period * 1e9))  # first one at once
-            peers = RateKeeper(5.0, now)
-            tick = RateKeeper(self.decl.tick_hz, now) if self.decl.tick_hz > 0 else None
-            last_hb = now
-            poller_sockets = [self.bus.sub]
-            import zmq
-
-            poller = zmq.Poller()
-            for s in poller_sockets:
-                poller.register(s, zmq.POLLIN)
+            self.begin(clock())
             while not self.stop_requested and self.node.exit_code is None:
-                now = clock()
-                wait_ns = min(hb.remaining_ns(now), peers.remaining_ns(now))
-                if tick is not None:
-                    wait_ns = min(wait_ns, tick.remaining_ns(now))
-                node_due = self.node.due_ns()
-                if node_due is not None:
-                    wait_ns = min(wait_ns, node_due - now)
-                timeout_ms = max(0.0, wait_ns / 1e6)
-                if self.bus.inputs:
-                    poller.poll(int(timeout_ms))  # what pyzmq does with a float
-                elif timeout_ms > 0:
-                    time.sleep(timeout_ms / 1000.0)
-                now = clock()
-                self.handle_inputs(now)
-                node_due = self.node.due_ns()
-                if (tick is not None and tick.due(now)) or (node_due is not None and node_due <= now):
-                    self.publish(self.node.on_tick(now), now)
-                if peers.due(now):
-                    self.bus.refresh_peers()
-                    self.bus.poll_subscriptions()
-                if hb.due(now):
-                    lag = tick.reset_lag() if tick is not None else hb.reset_lag()
-                    self.heartbeat(now, lag, (now - last_hb) / 1e9)
-                    last_hb = now
-                    self.forward_logs(now)
+                self.turn()
             if self.stop_requested:
-                # Frames that arrived before the stop signal are still processed once.
-                self.handle_inputs(clock())
+                # Frames that arrived before the stop signal are still processed (for a bounded
+                # time: a flood must not hold the stop up).
+                end = clock() + int(FINAL_DRAIN_S * 1e9)
+                while clock() < end and self.handle_inputs(clock(), end):
+                    pass
             if self.node.exit_code is not None:
                 code = self.node.exit_code
         except Exception:
@@ -384,6 +540,8 @@ class Runner:
             except Exception:
                 log.exception("close() failed")
                 code = code or 1
+            if self.queue_drops:
+                log.warning("input queue: %d messages dropped in all (queue full)", self.queue_drops)
             with contextlib.suppress(Exception):  # shutting down anyway
                 self.heartbeat(now, 0.0, 1.0)
                 self.forward_logs(now)

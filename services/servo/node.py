@@ -221,6 +221,13 @@ class ServoNode(Node):
             outputs=[with_namespace(ns, "servo.command"), with_namespace(ns, "servo.state")],
             tick_hz=rate,
             recv_hwm=100,
+            # Input is read right before each tick, at most 200 messages and 2 ms of it (poses
+            # are latest-value: one is decoded), so a flood neither delays a goal write nor
+            # makes the loop a busy reader the scheduler stops waking on time (issue 17 item
+            # 10). A pose or an e-stop waits at most one loop period.
+            drain_max=200,
+            drain_ms=2.0,
+            pace_input=True,
         )
 
     # -- bring-up ---------------------------------------------------------------------------------
