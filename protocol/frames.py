@@ -152,6 +152,12 @@ class ClassifierState(Frame, tag="classifier_state"):
     active: Annotated[int, Meta(ge=-1)] = -1
     weight: Annotated[float, Meta(ge=0.0, le=1.0)] = 0.0
     frame_index: Annotated[int, Meta(ge=-1)] = -1
+    # Rest-pose tuning (appended in issue 16; puppetry.classify.calibration): whether the
+    # classifier is waiting for the performer to stand still for a second, and what it is
+    # calibrated as now: "auto" (that second), a stored performer's name, or "" (the designer's
+    # rest pose: not calibrated, or a publisher older than these fields).
+    calibrating: bool = False
+    calibrated_as: Name = ""
 
     def __post_init__(self) -> None:
         _check_finite("classifier fill", self.fill)

@@ -462,7 +462,8 @@ class Coupler:
                 f"cycles {profile.cycle_names()}"
             )
         if rest_pose is not None:
-            self.classifier.calibrate(rest_pose)
+            # A stored performer's rest pose (15, 3) is a one-frame rest take.
+            self.classifier.calibrate(np.asarray(rest_pose, dtype=np.float64).reshape(-1, NUM_JOINTS, 3))
         q = queues or QueueSettings()
         self.queues = CycleQueues(
             len(profile.cycles), profile.fps, q.length_s, q.threshold_s, q.ramp_s, rule=q.rule
@@ -494,6 +495,15 @@ class Coupler:
         if self._fast_features is not None:
             self._fast_features.reset()
         self.queues.reset()
+
+    def calibrate(self, rest_positions: FloatArray) -> None:
+        """Rest-pose tuning for a new performer from their rest frames (T, 15, 3), mid-stream:
+        the feature history starts over (it holds body coordinates of the old calibration);
+        the queues carry on."""
+        self.classifier.calibrate(np.asarray(rest_positions, dtype=np.float64).reshape(-1, NUM_JOINTS, 3))
+        self.classifier.reset()
+        if self._fast_features is not None:
+            self._fast_features.reset()  # re-reads the extractor's calibration
 
     @property
     def fast(self) -> bool:

@@ -77,15 +77,18 @@ def load_input(path: Path = INPUT) -> list[f.Skeleton]:
 
 
 def make_cores(profile: Path = PROFILE) -> tuple[Any, Any, Any]:
-    """Fresh (mapping, classify, blend) cores for ``profile`` with their default configs."""
+    """Fresh (mapping, classify, blend) cores for ``profile`` with their default configs (the
+    auto-calibration off)."""
     from puppetry.profile import load_profile
     from services.blend.node import BlendConfig, BlendCore
     from services.classify.node import ClassifyConfig, ClassifyCore
     from services.mapping.node import MappingConfig, MappingCore
 
     prof = load_profile(profile)
-    mapping = MappingCore(MappingConfig(profile=str(profile)))
-    classify = ClassifyCore(ClassifyConfig(profile=str(profile)))
+    # The references pin the rest-pose auto-calibration off (a service default since issue 16):
+    # they check what the cores compute per frame; tests/test_demo_cycles.py tests the calibration.
+    mapping = MappingCore(MappingConfig(profile=str(profile), auto_calibrate=False))
+    classify = ClassifyCore(ClassifyConfig(profile=str(profile), auto_calibrate=False))
     blend = BlendCore(prof.dof_set, prof.dof_lower, prof.dof_upper, BlendConfig(profile=str(profile)))
     return mapping, classify, blend
 

@@ -56,7 +56,9 @@ def test_pipeline_under_supervisor_loses_nothing_and_equals_lockstep(base: Path)
         # Equality with the lockstep run needs every pose joined with its partner: on a loaded
         # machine classify can lag the 30 ms default by more, and the blend (rightly) goes on
         # without it. The join itself, timeout included, is tested in test_blend.py.
-        configs={"blend": {"join_timeout_ms": 1000.0}},
+        # The lockstep references run with the rest-pose auto-calibration off (process_replay).
+        configs={"blend": {"join_timeout_ms": 1000.0}, "mapping": {"auto_calibrate": False},
+                 "classify": {"auto_calibrate": False}},
     )
     stack = Stack(base, "pipeline", launch)
     try:

@@ -2,16 +2,24 @@
 
 See :mod:`puppetry.coupling` for the algorithm. A lost performer resets the classifier and
 queues (no coupling carries over a tracking loss).
+
+Rest-pose tuning: with ``performer = "NAME"`` (a ``puppet rest capture`` file) the classifier is
+calibrated to it at start; otherwise (``auto_calibrate``, the default) it calibrates itself on
+the first second a new performer stands still (:mod:`puppetry.classify.calibration`; the mapping
+service does the same on the same frames), and again after the performer is lost or changes.
+``classify.state`` says which (``calibrating``, ``calibrated_as``).
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import msgspec
 
 from protocol import frames as f
 from protocol.topics import with_namespace
+from puppetry.classify.calibration import AutoCalibration
 from puppetry.conditioning import JointConditioner
 from puppetry.coupling import Coupler, QueueSettings
 from puppetry.performer import load_rest_pose
@@ -24,8 +32,10 @@ class ClassifyConfig(msgspec.Struct, forbid_unknown_fields=True):
 
     profile: str
     namespace: str = ""
-    performer: str = ""  # a performer file from `puppet rest capture`
+    performer: str = ""  # a performer file from `puppet rest capture` (wins over auto_calibrate)
     performer_id: int = -1
+    #: Without ``performer``: calibrate on a new performer's first still second.
+    auto_calibrate: bool = True
     queue_rule: str = "paper"  # or "fast"
     queue_length_s: float = 2.0
     queue_threshold_s: float = 1.0
@@ -40,6 +50,9 @@ class ClassifyCore:
         rest = load_rest_pose(config.performer) if config.performer else None
         q = QueueSettings(config.queue_rule, config.queue_length_s, config.queue_threshold_s, config.queue_ramp_s)
         self.coupler = Coupler(self.profile, q, rest)
+        #: What the classifier is calibrated as: a stored performer's name, "auto" or "" (not).
+        self.calibrated_as = Path(config.performer).stem if config.performer else ""
+        self.auto = AutoCalibration(self.profile.fps) if config.auto_calibrate and not config.performer else None
         self.conditioner = JointConditioner()
         self.performer_id = config.performer_id
         self.dof_set = self.profile.dof_set
@@ -52,6 +65,11 @@ class ClassifyCore:
         pos, flags = self.conditioner.step_positions(frame.src_t_ns / 1e9, frame.pos, frame.conf)
         if (flags | frame.flags) & f.SKEL_LOST:
             self.coupler.reset()
+        if self.auto is not None:
+            window = self.auto.step(pos, frame.conf, lost=bool(frame.flags & f.SKEL_LOST), performer=frame.performer)
+            if window is not None:
+                self.coupler.calibrate(window)
+                self.calibrated_as = "auto"
         r = self.coupler.step(pos)
         st = r.state
         coupled = f.CoupledPose(
@@ -73,6 +91,8 @@ class ClassifyCore:
             active=st.active,
             weight=float(st.weight),
             frame_index=r.frame_index,
+            calibrating=self.auto is not None and self.auto.calibrating,
+            calibrated_as=self.calibrated_as,
         )
         return coupled, state
 

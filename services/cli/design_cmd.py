@@ -5,7 +5,9 @@
   and (with ``--report``) a Markdown report with PNG plots;
 - ``puppet design evaluate PROFILE --performance REC.mcap --labels LABELS [--rest REC.mcap]
   [--json] [--rule paper|fast]``: the profile's classifier on a labelled performance: per-class
-  frame accuracy (paper Table 5 style) and onset/offset latency per class;
+  frame accuracy (paper Table 5 style) and onset/offset latency per class; without ``--rest``
+  the performer is calibrated as the live classify service does it (on their first still
+  second, :mod:`puppetry.classify.calibration`), so the figures are the live stack's;
 - ``puppet design example CREATURE -o DIR [--seed N] [--free-s S]``: synthetic designer takes, a
   ready DESIGN.toml and a labelled naive-user test recording, to try the two commands above
   (``--free-s``: also S seconds of designer free motion as a ``mimics = "none"`` take).
@@ -110,14 +112,17 @@ def evaluate_profile(
     labels: str | Path,
     rest: str | Path | None = None,
     rules: tuple[str, ...] = ("paper",),
-    rest_s: float = 1.0,
+    rest_s: float | None = None,
     settle_s: float = 0.0,
 ) -> Any:
     """Evaluate a profile's classifier on a labelled recording (an :class:`Evaluation`).
 
     The performer is calibrated (rest-pose tuning, paper section 5) on ``rest`` if given, else on
-    the performance's first ``rest_s`` seconds (a session starts standing at rest).
+    the performance's first ``rest_s`` seconds if given, else as the live classify service does
+    it: uncalibrated until the first second they stand still, then calibrated on that second
+    (:func:`puppetry.classify.calibration.auto_calibrated_decisions`).
     """
+    from puppetry.classify.calibration import auto_calibrated_decisions
     from puppetry.classify.model import MotionClassifier
     from puppetry.design.evaluate import evaluate, load_labels
     from puppetry.profile import load_profile
@@ -128,18 +133,30 @@ def evaluate_profile(
     # The classifier runs at one rate: a recording at another is resampled (labels are in
     # seconds, so they still apply).
     pos = _positions_of(str(performance), fps)
-    if rest is not None:
-        rest_pos = _positions_of(str(rest), fps)
+    decisions = None
+    if rest is None and rest_s is None:
+        decisions, auto = auto_calibrated_decisions(clf, pos)
+        if auto.found_after_s is None:
+            how = "auto: never still for a second, not calibrated"
+        else:
+            t1 = auto.found_after_s
+            how = f"auto: still from {t1 - auto.frames / fps:.2f} to {t1:.2f} s"
     else:
-        rest_pos = pos[: max(2, round(rest_s * fps))]
-    try:
-        clf.calibrate(rest_pos)
-    except ValueError as exc:
-        raise _CliError(f"rest-pose calibration failed: {exc}") from None
+        if rest is not None:
+            rest_pos = _positions_of(str(rest), fps)
+            how = str(rest)
+        else:
+            assert rest_s is not None
+            rest_pos = pos[: max(2, round(rest_s * fps))]
+            how = f"first {rest_s:g} s"
+        try:
+            clf.calibrate(rest_pos)
+        except ValueError as exc:
+            raise _CliError(f"rest-pose calibration failed: {exc}") from None
     segs = load_labels(labels)
-    ev = evaluate(clf, pos, segs, fps=fps, rules=rules, settle_s=settle_s)
+    ev = evaluate(clf, pos, segs, fps=fps, rules=rules, settle_s=settle_s, decisions=decisions)
     ev.meta.update({"profile": str(profile_path), "performance": str(performance),
-                    "labels": str(labels), "rest": str(rest) if rest else f"first {rest_s:g} s"})
+                    "labels": str(labels), "rest": how})
     return ev
 
 
@@ -300,13 +317,21 @@ def register(subparsers: Any) -> None:
     f.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     f.set_defaults(func=_cmd_fit)
 
-    e = sub.add_parser("evaluate", help="score a profile's classifier on a labelled recording")
+    e = sub.add_parser(
+        "evaluate", help="score a profile's classifier on a labelled recording",
+        description="Score a profile's classifier on a labelled recording (Table 5-style "
+        "confusion, onset/offset latencies). Calibration (rest-pose tuning): on --rest, or the "
+        "first --rest-s seconds, else as the live classify service calibrates (auto_calibrate, "
+        "launch/demo.toml): uncalibrated until the performer first stands still for a second, "
+        "then on that second; so without --rest the figures are what the live stack does.")
     e.add_argument("profile")
     e.add_argument("--performance", required=True, help="recording (.mcap) to classify")
     e.add_argument("--labels", required=True, help="labels file (CSV or TOML)")
-    e.add_argument("--rest", default=None, help="the performer's rest recording (calibration)")
-    e.add_argument("--rest-s", type=float, default=1.0,
-                   help="without --rest: calibrate on the performance's first seconds (default 1)")
+    e.add_argument("--rest", default=None,
+                   help="the performer's rest recording (calibration; as `performer = NAME` live)")
+    e.add_argument("--rest-s", type=float, default=None, metavar="S",
+                   help="without --rest: calibrate on the performance's first S seconds instead "
+                        "(default: the live auto-calibration, on the first still second)")
     e.add_argument("--rule", choices=("paper", "fast"), default="paper", help="queue rule")
     e.add_argument("--settle", type=float, default=0.0,
                    help="leave the first seconds of each segment out of the tables")

@@ -14,6 +14,7 @@ import msgspec
 
 from protocol import frames as f
 from protocol.topics import with_namespace
+from puppetry.classify.calibration import AutoCalibration, rest_pose_of
 from puppetry.conditioning import JointConditioner
 from puppetry.direct_mapper import DirectMapper
 from puppetry.performer import load_rest_pose
@@ -28,6 +29,9 @@ class MappingConfig(msgspec.Struct, forbid_unknown_fields=True):
     namespace: str = ""
     performer: str = ""  # a performer file from `puppet rest capture` (rest-pose tuning)
     performer_id: int = -1  # only this performer's frames (-1: any)
+    #: Without ``performer``: re-solve the offsets from a new performer's first still second
+    #: (the classify service's rule, so both calibrate on the same frames).
+    auto_calibrate: bool = True
 
 
 class MappingCore:
@@ -37,6 +41,7 @@ class MappingCore:
         self.profile = load_profile(config.profile)
         rest = load_rest_pose(config.performer) if config.performer else None
         self.mapper = DirectMapper(self.profile, rest)
+        self.auto = AutoCalibration(self.profile.fps) if config.auto_calibrate and not config.performer else None
         self.conditioner = JointConditioner()
         self.performer_id = config.performer_id
         self.dof_set = self.profile.dof_set
@@ -49,6 +54,10 @@ class MappingCore:
         flags |= frame.flags
         if flags & f.SKEL_LOST:
             self.mapper.reset()
+        if self.auto is not None:
+            window = self.auto.step(pos, frame.conf, lost=bool(frame.flags & f.SKEL_LOST), performer=frame.performer)
+            if window is not None:
+                self.mapper.tune_rest(rest_pose_of(window))
         y = self.mapper.step(pos)
         return f.DirectPose(seq=frame.seq, src_t_ns=frame.src_t_ns, dof_set=self.dof_set, values=y.tolist(), flags=flags)
 
