@@ -24,6 +24,7 @@ mirror-image poses for *equal* values: a rotation axis ``(x, y, z)`` mirrors to 
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -40,6 +41,7 @@ from puppetry.rig.model import (
     IntArray,
     Mesh,
     Rig,
+    VertexGroup,
     axis_angle_matrix,
 )
 from puppetry.rig.rom import generate_rom
@@ -120,6 +122,11 @@ class _Part:
     blend: float  # width (m) over which weights fade between neighbouring bones
     color: FloatArray  # (3,)
     belly: FloatArray | None  # (3,) colour blended in where the surface faces down
+    rigid: bool = False  # skinned 100 % to ``joint``: keeps its shape in every pose
+    #: Precomputed (joints, weights) (V, 4), e.g. a tube's hand-over along a joint chain.
+    skin: tuple[IntArray, FloatArray] | None = None
+    #: (colour (3,), amount (V,) in 0..1): a colour the part fades into, e.g. towards a tip.
+    fade: tuple[FloatArray, FloatArray] | None = None
 
 
 def _sweep(
@@ -147,12 +154,21 @@ def _sweep(
     u = np.cross(v, w)  # (u, v, w) right-handed
     phi = 2.0 * np.pi * np.arange(segments) / segments
     ring_dirs = scale[0] * np.cos(phi)[:, None] * u + scale[1] * np.sin(phi)[:, None] * v
-    verts = [p0[None, :]]
-    for s, r in rings:
-        verts.append(p0 + s * w + r * ring_dirs)
-    verts.append((p0 + length * w)[None, :])
-    vertices = np.concatenate(verts)
-    n_rings = len(rings)
+    ring_verts = np.stack([p0 + s * w + r * ring_dirs for s, r in rings])
+    return _close_rings(p0, ring_verts, p0 + length * w)
+
+
+def _close_rings(
+    pole0: FloatArray, rings: FloatArray, pole1: FloatArray
+) -> tuple[FloatArray, IntArray]:
+    """A closed triangle surface from rings (R, S, 3) between two poles.
+
+    Rings run from ``pole0`` to ``pole1``; each ring's points go counter-clockwise seen from
+    ``pole1``'s side (the (u, v, w) order of :func:`_sweep`), so triangles wind
+    counter-clockwise seen from outside (outward normals).
+    """
+    n_rings, segments = rings.shape[0], rings.shape[1]
+    vertices = np.concatenate([pole0[None, :], rings.reshape(-1, 3), pole1[None, :]])
     k = np.arange(segments)
     k1 = (k + 1) % segments
     first, last = 1, 1 + (n_rings - 1) * segments
@@ -169,6 +185,33 @@ def _sweep(
         np.stack(np.broadcast_arrays(r0 + k, r1 + k1, r1 + k), axis=-1).reshape(-1, 3),
     ]
     return vertices, np.concatenate(caps + quads).astype(np.int64)
+
+
+def _catmull_rom(points: FloatArray, samples_per_span: int) -> FloatArray:
+    """A C1 curve through ``points`` (K, D), K >= 2: uniform Catmull-Rom, ends extrapolated."""
+    p = np.asarray(points, dtype=np.float64)
+    ext = np.concatenate([2.0 * p[:1] - p[1:2], p, 2.0 * p[-1:] - p[-2:-1]])
+    t = np.linspace(0.0, 1.0, samples_per_span, endpoint=False)[:, None]
+    t2, t3 = t * t, t * t * t
+    out = []
+    for i in range(len(p) - 1):
+        a, b, c, d = ext[i], ext[i + 1], ext[i + 2], ext[i + 3]
+        out.append(
+            0.5
+            * (
+                2.0 * b
+                + (c - a) * t
+                + (2.0 * a - 5.0 * b + 4.0 * c - d) * t2
+                + (3.0 * b - a - 3.0 * c + d) * t3
+            )
+        )
+    out.append(p[-1:])
+    return np.concatenate(out)
+
+
+def _smoothstep(x: FloatArray) -> FloatArray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
 
 
 def _segment_distance(points: FloatArray, a: FloatArray, b: FloatArray) -> FloatArray:
@@ -273,6 +316,7 @@ class CreatureBuilder:
         blend: float = 0.6,
         segments: int = 14,
         mirror: bool = False,
+        rigid: bool = False,
     ) -> None:
         """A (tapered) capsule from ``start`` to ``end`` (``joint``-local), rounded at both ends.
 
@@ -280,7 +324,8 @@ class CreatureBuilder:
         with spherical caps. ``squash = (side, up)`` scales the cross-section along the side
         direction and along ``up`` (joint-local, made normal to the axis): flat parts such as
         fins and ears are capsules with a small side scale. ``blend`` (times the mean radius) is
-        how far skin weights fade into neighbouring bones.
+        how far skin weights fade into neighbouring bones; ``rigid=True`` skins the part 100 %
+        to ``joint`` instead (bone-hard parts: it turns with the bone and never bends).
         """
         r0 = float(radius)
         r1 = r0 if end_radius is None else float(end_radius)
@@ -308,7 +353,9 @@ class CreatureBuilder:
         verts, tris = _sweep(
             p0, w, rings, r0 + span + r1, self.direction(joint, up), squash, segments
         )
-        self._add_part(name, joint, verts, tris, (a, b), blend * 0.5 * (r0 + r1), color, belly)
+        self._add_part(
+            name, joint, verts, tris, (a, b), blend * 0.5 * (r0 + r1), color, belly, rigid
+        )
         if mirror:
             self.capsule(
                 mirror_name(name),
@@ -323,6 +370,7 @@ class CreatureBuilder:
                 belly,
                 blend,
                 segments,
+                rigid=rigid,
             )
 
     def ellipsoid(
@@ -338,11 +386,12 @@ class CreatureBuilder:
         segments: int = 18,
         rings: int = 12,
         mirror: bool = False,
+        rigid: bool = False,
     ) -> None:
         """An ellipsoid with semi-axes ``radii`` along ``joint``'s (optionally rotated) x, y, z.
 
         The poles lie on the z semi-axis (a body's length axis), so the ellipsoid's centre line
-        from pole to pole is the bone it offers a leaf joint.
+        from pole to pole is the bone it offers a leaf joint. ``rigid`` as for :meth:`capsule`.
         """
         rx, ry, rz = (float(r) for r in radii)
         rot = np.eye(3) if orientation is None else np.asarray(orientation, float)
@@ -358,7 +407,9 @@ class CreatureBuilder:
         # The inner 60 % of the long axis is the bone: ends of a long ellipsoid should not
         # claim the whole part from the neighbouring joints.
         a, b = c - 0.6 * rz * w, c + 0.6 * rz * w
-        self._add_part(name, joint, verts, tris, (a, b), blend * (rx + ry) / 2.0, color, belly)
+        self._add_part(
+            name, joint, verts, tris, (a, b), blend * (rx + ry) / 2.0, color, belly, rigid
+        )
         if mirror:
             self.ellipsoid(
                 mirror_name(name),
@@ -371,7 +422,209 @@ class CreatureBuilder:
                 blend,
                 segments,
                 rings,
+                rigid=rigid,
             )
+
+    def tube(
+        self,
+        name: str,
+        joint: str,
+        path: Sequence[Point],
+        radii: Sequence[float],
+        color: Color,
+        squash: tuple[float, float] = (1.0, 1.0),
+        up: Point = (0.0, 1.0, 0.0),
+        start: str = "round",
+        end: str = "round",
+        chain: Sequence[str] | None = None,
+        rigid: bool = False,
+        belly: Color | None = None,
+        tip_color: Color | None = None,
+        blend: float = 0.6,
+        segments: int = 14,
+        mirror: bool = False,
+    ) -> None:
+        """A smooth tube along a curve: a tapering trunk, leg, tail, or a curved tusk or horn.
+
+        ``path`` are points (``joint``-local) the centre line passes through (a Catmull-Rom
+        curve); ``radii`` the radius at each of them, interpolated smoothly between. The
+        cross-sections are ellipses scaled by ``squash = (side, up)``, ``up`` carried along the
+        curve without twisting. Each end is ``"round"`` (a half-ellipsoid cap), ``"point"``
+        (closed on the centre line a little beyond the end: a tip) or ``"flat"`` (a flat disc,
+        e.g. a foot's sole).
+
+        Skinning: ``rigid=True`` skins the whole tube to ``joint`` (tusks, horns, claws);
+        ``chain`` (joint names from the base outwards, e.g. ``trunk_base, trunk_mid,
+        trunk_tip``) hands the tube over from bone to bone along its length, each
+        cross-section wholly to the bone it lies on, blended over ``blend`` times the radius
+        around each joint, so it bends like a hose instead of folding; otherwise the weights
+        are distance-based, as for :meth:`capsule`. ``tip_color`` fades the colour towards
+        the end (an ivory tip, a dark claw point).
+        """
+        pts = np.stack([self.point(joint, q) for q in path])
+        rad = np.asarray(radii, dtype=np.float64)
+        if pts.shape[0] < 2 or rad.shape != (pts.shape[0],):
+            raise ValueError(f"part {name!r}: need >= 2 path points and one radius per point")
+        for kind in (start, end):
+            if kind not in ("round", "point", "flat"):
+                raise ValueError(
+                    f"part {name!r}: an end is 'round', 'point' or 'flat', not {kind!r}"
+                )
+        # Dense curve, then rings spaced by arc length about as far apart as the segments.
+        dense = _catmull_rom(np.concatenate([pts, rad[:, None]], axis=1), 48)
+        curve, r_dense = dense[:, :3], np.maximum(dense[:, 3], 1e-4)
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(curve, axis=0), axis=1))])
+        length = float(arc[-1])
+        if length < 1e-9:
+            raise ValueError(f"part {name!r}: the path has no length")
+        # Sections 1.5 times as far apart as the segments: a tube bends gently between them.
+        pitch = 1.5 * 2.0 * np.pi * float(np.mean(r_dense)) / segments
+        n_body = int(np.clip(round(length / max(pitch, 1e-6)), 3, 64))
+        s_body = np.linspace(0.0, length, n_body + 1)
+        centers = np.stack([np.interp(s_body, arc, curve[:, c]) for c in range(3)], axis=1)
+        radius = np.interp(s_body, arc, r_dense)
+        tang = np.gradient(centers, axis=0)
+        tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-12)
+        # Parallel transport of `up`: project the previous normal onto each new section.
+        v = np.asarray(self.direction(joint, up), dtype=np.float64)
+        vs = []
+        for t in tang:
+            v = v - np.dot(v, t) * t
+            if np.linalg.norm(v) < 1e-6:
+                v = np.cross(t, [1.0, 0.0, 0.0])
+                if np.linalg.norm(v) < 1e-6:
+                    v = np.cross(t, [0.0, 1.0, 0.0])
+            v = v / np.linalg.norm(v)
+            vs.append(v)
+        vn = np.stack(vs)
+        un = np.cross(vn, tang)
+        # Caps: extra sections past each end (s < 0 or s > length): a quarter ellipse.
+        n_cap = 4
+
+        def cap(r: float, kind: str) -> list[tuple[float, float]]:
+            """(distance past the end, section radius) of a round cap's sections."""
+            if kind != "round":
+                return []
+            ths = [0.5 * np.pi * k / n_cap for k in range(1, n_cap)]
+            return [(r * math.sin(th), r * math.cos(th)) for th in ths]
+
+        sec_s: list[float] = []
+        sec_c: list[FloatArray] = []
+        sec_r: list[float] = []
+        sec_f: list[int] = []  # which body section lends its frame
+        for ds, rr in reversed(cap(float(radius[0]), start)):  # farthest first
+            sec_s.append(-ds)
+            sec_c.append(centers[0] - ds * tang[0])
+            sec_r.append(rr)
+            sec_f.append(0)
+        for i in range(len(s_body)):
+            sec_s.append(float(s_body[i]))
+            sec_c.append(centers[i])
+            sec_r.append(float(radius[i]))
+            sec_f.append(i)
+        for ds, rr in cap(float(radius[-1]), end):
+            sec_s.append(length + ds)
+            sec_c.append(centers[-1] + ds * tang[-1])
+            sec_r.append(rr)
+            sec_f.append(len(s_body) - 1)
+        u_arr, v_arr = un[sec_f], vn[sec_f]
+        phi = 2.0 * np.pi * np.arange(segments) / segments
+        cs, sn = squash[0] * np.cos(phi), squash[1] * np.sin(phi)
+        c_arr, r_arr = np.stack(sec_c), np.asarray(sec_r)
+        rings = c_arr[:, None, :] + r_arr[:, None, None] * (
+            cs[None, :, None] * u_arr[:, None, :] + sn[None, :, None] * v_arr[:, None, :]
+        )
+
+        def pole(i: int, sign: float, kind: str) -> FloatArray:
+            r = float(radius[i])
+            reach = {"round": r, "point": 1.5 * r, "flat": 0.0}[kind]
+            return np.asarray(centers[i] + sign * reach * tang[i], dtype=np.float64)
+
+        pole0, pole1 = pole(0, -1.0, start), pole(len(s_body) - 1, 1.0, end)
+        verts, tris = _close_rings(pole0, rings, pole1)
+        s_vert = np.concatenate(
+            [
+                [float(np.dot(pole0 - centers[0], tang[0]))],
+                np.repeat(np.asarray(sec_s), segments),
+                [length + float(np.dot(pole1 - centers[-1], tang[-1]))],
+            ]
+        )
+        skin = None
+        if chain is not None and not rigid:
+            skin = self._chain_skin(list(chain), curve, arc, s_vert, float(np.mean(rad)) * blend)
+        col_end = None if tip_color is None else np.asarray(tip_color, dtype=np.float64)
+        self._add_part(
+            name,
+            joint,
+            verts,
+            tris,
+            (pts[0], pts[-1]),
+            blend * float(np.mean(rad)),
+            color,
+            belly,
+            rigid,
+            skin,
+            None if col_end is None else (col_end, np.clip(s_vert / length, 0.0, 1.0)),
+        )
+        if mirror:
+            self.tube(
+                mirror_name(name),
+                mirror_name(joint),
+                [MIRROR_X @ np.asarray(q, float) for q in path],
+                radii,
+                color,
+                squash,
+                MIRROR_X @ np.asarray(up, float),
+                start,
+                end,
+                None if chain is None else [mirror_name(c) for c in chain],
+                rigid,
+                belly,
+                tip_color,
+                blend,
+                segments,
+            )
+
+    def _chain_skin(
+        self,
+        chain: list[str],
+        curve: FloatArray,
+        arc: FloatArray,
+        s_vert: FloatArray,
+        width: float,
+    ) -> tuple[IntArray, FloatArray]:
+        """Weights handing a tube over along ``chain`` by arc length ``s_vert`` of each vertex.
+
+        Joint k's position projects to arc length sigma_k on the centre line; a section between
+        sigma_k and sigma_k+1 follows joint k (the bone from k to k+1), blended smoothly with
+        joint k-1 over +-``width`` around sigma_k (less if the joints are closer).
+        """
+        idx = [self._joint_index(c) for c in chain]
+        sig = []
+        for j in idx:
+            pos = self._joints[j].world[:3, 3]
+            sig.append(float(arc[int(np.argmin(np.linalg.norm(curve - pos, axis=1)))]))
+        if any(b <= a for a, b in itertools.pairwise(sig)):
+            raise ValueError(f"chain {chain}: joints must lie in order along the tube's path")
+        n = s_vert.shape[0]
+        joints = np.tile(np.asarray([idx[0]] * MAX_INFLUENCES, dtype=np.int64), (n, 1))
+        weights = np.zeros((n, MAX_INFLUENCES))
+        weights[:, 0] = 1.0
+        for k in range(1, len(idx)):
+            gap = min(sig[k] - sig[k - 1], sig[k + 1] - sig[k] if k + 1 < len(idx) else np.inf)
+            h = max(min(width, 0.45 * gap), 1e-4)
+            t = _smoothstep((s_vert - (sig[k] - h)) / (2.0 * h))
+            past = s_vert >= sig[k] - h
+            # Where this joint takes over: (1 - t) to the previous bone, t to this one.
+            joints[past, 0] = idx[k - 1]
+            joints[past, 1] = idx[k]
+            weights[past, 0] = 1.0 - t[past]
+            weights[past, 1] = t[past]
+        weights[:, 2:] = 0.0
+        done = weights[:, 1] >= 1.0  # wholly on the next bone: one influence
+        joints[done, 0], weights[done, 0], weights[done, 1] = joints[done, 1], 1.0, 0.0
+        joints = np.where(weights > 0.0, joints, joints[:, :1])
+        return joints, weights
 
     def _add_part(
         self,
@@ -383,19 +636,26 @@ class CreatureBuilder:
         blend: float,
         color: Color,
         belly: Color | None,
+        rigid: bool = False,
+        skin: tuple[IntArray, FloatArray] | None = None,
+        fade: tuple[FloatArray, FloatArray] | None = None,
     ) -> None:
-        self._parts.append(
-            _Part(
-                name,
-                self._joint_index(joint),
-                vertices,
-                triangles,
-                axis,
-                max(blend, 1e-3),
-                np.asarray(color, dtype=np.float64),
-                None if belly is None else np.asarray(belly, dtype=np.float64),
-            )
+        if any(p.name == name for p in self._parts):
+            raise ValueError(f"part {name!r} added twice")
+        part = _Part(
+            name,
+            self._joint_index(joint),
+            vertices,
+            triangles,
+            axis,
+            max(blend, 1e-3),
+            np.asarray(color, dtype=np.float64),
+            None if belly is None else np.asarray(belly, dtype=np.float64),
+            rigid,
+            skin,
+            fade,
         )
+        self._parts.append(part)
 
     # -- DOFs and cycles ----------------------------------------------------------------------------
 
@@ -510,15 +770,28 @@ class CreatureBuilder:
             raise ValueError(f"creature {self.name!r} has no body parts")
         bones = self._bones()
         verts, tris, joints, weights, colors = [], [], [], [], []
+        groups: list[VertexGroup] = []
         base = 0
         for part in self._parts:
             verts.append(part.vertices)
             tris.append(part.triangles + base)
-            base += part.vertices.shape[0]
-            idx, w = self._weights(part, bones)
+            nv = part.vertices.shape[0]
+            groups.append(VertexGroup(part.name, base + np.arange(nv), part.joint, part.rigid))
+            base += nv
+            if part.rigid:
+                idx = np.full((nv, MAX_INFLUENCES), part.joint, dtype=np.int64)
+                w = np.zeros((nv, MAX_INFLUENCES))
+                w[:, 0] = 1.0
+            elif part.skin is not None:
+                idx, w = part.skin
+            else:
+                idx, w = self._weights(part, bones)
             joints.append(idx)
             weights.append(w)
-            col = np.tile(part.color, (part.vertices.shape[0], 1))
+            col = np.tile(part.color, (nv, 1))
+            if part.fade is not None:
+                f = (part.fade[1] ** 2)[:, None]  # mostly near the end
+                col = (1.0 - f) * col + f * part.fade[0]
             if part.belly is not None:
                 n = vertex_normals(part.vertices, part.triangles)
                 # Countershading: lighter where the surface faces the ground.
@@ -534,6 +807,7 @@ class CreatureBuilder:
             weights=np.concatenate(weights),
             normals=vertex_normals(vertices, triangles),
             colors=np.clip(np.concatenate(colors), 0.0, 1.0),
+            groups=groups,
         )
 
     def _cycle_clip(self, name: str, period_s: float, fn: CycleFn) -> Clip:

@@ -168,6 +168,20 @@ class Rig:
 
 
 @dataclass
+class VertexGroup:
+    """A named set of mesh vertices: one body part of a generated creature.
+
+    ``rigid`` parts (tusks, horns, claws, teeth) are skinned 100 % to ``joint``, so they keep
+    their shape exactly in every pose: they turn with their bone and never bend.
+    """
+
+    name: str
+    indices: IntArray  # (K,) vertex indices
+    joint: int  # the joint the part hangs on
+    rigid: bool = False
+
+
+@dataclass
 class Mesh:
     """A skinned triangle mesh in bind (mesh) space."""
 
@@ -177,6 +191,22 @@ class Mesh:
     weights: FloatArray  # (V, 4), rows sum to 1
     normals: FloatArray | None = None  # (V, 3)
     colors: FloatArray | None = None  # (V, 3) or (V, 4), 0..1
+    #: Body parts (generated creatures; empty for meshes loaded from glTF).
+    groups: list[VertexGroup] = field(default_factory=list)
+
+    def group(self, name: str) -> VertexGroup:
+        """The vertex group ``name``; KeyError naming the groups otherwise."""
+        for g in self.groups:
+            if g.name == name:
+                return g
+        raise KeyError(
+            f"no vertex group {name!r}; groups: {', '.join(g.name for g in self.groups)}"
+        )
+
+    @property
+    def rigid_groups(self) -> list[VertexGroup]:
+        """The groups skinned rigidly to one joint."""
+        return [g for g in self.groups if g.rigid]
 
     @property
     def num_vertices(self) -> int:
