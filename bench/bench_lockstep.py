@@ -4,8 +4,11 @@ Both run the process-replay input (``tests/data/puppetry/input.mcap``, 930 frame
 frame by frame, in one process, in the same run:
 
 - **ours**: the three service cores as the services run them (mapping ``step``, classify
-  ``step``, blend ``add_direct`` + ``add_coupled``, frames included): only the profile's
-  selected features, y_D = A x + b with the small dense A, the SVM from explicit arrays;
+  ``step``, blend ``add_direct`` + ``add_coupled``, frames included) on the frames the capture
+  service publishes for the input (conditioned once there, issue 15; made before timing):
+  only the profile's selected features, y_D = A x + b with the small dense A, the SVM from
+  explicit arrays; **ours+capture** times the capture core (selection, conditioning, the frame)
+  in the same loop, i.e. the whole live path from a source record to the creature pose;
 - **baseline** (the paper's runtime as described, section 5): per frame, the *whole* Table 1
   pool (2805 features) with the project's evaluators, y_D = A x over the full pool (A widened
   to 2805 columns, zeros where a feature is not selected), the classifier features by the
@@ -48,12 +51,34 @@ def ours(frames: list, profile: Path = pr.PROFILE) -> Callable[[], Callable[[], 
         cores = pr.make_cores(profile)  # profile loading and start-up are not timed
         return lambda: run(*cores)
 
+    conditioned = pr.condition(frames)
+
     def run(mapping, classify, blend) -> None:
-        for sk in frames:
+        for sk in conditioned:
             d = mapping.step(sk)
             c, _ = classify.step(sk)
             blend.add_direct(d, sk.t_ns)
             blend.add_coupled(c, sk.t_ns)
+    return make
+
+
+def ours_with_capture(frames: list, profile: Path = pr.PROFILE) -> Callable[[], Callable[[], None]]:
+    from hw.sources.replay import raw_from_frame
+    from services.capture.node import CaptureConfig, CaptureCore
+
+    raws = [(sk.t_ns, raw_from_frame(sk, sk.t_ns, "replay")) for sk in frames]
+
+    def make() -> Callable[[], None]:
+        cores = (CaptureCore(CaptureConfig(source="replay")), *pr.make_cores(profile))
+        return lambda: run(*cores)
+
+    def run(capture, mapping, classify, blend) -> None:
+        for now, raw in raws:
+            for _, sk in capture.step(now, [raw]):
+                d = mapping.step(sk)
+                c, _ = classify.step(sk)
+                blend.add_direct(d, now)
+                blend.add_coupled(c, now)
     return make
 
 
@@ -182,6 +207,7 @@ def main() -> None:
     load_before = os.getloadavg()
     figures, per_round = timed_rounds({
         "ours": (ours(frames, args.profile), 3),
+        "ours+capture": (ours_with_capture(frames, args.profile), 3),
         "baseline-compiled": (base_c, 1),
         "baseline-batch": (base_b, 1),
     }, rounds, n)

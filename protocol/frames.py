@@ -75,6 +75,14 @@ class Skeleton(Frame, tag="skeleton"):
     the stack's convention (y up, right-handed, performer facing the sensor; see
     ``puppetry.human``). ``conf`` is 15 values in 0..1 (0 = missing; its position then holds the
     conditioner's best estimate, never NaN).
+
+    ``age_s`` (appended in issue 15) is 15 values, seconds since each joint was last observed as
+    of this frame: 0 = observed, > 0 = the position is the capture conditioner's estimate
+    (extrapolated, or held once older than its ``max_extrapolate_s``; for a joint never observed
+    since the stream began, the time since it began). A frame with ``age_s`` is conditioned:
+    consumers take its positions as given and do not condition again. Empty (the default, and
+    every recording made before it existed): no estimate information, so a joint with ``conf``
+    0 (below the conditioner's ``min_conf``) counts as missing and its position means nothing.
     """
 
     performer: Annotated[int, Meta(ge=0, le=255)] = 0
@@ -82,6 +90,12 @@ class Skeleton(Frame, tag="skeleton"):
     pos: FloatVec = msgspec.field(default_factory=list)
     conf: FloatVec = msgspec.field(default_factory=list)
     flags: NonNeg = 0
+    age_s: FloatVec = msgspec.field(default_factory=list)
+
+    @property
+    def conditioned(self) -> bool:
+        """Whether the positions are conditioned (estimates included): ``age_s`` is present."""
+        return bool(self.age_s)
 
     def __post_init__(self) -> None:
         if len(self.pos) != 3 * NUM_JOINTS:
@@ -93,6 +107,12 @@ class Skeleton(Frame, tag="skeleton"):
         for c in self.conf:
             if c < 0.0 or c > 1.0:
                 raise FrameError(f"skeleton conf must lie in 0..1, got {c}")
+        if self.age_s:
+            if len(self.age_s) != NUM_JOINTS:
+                raise FrameError(f"skeleton age_s needs {NUM_JOINTS} floats or none, got {len(self.age_s)}")
+            _check_finite("skeleton age_s", self.age_s)
+            if min(self.age_s) < 0.0:
+                raise FrameError(f"skeleton age_s must not be negative, got {min(self.age_s)}")
 
 
 # -- poses ----------------------------------------------------------------------------------------

@@ -60,6 +60,7 @@ class JointConditioner:
     def __init__(self, config: ConditionerConfig | None = None) -> None:
         self.config = config or ConditionerConfig()
         self._prev_t: float | None = None  # the previous frame's time
+        self._t_start: float | None = None  # the first frame's time since the reset
         self.time_resets = 0  # frame-time discontinuities that forgot the history
         self.reset()
 
@@ -71,10 +72,13 @@ class JointConditioner:
             self.reset()
             self._prev_t = t_s
             self.time_resets += 1
+        if self._t_start is None:
+            self._t_start = t_s
 
     def reset(self) -> None:
         """Forget all history (new performer)."""
         self._prev_t = None
+        self._t_start = None
         self._last = np.full((NUM_JOINTS, 3), np.nan)
         self._vel = np.zeros((NUM_JOINTS, 3))
         self._last_t = np.full(NUM_JOINTS, np.nan)  # time of the last valid observation
@@ -95,6 +99,16 @@ class JointConditioner:
         if self._t_all is not None:
             self._last_t.fill(self._t_all)
         return self._last_t
+
+    def ages(self, t_s: float) -> FloatArray:
+        """Per joint, seconds since its last observation as of the frame just conditioned at
+        ``t_s`` (0: observed in it; a joint never observed since the reset: the time since the
+        history began). What capture puts on the wire as ``Skeleton.age_s``."""
+        if self._t_all is not None and self._t_all == t_s:  # every joint observed now
+            return np.zeros(NUM_JOINTS)
+        last = self._times()
+        start = self._t_start if self._t_start is not None else t_s
+        return np.maximum(0.0, t_s - np.where(np.isfinite(last), last, start))
 
     def _step_all_valid(self, t_s: float, p: FloatArray) -> None:
         """The common case (every joint tracked now and at the previous observation, all at the
@@ -272,3 +286,59 @@ class JointConditioner:
         flags |= SKEL_TRACKED if len(ages) < NUM_JOINTS else SKEL_LOST
         self._t_all = t_s if not ages else None
         return out, out_conf, flags
+
+
+class PositionGuard:
+    """Downstream of capture (mapping, classify): a frame's positions as given, guarded.
+
+    Capture conditions every frame once and says so on the wire (``Skeleton.age_s``); the
+    consumers then take the positions as they are, with no conditioner of their own (issue 15
+    item 1). Two cases still need care, and neither may let a NaN reach the math:
+
+    - a frame *without* ``age_s`` (a recording made before it existed, replayed straight onto
+      the bus): a joint with confidence below ``min_conf`` is missing, as it always was, and
+      holds its last usable position (``legacy_held`` counts them); a joint never seen yet keeps
+      the frame's own (finite) value;
+    - a non-finite coordinate (a frame changed after validation, a hostile in-process caller):
+      the joint holds its last usable position (reason ``"nan-joint-held"``); with none yet, the
+      frame is refused (``"nan-joint"``).
+
+    :meth:`step` returns the (15, 3) positions, or None for a refused frame, and the reason (or
+    ``""``), which the service counts with ``Node.refuse``. Pure; no clock.
+    """
+
+    def __init__(self, min_conf: float = ConditionerConfig.min_conf) -> None:
+        self.min_conf = min_conf
+        self.legacy_held = 0  # joints held because a frame without age_s marked them missing
+        self.nan_held = 0  # non-finite joints held at their last usable position
+        self.refused = 0  # frames refused: a non-finite joint with nothing to hold
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the last usable positions (new performer)."""
+        self._last = np.full((NUM_JOINTS, 3), np.nan)
+
+    def step(self, pos: list[float], conf: list[float], age_s: list[float]) -> tuple[FloatArray | None, str]:
+        """The positions to use for one frame's ``pos``/``conf``/``age_s`` (class docstring)."""
+        p = np.array(pos, dtype=np.float64).reshape(NUM_JOINTS, 3)  # a copy: returned
+        finite = math.isfinite(float(_SUM(p, axis=None)))
+        if finite and (age_s or min(conf) >= self.min_conf):  # the common case: use as given
+            self._last = p
+            return p, ""
+        ok = np.isfinite(p).all(axis=1)
+        reason = "" if ok.all() else "nan-joint-held"
+        use = ok.copy()
+        if not age_s:
+            use &= np.asarray(conf, dtype=np.float64) >= self.min_conf
+        have = np.isfinite(self._last).all(axis=1)
+        hold = ~use & have
+        if np.any(~ok & ~have):
+            self.refused += 1
+            return None, "nan-joint"
+        if np.any(hold):
+            p[hold] = self._last[hold]
+            n_nan = int(np.count_nonzero(~ok))
+            self.nan_held += n_nan
+            self.legacy_held += int(np.count_nonzero(hold)) - n_nan
+        self._last = p.copy()
+        return p, reason

@@ -1,7 +1,9 @@
 """Process replay of the puppetry services (as openpilot's process_replay does for its daemons).
 
 A recorded input stream (``capture.skeleton``) is driven through each service's pure core, in
-order and in lockstep (one input frame at a time, no sockets, no clocks), and the outputs are
+order and in lockstep (one input frame at a time, no sockets, no clocks): first the capture
+core, as the demo replays a take through the capture service (``source = "replay"``, the one
+place a frame is conditioned, issue 15), then mapping, classify and blend, and the outputs are
 compared with reference recordings stored in ``tests/data/puppetry/``. A change that alters what
 a service computes therefore shows up as a test failure naming the first differing frame, topic
 and field; a change that is meant to alter it is accepted by regenerating the references
@@ -21,7 +23,8 @@ Fixtures (``tests/data/puppetry/``):
 - ``ref-mapping.mcap`` (``mapping.direct``), ``ref-classify.mcap`` (``classify.coupled`` and
   ``classify.state``), ``ref-blend.mcap`` (``creature.pose``).
 
-Lockstep conventions (decided here, used by the references): every output frame gets the
+Lockstep conventions (decided here, used by the references): the capture core runs with
+``now_ns`` = the input frame's ``t_ns`` (:func:`condition`); every output frame gets the
 ``t_ns`` of the input frame it derives from (the services would stamp their publish time), and
 the blend core runs with ``now_ns`` = that input ``t_ns``, receiving the direct pose first and
 then the coupled one, so every frame joins at once and none is partial.
@@ -74,6 +77,21 @@ def load_input(path: Path = INPUT) -> list[f.Skeleton]:
     """The input recording's skeleton frames, in log-time order."""
     with RecordingReader(path) as reader:
         return [fr for _, _, fr in reader.frames(["capture.skeleton"])]  # type: ignore[misc]
+
+
+def condition(frames: Iterable[f.Skeleton]) -> list[f.Skeleton]:
+    """Lockstep: what the capture service publishes for a replayed take (``source = "replay"``,
+    its default config), with ``now_ns`` = each input frame's ``t_ns``."""
+    from hw.sources.replay import raw_from_frame
+    from services.capture.node import CaptureConfig, CaptureCore
+
+    core = CaptureCore(CaptureConfig(source="replay"))
+    out: list[f.Skeleton] = []
+    for sk in frames:
+        for _topic, fr in core.step(sk.t_ns, [raw_from_frame(sk, sk.t_ns, "replay")]):
+            assert isinstance(fr, f.Skeleton)
+            out.append(fr)
+    return out
 
 
 def make_cores(profile: Path = PROFILE) -> tuple[Any, Any, Any]:
@@ -288,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     if args.regenerate_inputs:
         regenerate_inputs()
-    frames = load_input()
+    frames = condition(load_input())
     outputs = run_all(frames)
     if args.update_refs or args.regenerate_inputs:
         for p in write_refs(outputs):

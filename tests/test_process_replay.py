@@ -16,7 +16,8 @@ from tests import process_replay as pr
 
 @pytest.fixture(scope="module")
 def frames() -> list[f.Skeleton]:
-    return pr.load_input()
+    """The take as the capture service publishes it (conditioned once, there)."""
+    return pr.condition(pr.load_input())
 
 
 @pytest.fixture(scope="module")

@@ -4,10 +4,12 @@
 recorded log times, speed, loop, restamping so ``src_t_ns`` becomes live time and seq continues
 across loops), as the replay service does, and takes the :class:`~protocol.frames.Skeleton`
 frames it would publish. They then go
-through the capture service like any live source: a joint with ``conf == 0`` was an estimate of
-the recording's conditioner and is handed on as missing (NaN), and a frame flagged
+through the capture service like any live source (:func:`raw_from_frame`): a joint with
+``conf == 0`` (or ``age_s`` above 0) was an estimate of the recording's conditioner, or missing
+in a take that never went through one, and is handed on as missing (NaN), and a frame flagged
 ``SKEL_LOST`` as a lost user, so a recording replays through the same selection,
-namespacing and conditioning as a sensor. The performer id is the frame's ``performer``.
+namespacing and conditioning as a sensor, and capture's frames are the only conditioned ones
+downstream sees (issue 15). The performer id is the frame's ``performer``.
 """
 
 from __future__ import annotations
@@ -30,6 +32,20 @@ class ReplayOptions(msgspec.Struct, forbid_unknown_fields=True):
     topics: list[str] = []  # skeleton topics to take; empty = every */capture.skeleton
     speed: float = 1.0
     loop: bool = False
+
+
+def raw_from_frame(frame: f.Skeleton, now_ns: int, name: str) -> RawSkeleton:
+    """A recorded skeleton frame as a source record: its estimated joints missing (NaN), its
+    observed ones as recorded; a ``SKEL_LOST`` frame as a lost user."""
+    if frame.flags & f.SKEL_LOST:
+        return RawSkeleton.lost(frame.performer, frame.src_t_ns or now_ns, name)
+    pos = np.asarray(frame.pos, dtype=np.float64).reshape(NUM_JOINTS, 3)
+    conf = np.asarray(frame.conf, dtype=np.float64)
+    observed = conf > 0
+    if frame.age_s:
+        observed &= np.asarray(frame.age_s, dtype=np.float64) <= 0.0
+    pos = np.where(observed[:, None], pos, np.nan)
+    return RawSkeleton(frame.performer, frame.src_t_ns or now_ns, pos, conf, True, name)
 
 
 def skeleton_topics(path: str) -> list[str]:
@@ -95,15 +111,8 @@ class ReplaySource:
             return []
         out: list[RawSkeleton] = []
         for _topic, frame in pb.step(now_ns):
-            if not isinstance(frame, f.Skeleton):
-                continue
-            pos = np.asarray(frame.pos, dtype=np.float64).reshape(NUM_JOINTS, 3)
-            conf = np.asarray(frame.conf, dtype=np.float64)
-            pos = np.where((conf > 0)[:, None], pos, np.nan)
-            if frame.flags & f.SKEL_LOST:
-                out.append(RawSkeleton.lost(frame.performer, frame.src_t_ns or now_ns, self.name))
-            else:
-                out.append(RawSkeleton(frame.performer, frame.src_t_ns or now_ns, pos, conf, True, self.name))
+            if isinstance(frame, f.Skeleton):
+                out.append(raw_from_frame(frame, now_ns, self.name))
         return out
 
     def close(self) -> None:

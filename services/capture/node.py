@@ -20,7 +20,9 @@ Per stream the service:
   ``assign = "source"`` the stream id is the source's user id (OSCeleton user, NiTE id).
 - **conditions** every frame with :class:`puppetry.conditioning.JointConditioner` (missing and
   low-confidence joints extrapolated, then held and flagged ``SKEL_EXTRAPOLATED``/``SKEL_STALE``),
-  so no NaN is ever published.
+  so no NaN is ever published. This is the one place a frame is conditioned (issue 15): every
+  frame carries ``age_s``, per joint the time since it was observed (0 = observed, > 0 = the
+  position is the conditioner's estimate), and mapping and classify take the positions as given.
 - **loss**: a user the source reports lost, or silent for ``lost_timeout_s``, turns its stream
   lost: frames flagged ``SKEL_LOST`` holding the last published pose with confidence 0, at
   ``lost_rate_hz``, so every consumer keeps seeing its performer's stream and holds.
@@ -175,6 +177,7 @@ class Stream:
     user: int | None = None  # the source user it follows
     state: str = "idle"  # idle (never tracked), tracked, lost
     last_pos: np.ndarray | None = None
+    last_age: np.ndarray | None = None  # age_s of the last tracked frame
     last_input_ns: int = 0
     last_lost_pub_ns: int = 0
     blend_from: np.ndarray | None = None
@@ -273,7 +276,10 @@ class CaptureCore:
 
     # -- frames ----------------------------------------------------------------------------------
 
-    def _frame(self, s: Stream, now_ns: int, src_ns: int, pos: np.ndarray, conf: np.ndarray, flags: int, source: str) -> Output:
+    def _frame(
+        self, s: Stream, now_ns: int, src_ns: int, pos: np.ndarray, conf: np.ndarray, flags: int, source: str,
+        age: np.ndarray,
+    ) -> Output:
         fr = f.Skeleton(
             seq=s.seq,
             t_ns=now_ns,
@@ -283,6 +289,7 @@ class CaptureCore:
             pos=[float(v) for v in pos.reshape(-1)],
             conf=[float(v) for v in np.clip(conf, 0.0, 1.0)],
             flags=flags,
+            age_s=age.tolist(),
         )
         s.seq += 1
         s.published += 1
@@ -292,7 +299,10 @@ class CaptureCore:
         assert s.last_pos is not None
         s.last_lost_pub_ns = now_ns
         s.lost_frames += 1
-        return self._frame(s, now_ns, now_ns, s.last_pos, np.zeros(NUM_JOINTS), f.SKEL_LOST, f"{self.cfg.source}:lost")
+        # Every joint is an estimate now (the held pose), older by the time since the last input.
+        held_s = max(0.0, (now_ns - s.last_input_ns) / 1e9)
+        age = (s.last_age if s.last_age is not None else np.zeros(NUM_JOINTS)) + held_s
+        return self._frame(s, now_ns, now_ns, s.last_pos, np.zeros(NUM_JOINTS), f.SKEL_LOST, f"{self.cfg.source}:lost", age)
 
     def _go_lost(self, s: Stream, now_ns: int, out: list[Output]) -> None:
         if s.state != "tracked":
@@ -324,7 +334,8 @@ class CaptureCore:
         s.state = "tracked"
         s.last_input_ns = now_ns
         s.last_pos = pos
-        out.append(self._frame(s, now_ns, raw.t_ns, pos, conf, flags, raw.source or self.cfg.source))
+        s.last_age = age = s.cond.ages(raw.t_ns / 1e9)
+        out.append(self._frame(s, now_ns, raw.t_ns, pos, conf, flags, raw.source or self.cfg.source, age))
 
     def step(self, now_ns: int, raws: list[RawSkeleton]) -> list[Output]:
         """Records in, frames out (see the module docstring)."""

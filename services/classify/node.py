@@ -20,7 +20,7 @@ import msgspec
 from protocol import frames as f
 from protocol.topics import with_namespace
 from puppetry.classify.calibration import AutoCalibration
-from puppetry.conditioning import JointConditioner
+from puppetry.conditioning import PositionGuard
 from puppetry.coupling import Coupler, QueueSettings
 from puppetry.performer import load_rest_pose
 from puppetry.profile import load_profile
@@ -53,18 +53,24 @@ class ClassifyCore:
         #: What the classifier is calibrated as: a stored performer's name, "auto" or "" (not).
         self.calibrated_as = Path(config.performer).stem if config.performer else ""
         self.auto = AutoCalibration(self.profile.fps) if config.auto_calibrate and not config.performer else None
-        self.conditioner = JointConditioner()
+        self.guard = PositionGuard()
         self.performer_id = config.performer_id
         self.dof_set = self.profile.dof_set
         self.classes = self.profile.cycle_names()
+        #: Why the last frame was refused or partly held (PositionGuard), "" if it was not.
+        self.refusal = ""
 
     def step(self, frame: f.Skeleton) -> tuple[f.CoupledPose, f.ClassifierState] | None:
+        self.refusal = ""
         if self.performer_id >= 0 and frame.performer != self.performer_id:
             return None
-        # The frame's lists go straight in: the conditioner makes its own (returned) array.
-        pos, flags = self.conditioner.step_positions(frame.src_t_ns / 1e9, frame.pos, frame.conf)
-        if (flags | frame.flags) & f.SKEL_LOST:
+        # Positions as capture conditioned them (the guard: old recordings, non-finite joints).
+        pos, self.refusal = self.guard.step(frame.pos, frame.conf, frame.age_s)
+        if pos is None:
+            return None
+        if frame.flags & f.SKEL_LOST:
             self.coupler.reset()
+            self.guard.reset()
         if self.auto is not None:
             window = self.auto.step(pos, frame.conf, lost=bool(frame.flags & f.SKEL_LOST), performer=frame.performer)
             if window is not None:
@@ -124,6 +130,8 @@ class ClassifyNode(Node):
         if not isinstance(frame, f.Skeleton):
             return []
         out = self.core.step(frame)
+        if self.core.refusal:
+            self.refuse(self.core.refusal, topic, f"seq {frame.seq}")
         if out is None:
             return []
         return [(self.t_coupled, out[0]), (self.t_state, out[1])]

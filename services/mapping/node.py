@@ -1,8 +1,10 @@
 """The mapping service: skeleton frames in, direct poses out.
 
-Per frame: missing or low-confidence joints are conditioned (extrapolated for a bounded time,
-then flagged), only the profile's selected features are computed, y_D = A x + b is published
-with the skeleton's ``seq`` and ``src_t_ns``. A lost performer resets the feature history, so a
+Per frame: the positions are taken as capture published them (capture conditions every frame
+once: missing joints extrapolated for a bounded time, then held and flagged; see
+:class:`puppetry.conditioning.PositionGuard` for frames of old recordings and non-finite joints),
+only the profile's selected features are computed, y_D = A x + b is published with the
+skeleton's ``seq``, ``src_t_ns`` and ``flags``. A lost performer resets the feature history, so a
 re-acquired one does not produce a velocity spike.
 """
 
@@ -15,7 +17,7 @@ import msgspec
 from protocol import frames as f
 from protocol.topics import with_namespace
 from puppetry.classify.calibration import AutoCalibration, rest_pose_of
-from puppetry.conditioning import JointConditioner
+from puppetry.conditioning import PositionGuard
 from puppetry.direct_mapper import DirectMapper
 from puppetry.performer import load_rest_pose
 from puppetry.profile import load_profile
@@ -42,18 +44,24 @@ class MappingCore:
         rest = load_rest_pose(config.performer) if config.performer else None
         self.mapper = DirectMapper(self.profile, rest)
         self.auto = AutoCalibration(self.profile.fps) if config.auto_calibrate and not config.performer else None
-        self.conditioner = JointConditioner()
+        self.guard = PositionGuard()
         self.performer_id = config.performer_id
         self.dof_set = self.profile.dof_set
 
+        #: Why the last frame was refused or partly held (PositionGuard), "" if it was not.
+        self.refusal = ""
+
     def step(self, frame: f.Skeleton) -> f.DirectPose | None:
+        self.refusal = ""
         if self.performer_id >= 0 and frame.performer != self.performer_id:
             return None
-        # The frame's lists go straight in: the conditioner makes its own (returned) array.
-        pos, flags = self.conditioner.step_positions(frame.src_t_ns / 1e9, frame.pos, frame.conf)
-        flags |= frame.flags
+        pos, self.refusal = self.guard.step(frame.pos, frame.conf, frame.age_s)
+        if pos is None:
+            return None
+        flags = frame.flags
         if flags & f.SKEL_LOST:
             self.mapper.reset()
+            self.guard.reset()
         if self.auto is not None:
             window = self.auto.step(pos, frame.conf, lost=bool(frame.flags & f.SKEL_LOST), performer=frame.performer)
             if window is not None:
@@ -88,6 +96,8 @@ class MappingNode(Node):
         if not isinstance(frame, f.Skeleton):
             return []
         out = self.core.step(frame)
+        if self.core.refusal:
+            self.refuse(self.core.refusal, topic, f"seq {frame.seq}")
         return [(self.t_out, out)] if out is not None else []
 
     def status(self) -> str:
