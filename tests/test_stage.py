@@ -309,6 +309,86 @@ def test_transparent_mode_has_transparent_pixels(browser: Any, stage: Stage) -> 
     page.close()
 
 
+def _skeleton_shown(page: Any, stage: Stage) -> dict[str, Any]:
+    seq = stage.skeleton(0.0)
+    page.wait_for_function(f"stageStats.lastSkeletonSeq >= {seq} && stageStats.skeletonsApplied > 0", timeout=10000)
+    frames = page.evaluate("stageStats.frames")
+    page.wait_for_function(f"stageStats.frames >= {frames + 2}", timeout=10000)
+    info: dict[str, Any] = page.evaluate("stage.skeletonInfo()")
+    return info
+
+
+def test_skeleton_stands_beside_the_creature_at_a_readable_scale(browser: Any, stage: Stage) -> None:
+    page = open_page(browser, stage, "?hud=0")
+    info = _skeleton_shown(page, stage)
+    c, j = info["creature"], info["joints"]
+    height = c["max"][1] - c["min"][1]
+    # Beside it (clear of its bounding box on +x), not on its foot, feet on its floor...
+    assert j["min"][0] > c["max"][0], info
+    assert c["min"][2] <= info["torso"][2] <= c["max"][2], info
+    assert abs(j["min"][1] - min(0.0, c["min"][1])) < 0.02, info
+    # ...and about as tall as the creature (the test performer is 1.7 m), never below life size.
+    assert 0.6 * height < j["max"][1] - j["min"][1] < 1.1 * height, info
+    assert info["scale"] >= 1.0
+    page.close()
+
+
+def test_transparent_mode_hides_the_grid_unless_asked(browser: Any, stage: Stage) -> None:
+    for query, grid in (("", True), ("?transparent=1", False), ("?transparent=1&grid=1", True), ("?grid=0", False)):
+        page = open_page(browser, stage, query)
+        assert page.evaluate("stageStats.grid") is grid, query
+        page.close()
+
+
+def test_skeleton_keeps_an_outline_on_a_light_background(browser: Any, stage: Stage) -> None:
+    page = open_page(browser, stage, "?transparent=1&hud=0")
+    info = _skeleton_shown(page, stage)
+    cam = page.evaluate("stage.cameraInfo()")
+    view = np.array(cam["view"]).reshape(4, 4).T
+    proj = np.array(cam["proj"]).reshape(4, 4).T
+    corners = np.array([[x, y, z, 1.0] for x in (info["joints"]["min"][0], info["joints"]["max"][0])
+                        for y in (info["joints"]["min"][1], info["joints"]["max"][1])
+                        for z in (info["joints"]["min"][2], info["joints"]["max"][2])])
+    clip = corners @ (proj @ view).T
+    ndc = clip[:, :2] / clip[:, 3:4]
+    xs = (ndc[:, 0] + 1) / 2 * cam["width"]
+    ys = (1 - ndc[:, 1]) / 2 * cam["height"]
+    img = shot(page, omit_background=True).astype(int)  # RGBA; see-through where nothing is drawn
+    x0, x1 = max(0, int(xs.min()) - 4), int(xs.max()) + 5
+    y0, y1 = max(0, int(ys.min()) - 4), int(ys.max()) + 5
+    region = img[y0:y1, x0:x1]
+    drawn = region[..., 3] == 255
+    dark = drawn & (region[..., :3].max(axis=2) < 50)
+    light = drawn & (region[..., :3].min(axis=2) > 120)
+    # The skeleton is drawn there, light bones and joints edged with dark outline pixels: on a
+    # white page it still stands out (and on the dark stage the light part does).
+    assert light.sum() > 150 and dark.sum() > 150, (light.sum(), dark.sum())
+    page.close()
+
+
+def test_hud_shows_calibration_and_explains_w_and_the_bars(browser: Any, stage: Stage) -> None:
+    missing = stage.bus.wait_for_subscribers({"classify.state": 1}, 10.0)
+    assert not missing, missing
+    page = open_page(browser, stage)
+    legend = page.inner_text("#hud-legend")
+    assert "w:" in legend and "direct mapping" in legend and "active cycle" in legend and "threshold" in legend
+    for seq, (calibrating, as_, text) in enumerate([
+        (True, "", "calibrating\u2026 stand still"),
+        (False, "auto", "calibrated as auto"),
+        (True, "auto", "calibrating\u2026 stand still (now: auto)"),
+        (False, "kid", "calibrated as kid"),
+    ]):
+        stage.bus.publish("classify.state", f.ClassifierState(
+            seq=seq, classes=["walk", "ear_flap"], fill=[0.2, 0.6], active=1, weight=0.5,
+            calibrating=calibrating, calibrated_as=as_))
+        page.wait_for_function(f"stageStats.lastStateSeq >= {seq}", timeout=10000)
+        assert page.inner_text("#hud-cal").startswith(text), (page.inner_text("#hud-cal"), text)
+    page.close()
+    page = open_page(browser, stage, "?legend=0")
+    assert not page.is_visible("#hud-legend")
+    page.close()
+
+
 def test_control_messages_reach_the_page_and_events_come_back(browser: Any, stage: Stage) -> None:
     page = open_page(browser, stage)
     assert stage.api("/api/control", {"op": "prompt", "text": "walk like a mammoth"})["clients"] >= 1

@@ -3,12 +3,22 @@
 //
 // Query options:
 //   ?hud=0          start with the HUD hidden (key h toggles it)
-//   ?transparent=1  transparent background (alpha canvas, no scene background): OBS sources
-//   ?skeleton=0     no performer skeleton        ?grid=0   no floor grid
+//   ?transparent=1  transparent background (alpha canvas, no scene background, no floor grid
+//                   unless ?grid=1): OBS sources
+//   ?skeleton=0     no performer skeleton        ?grid=0/1 floor grid off/on
+//   ?legend=0       no legend in the HUD
 //   ?aa=0           no antialiasing (faster in software rendering)
 //   ?ws=URL         another relay (default: this server's /ws)
 //   ?log=N          keep the last N applied poses' timings in stageStats.poseLog (default 5000)
 // Keys: h HUD, f fullscreen, s skeleton. Mouse: orbit camera (OrbitControls).
+//
+// The performer's skeleton stands beside the creature (on its +x side, clear of its bounding
+// box), scaled to about 0.85 of the creature's height (a 1.75 m person; never below life size),
+// feet on the floor; stage.skeletonInfo() reports its placement.
+//
+// One creature per stage service: a stack with several creatures runs one stage service per
+// creature (each with its own namespace and port; docs in services/stage/node.py), so a page
+// switches creatures by opening the other stage's URL.
 //
 // Clocks: every time in stageStats.poseLog is in the stage service's CLOCK_MONOTONIC
 // milliseconds: performance.now() + clockOffsetMs, the offset estimated by ping/pong with the
@@ -43,7 +53,9 @@ const opt = {
   hud: params.get('hud') !== '0',
   transparent: params.get('transparent') === '1',
   skeleton: params.get('skeleton') !== '0',
-  grid: params.get('grid') !== '0',
+  // The floor grid: on, except in transparent mode (a grid over an OBS scene is clutter).
+  grid: params.has('grid') ? params.get('grid') !== '0' : params.get('transparent') !== '1',
+  legend: params.get('legend') !== '0',
   // Antialiasing: on, except in software rendering (SwiftShader, llvmpipe), where it roughly
   // halves the frame rate; ?aa=0/1 decides explicitly.
   aa: params.has('aa') ? params.get('aa') !== '0' : !softwareRenderer(),
@@ -64,7 +76,7 @@ const stats = {
   statesReceived: 0, lastStateSeq: -1, activeClass: null, weight: 0,
   fps: 0, frames: 0,
   latencyMs: null, stageLatencyMs: null, clockOffsetMs: null, rttMs: null,
-  clip: null, live: true,
+  clip: null, live: true, grid: false, calibrating: null, calibratedAs: null,
   poseLog: [],  // {seq, src, rx, relay, arrive, apply, drawn}: stage-clock ms
 };
 window.stageStats = stats;
@@ -120,6 +132,7 @@ window.addEventListener('resize', () => {
 const hud = $('hud');
 function setHud(on) { hud.classList.toggle('hidden', !on); }
 setHud(opt.hud);
+$('hud-legend').hidden = !opt.legend;
 
 window.addEventListener('keydown', (e) => {
   if (e.key === 'h') setHud(hud.classList.contains('hidden'));
@@ -152,6 +165,22 @@ function updateQueues(state) {
   $('hud-active').textContent = stats.activeClass || 'none';
   $('hud-w').textContent = state.weight.toFixed(2);
   $('hud-wbar').style.width = `${Math.round(state.weight * 100)}%`;
+  // Rest-pose tuning (classify.state calibrating / calibrated_as; absent from old publishers).
+  const calibrating = !!state.calibrating;
+  const as = state.calibrated_as || '';
+  stats.calibrating = calibrating;
+  stats.calibratedAs = as;
+  const cal = $('hud-cal');
+  if (calibrating) {
+    cal.textContent = as ? `calibrating\u2026 stand still (now: ${as})` : 'calibrating\u2026 stand still for a second';
+    cal.className = 'row small warn';
+  } else if (as) {
+    cal.textContent = `calibrated as ${as}`;
+    cal.className = 'row small ok';
+  } else {
+    cal.textContent = "not calibrated (designer's rest pose)";
+    cal.className = 'row small dim';
+  }
 }
 
 // -- the creature -----------------------------------------------------------------------------------
@@ -197,52 +226,92 @@ function applyPose(values) { applyCreatureValues(poseToCreature(values)); }
 const skelGroup = new THREE.Group();
 skelGroup.visible = opt.skeleton;
 scene.add(skelGroup);
+// skelRoot holds the skeleton in performer metres (torso over its origin, feet at y = 0);
+// frameCamera() places and scales it beside the creature.
+const skelRoot = new THREE.Group();
+skelGroup.add(skelRoot);
+const skel = { scale: 1, anchor: new THREE.Vector3() };
 const jointMat = new THREE.MeshStandardMaterial({ color: 0x66ccff, roughness: 0.5 });
 const lowMat = new THREE.MeshStandardMaterial({ color: 0xff6655, roughness: 0.5 });
+const boneMat = new THREE.MeshStandardMaterial({ color: 0xddeeff, roughness: 0.6 });
+// Outlines: dark back-face hulls a little larger than each joint and bone, so the skeleton
+// stays visible on light backgrounds (an OBS scene, a white wall) as on the dark stage.
+const outlineMat = new THREE.MeshBasicMaterial({ color: 0x0b0d10, side: THREE.BackSide });
 const jointMeshes = [];
+const boneMeshes = [];  // [bone, outline, child joint, parent joint]
 {
   const g = new THREE.SphereGeometry(0.045, 16, 10);
   for (let i = 0; i < 15; i++) {
-    const s = new THREE.Mesh(g, jointMat);
-    s.visible = false;
-    jointMeshes.push(s);
-    skelGroup.add(s);
+    const sph = new THREE.Mesh(g, jointMat);
+    const hull = new THREE.Mesh(g, outlineMat);
+    hull.scale.setScalar(1.4);
+    sph.add(hull);
+    sph.visible = false;
+    jointMeshes.push(sph);
+    skelRoot.add(sph);
+  }
+  // A unit cylinder along +y from 0 to 1: scaled to each bone's length per frame.
+  const cyl = new THREE.CylinderGeometry(0.022, 0.022, 1, 10, 1).translate(0, 0.5, 0);
+  for (let i = 0; i < 15; i++) {
+    const par = HUMAN_PARENT[i];
+    if (par < 0) continue;
+    const bone = new THREE.Mesh(cyl, boneMat);
+    const hull = new THREE.Mesh(cyl, outlineMat);
+    hull.scale.set(1.8, 1, 1.8);
+    bone.add(hull);
+    bone.visible = false;
+    skelRoot.add(bone);
+    boneMeshes.push([bone, i, par]);
   }
 }
-const bonePos = new Float32Array(14 * 2 * 3);
-const boneGeom = new THREE.BufferGeometry();
-boneGeom.setAttribute('position', new THREE.BufferAttribute(bonePos, 3));
-const boneLines = new THREE.LineSegments(boneGeom, new THREE.LineBasicMaterial({ color: 0xddeeff }));
-boneLines.frustumCulled = false;
-boneLines.visible = false;
-skelGroup.add(boneLines);
 let floorY = null;
-const anchor = new THREE.Vector3();
+const _up = new THREE.Vector3(0, 1, 0);
+const _a = new THREE.Vector3();
+const _b = new THREE.Vector3();
 
 // Performer space (puppetry/human.py: y up, performer facing the sensor along -z) turned 180
-// degrees about y so the performer faces +z like the creatures, torso over the anchor, feet on
-// the floor (the lowest foot height seen so far).
+// degrees about y so the performer faces +z like the creatures, torso over skelRoot's origin,
+// feet on the floor (the lowest foot height seen so far).
 function applySkeleton(sk) {
   const p = sk.pos;
   const footY = Math.min(p[3 * LEFT_FOOT + 1], p[3 * RIGHT_FOOT + 1]);
   floorY = floorY === null ? footY : Math.min(floorY, footY);
   const tx = p[3 * TORSO], tz = p[3 * TORSO + 2];
-  const v = (i) => [anchor.x - (p[3 * i] - tx), p[3 * i + 1] - floorY, anchor.z - (p[3 * i + 2] - tz)];
-  let k = 0;
   for (let i = 0; i < 15; i++) {
-    const [x, y, z] = v(i);
-    jointMeshes[i].position.set(x, y, z);
+    jointMeshes[i].position.set(-(p[3 * i] - tx), p[3 * i + 1] - floorY, -(p[3 * i + 2] - tz));
     jointMeshes[i].material = sk.conf[i] < 0.5 ? lowMat : jointMat;
     jointMeshes[i].visible = true;
-    const par = HUMAN_PARENT[i];
-    if (par >= 0) {
-      const [px, py, pz] = v(par);
-      bonePos.set([x, y, z, px, py, pz], k);
-      k += 6;
-    }
   }
-  boneGeom.attributes.position.needsUpdate = true;
-  boneLines.visible = true;
+  for (const [bone, i, par] of boneMeshes) {
+    _a.copy(jointMeshes[par].position);
+    _b.copy(jointMeshes[i].position).sub(_a);
+    const len = _b.length();
+    bone.position.copy(_a);
+    if (len > 1e-6) bone.quaternion.setFromUnitVectors(_up, _b.multiplyScalar(1 / len));
+    bone.scale.set(1, Math.max(len, 1e-6), 1);
+    bone.visible = true;
+  }
+}
+
+// Where the skeleton stands relative to the creature (for tests and tools): world positions.
+function skeletonInfo() {
+  skelGroup.updateMatrixWorld(true);
+  const box = new THREE.Box3();
+  let any = false;
+  for (const m of jointMeshes) {
+    if (!m.visible) continue;
+    box.expandByPoint(m.getWorldPosition(new THREE.Vector3()));
+    any = true;
+  }
+  const b = desc ? desc.bounds : null;
+  return {
+    scale: skel.scale,
+    anchor: skel.anchor.toArray(),
+    torso: jointMeshes[TORSO].getWorldPosition(new THREE.Vector3()).toArray(),
+    joints: any ? { min: box.min.toArray(), max: box.max.toArray() } : null,
+    creature: b ? { min: b.min.slice(), max: b.max.slice() } : null,
+    visible: skelGroup.visible,
+  };
 }
 
 // -- clock offset to the stage service ----------------------------------------------------------------
@@ -471,15 +540,28 @@ function frame(now) {
 
 // -- start --------------------------------------------------------------------------------------------
 
+//: Nominal performer height (m) for the skeleton's scale; the skeleton's reach either side
+//: of its torso (arms out) in performer metres.
+const PERFORMER_HEIGHT = 1.75;
+const PERFORMER_REACH = 0.9;
+
 function frameCamera() {
   const b = desc.bounds;
   const box = new THREE.Box3(new THREE.Vector3(...b.min), new THREE.Vector3(...b.max));
   const size = box.getSize(new THREE.Vector3());
-  // The performer stands beside the creature (on its +x side, i.e. the creature's left).
-  anchor.set(box.max.x + 0.9, 0, (box.min.z + box.max.z) / 2);
+  // The performer stands beside the creature (on its +x side, i.e. the creature's left), as
+  // tall as most of it (readable next to a 4 m mammoth, never shrunk below life size), clear
+  // of its bounding box by a margin, feet on the creature's floor.
+  const s = Math.max(1, (0.85 * size.y) / PERFORMER_HEIGHT);
+  const floor = Math.min(0, b.min[1]);
+  skel.scale = s;
+  skel.anchor.set(box.max.x + PERFORMER_REACH * s + 0.1 * size.x, floor, (box.min.z + box.max.z) / 2);
+  skelRoot.scale.setScalar(s);
+  skelRoot.position.copy(skel.anchor);
   if (opt.skeleton) {
-    box.expandByPoint(new THREE.Vector3(anchor.x + 0.6, 1.9, anchor.z + 0.4));
-    box.expandByPoint(new THREE.Vector3(anchor.x - 0.6, 0, anchor.z - 0.4));
+    const a = skel.anchor;
+    box.expandByPoint(new THREE.Vector3(a.x + PERFORMER_REACH * s, a.y + 1.05 * PERFORMER_HEIGHT * s, a.z + 0.4 * s));
+    box.expandByPoint(new THREE.Vector3(a.x - PERFORMER_REACH * s, a.y, a.z - 0.4 * s));
   }
   const center = box.getCenter(new THREE.Vector3());
   const radius = box.getSize(new THREE.Vector3()).length() / 2;
@@ -497,6 +579,7 @@ function frameCamera() {
     grid.position.set(center.x, Math.min(0, b.min[1]), center.z);
     scene.add(grid);
   }
+  stats.grid = opt.grid;
 }
 
 async function init() {
@@ -547,6 +630,7 @@ window.stage = {
   setLive,                   // (on): apply live poses or not (the skeleton stays live)
   setHud,
   description: () => desc,
+  skeletonInfo,              // the skeleton's scale, anchor and world bounds beside the creature
   serverNow,                 // stage-clock ms, or null before the first pong
   // Joint world matrices (column-major 16 each, joint order of the description) as posed now.
   jointGlobals: () => {
