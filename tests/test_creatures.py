@@ -1,4 +1,5 @@
-"""The four generated creatures: rig contract, tags, symmetry, clips, gaits, sheet, CLI."""
+"""The four generated creatures: rig contract, tags, symmetry, mesh (rigid parts, silhouette),
+clips, gaits, sheet, CLI."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from puppetry.creatures.mammoth import WALK_TOUCHDOWN
 from puppetry.creatures.shark import TAIL_DOFS as SHARK_TAIL_DOFS
 from puppetry.creatures.spider import TETRAPOD_A, TETRAPOD_B
 from puppetry.human import JOINTS, MIRROR
-from puppetry.rig.model import Creature
+from puppetry.rig.model import Creature, Mesh, skin_vertices
 
 
 @pytest.fixture(scope="module", params=GENERATED)
@@ -139,6 +140,102 @@ def test_ground_contact_feet_on_ground(creature: Creature) -> None:
         assert abs(lowest) < 0.03
     else:
         assert lowest > 0.3  # the shark swims clear of the floor
+
+
+#: Bone-hard parts each generated creature must have, as substrings of vertex-group names.
+HARD_PARTS = {
+    "mammoth": ("tusk", "nail"),
+    "dinosaur": ("claw", "tooth"),
+    "shark": ("tooth",),
+    "spider": ("fang", "claw"),
+}
+#: Vertex groups with these in their name are bone, horn or keratin: they must be rigid.
+HARD_WORDS = ("tusk", "horn", "claw", "nail", "fang", "tooth")
+
+
+def test_vertex_groups_partition_the_mesh(creature: Creature) -> None:
+    m = creature.mesh
+    assert m.groups, "generated creatures name their body parts"
+    idx = np.concatenate([g.indices for g in m.groups])
+    assert np.array_equal(np.sort(idx), np.arange(m.num_vertices))
+    assert len({g.name for g in m.groups}) == len(m.groups)
+
+
+def test_hard_parts_exist_and_are_rigid(creature: Creature) -> None:
+    m = creature.mesh
+    names = [g.name for g in m.groups]
+    for word in HARD_PARTS[creature.name]:
+        found = [n for n in names if word in n]
+        assert found, (creature.name, word)
+        # Both sides where the part is paired.
+        lefts = [n for n in found if "left" in n.split("_")]
+        assert all(mirror_name(n) in names for n in lefts), found
+    for g in m.groups:
+        if any(w in g.name for w in HARD_WORDS):
+            assert g.rigid, g.name
+    for g in m.rigid_groups:
+        # Skinned 100 % to the one joint.
+        assert np.all(m.joints[g.indices, 0] == g.joint), g.name
+        assert np.all(m.weights[g.indices, 0] == 1.0), g.name
+        assert np.all(m.weights[g.indices, 1:] == 0.0), g.name
+
+
+def test_rigid_parts_keep_their_shape_in_every_rom_pose(creature: Creature) -> None:
+    """Pairwise distances within each rigid group are preserved (1e-6 relative) at every
+    frame of the ROM clip and of every cycle, under FK + linear blend skinning."""
+    from scipy.spatial.distance import pdist
+
+    m = creature.mesh
+    assert m.rigid_groups
+    rom = creature.rom
+    assert rom is not None
+    frames = np.concatenate([rom.values] + [c.values for c in creature.cycles])
+    # Skin just the rigid vertices (the same FK + skinning code, a smaller mesh).
+    sel = np.concatenate([g.indices for g in m.rigid_groups])
+    sub = Mesh(m.vertices[sel], np.zeros((0, 3), dtype=np.int64), m.joints[sel], m.weights[sel])
+    posed = skin_vertices(sub, creature.global_transforms(frames) @ creature.rig.inverse_bind)
+    start = 0
+    for g in m.rigid_groups:
+        k = len(g.indices)
+        d0 = pdist(m.vertices[g.indices])
+        scale = float(d0.max())
+        assert scale > 0.0, g.name
+        worst = max(
+            float(np.abs(pdist(posed[f, start : start + k]) - d0).max()) for f in range(len(frames))
+        )
+        assert worst / scale < 1e-6, (g.name, worst / scale)
+        start += k
+
+
+def test_mammoth_silhouette() -> None:
+    """Readable mammoth: big ears, a trunk that tapers, tusks curving as one rigid piece."""
+    c = load_creature("mammoth")
+    m = c.mesh
+    ear = m.vertices[m.group("left_ear_flap").indices]
+    ext = np.ptp(ear, axis=0)
+    assert ext[1] > 0.9 and ext[2] > 0.6  # about a metre tall, far wider than before (0.4 m)
+    # Trunk: cross-section radius falls steadily from base to tip.
+    trunk = m.vertices[m.group("trunk").indices]
+    base, mid, tip = (
+        c.rig.rest_global()[c.rig.index(j), :3, 3] for j in ("trunk_base", "trunk_mid", "trunk_tip")
+    )
+
+    def girth(center: np.ndarray) -> float:
+        near = trunk[np.abs(trunk[:, 1] - center[1]) < 0.05]
+        return float(np.ptp(near[:, 0]))
+
+    assert girth(base) > girth(mid) > girth(tip) > 0.1
+    # Tusks: one rigid piece that turns through more than 90 degrees from root to tip.
+    for side in ("left", "right"):
+        g = m.group(f"{side}_tusk")
+        assert g.rigid and g.joint == c.rig.index("head")
+        v = m.vertices[g.indices]  # pole, then the rings from root to tip, then the point
+        ring = 12  # the tusk's sections
+        sec = v[1:-1].reshape(-1, ring, 3).mean(axis=1)
+        k = len(sec)
+        a, b = sec[k // 4] - sec[0], v[-1] - sec[3 * k // 4]
+        cos = float(a @ b / np.linalg.norm(a) / np.linalg.norm(b))
+        assert cos < 0.0, (side, cos)
 
 
 # -- per creature: clips ----------------------------------------------------------------------------

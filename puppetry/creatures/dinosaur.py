@@ -22,6 +22,7 @@ BELLY = (0.78, 0.74, 0.58)
 STRIPE = (0.27, 0.33, 0.20)
 CLAW = (0.20, 0.18, 0.16)
 MOUTH = (0.55, 0.25, 0.22)
+TOOTH = (0.92, 0.89, 0.80)
 
 TAIL_YAWS = ("tail_base_yaw", "tail_mid_yaw", "tail_tip_yaw")
 
@@ -73,9 +74,28 @@ def _body(b: CreatureBuilder) -> None:
     b.ellipsoid(
         "left_eye_ridge", "head", (0.17, 0.18, 0.18), (0.08, 0.06, 0.12), STRIPE, mirror=True
     )
-    b.capsule("tail_root", "tail_base", (0, 0, 0.1), (0, -0.05, -0.9), 0.42, HIDE, 0.3, belly=BELLY)
-    b.capsule("tail_middle", "tail_mid", (0, 0, 0), (0, -0.1, -0.9), 0.3, HIDE, 0.17, belly=BELLY)
-    b.capsule("tail_end", "tail_tip", (0, 0, 0), (0, -0.12, -1.0), 0.17, STRIPE, 0.03)
+    # Tail: one tube tapering to a point, bending smoothly along its three joints.
+    b.tube(
+        "tail",
+        "tail_base",
+        [
+            (0.0, 0.0, 0.25),
+            (0.0, -0.02, -0.4),
+            (0.0, -0.05, -0.9),
+            (0.0, -0.1, -1.35),
+            (0.0, -0.15, -1.8),
+            (0.0, -0.2, -2.25),
+            (0.0, -0.25, -2.75),
+        ],
+        [0.45, 0.4, 0.3, 0.23, 0.16, 0.1, 0.03],
+        HIDE,
+        squash=(0.8, 1.0),
+        chain=["tail_base", "tail_mid", "tail_tip"],
+        end="point",
+        belly=BELLY,
+        tip_color=STRIPE,
+        segments=18,
+    )
     b.capsule(
         "left_upper_arm",
         "left_shoulder",
@@ -110,10 +130,64 @@ def _body(b: CreatureBuilder) -> None:
             f"left_toe_{name}",
             "left_toe",
             (dx * 0.3, 0.0, 0.0),
-            (dx, -0.04, 0.38),
+            (dx, -0.04, 0.32),
             0.06,
+            HIDE,
+            0.035,
+            mirror=True,
+        )
+        # A hooked claw on each toe, rigid on the toe bone.
+        b.tube(
+            f"left_toe_{name}_claw",
+            "left_toe",
+            [(dx, -0.01, 0.3), (dx * 1.05, 0.0, 0.4), (dx * 1.1, -0.05, 0.47)],
+            [0.035, 0.025, 0.008],
             CLAW,
-            0.03,
+            start="round",
+            end="point",
+            rigid=True,
+            segments=8,
+            mirror=True,
+        )
+    for k, dx in enumerate((-0.025, 0.025)):  # two fingers, each with a claw
+        b.tube(
+            f"left_hand_claw{k + 1}",
+            "left_elbow",
+            [(dx, -0.1, 0.27), (dx, -0.13, 0.34), (dx, -0.19, 0.37)],
+            [0.022, 0.016, 0.005],
+            CLAW,
+            start="round",
+            end="point",
+            rigid=True,
+            segments=6,
+            mirror=True,
+        )
+    # Teeth along both jaws: short cones, rigid on the skull and on the jaw.
+    for k in range(6):
+        t = 0.18 + 0.1 * k
+        half = 0.2 * (1.0 - 0.55 * (t - 0.18) / 0.5)  # the snout narrows to the front
+        b.tube(
+            f"left_upper_tooth{k + 1}",
+            "head",
+            [(half, -0.13, t), (half, -0.21, t + 0.01)],
+            [0.022, 0.004],
+            TOOTH,
+            start="round",
+            end="point",
+            rigid=True,
+            segments=6,
+            mirror=True,
+        )
+        b.tube(
+            f"left_lower_tooth{k + 1}",
+            "jaw",
+            [(0.85 * half, 0.0, t - 0.04), (0.85 * half, 0.07, t - 0.03)],
+            [0.018, 0.004],
+            TOOTH,
+            start="round",
+            end="point",
+            rigid=True,
+            segments=6,
             mirror=True,
         )
 

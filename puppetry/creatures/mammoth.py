@@ -13,14 +13,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from puppetry.creatures.builder import CreatureBuilder, leg_stroke
+from puppetry.creatures.builder import CreatureBuilder, leg_stroke, rotation
 from puppetry.rig.model import Creature, FloatArray
 
 FUR = (0.42, 0.27, 0.16)
 DARK_FUR = (0.30, 0.19, 0.11)
 SKIN = (0.35, 0.30, 0.27)
 IVORY = (0.93, 0.89, 0.78)
-TOE = (0.25, 0.22, 0.20)
+IVORY_TIP = (0.98, 0.96, 0.90)
+DARK_SKIN = (0.24, 0.20, 0.18)
+NAIL = (0.62, 0.58, 0.50)
 EAR = (0.58, 0.42, 0.30)  # lighter than the coat, so the ears read against the head
 
 #: Touchdown phase of each foot in the lateral-sequence walk (quarter-cycle spacing).
@@ -46,56 +48,143 @@ def _skeleton(b: CreatureBuilder) -> None:
 
 
 def _body(b: CreatureBuilder) -> None:
-    b.ellipsoid("belly", "hips", (0.0, 0.05, 0.9), (0.92, 0.98, 1.7), FUR, belly=DARK_FUR)
-    b.ellipsoid("withers", "chest", (0.0, 0.12, 0.0), (0.85, 0.95, 0.9), FUR)
-    b.ellipsoid("rump", "hips", (0.0, -0.05, -0.2), (0.8, 0.8, 0.75), FUR)
-    b.ellipsoid("skull", "head", (0.0, 0.08, 0.05), (0.48, 0.66, 0.52), FUR)
-    b.capsule("trunk_upper", "trunk_base", (0, 0.25, 0.0), (0, -0.6, 0.08), 0.26, SKIN, 0.2)
-    b.capsule("trunk_lower", "trunk_mid", (0, 0, 0), (0, -0.55, 0), 0.2, SKIN, 0.14)
-    b.capsule("trunk_end", "trunk_tip", (0, 0, 0), (0, -0.4, 0.12), 0.14, SKIN, 0.1)
-    # Tusks: two curved segments each, rigid on the head.
-    b.capsule(
-        "left_tusk_root",
+    # Torso: one smooth loft from rump to withers (the shoulder hump of a mammoth), sloping
+    # back, deep in the chest, instead of separate blobs.
+    b.tube(
+        "torso",
+        "hips",
+        [
+            (0.0, 0.0, -0.95),
+            (0.0, 0.08, -0.35),
+            (0.0, 0.12, 0.5),
+            (0.0, 0.3, 1.35),
+            (0.0, 0.4, 2.1),
+        ],
+        [0.55, 0.88, 1.0, 1.0, 0.74],
+        FUR,
+        squash=(0.96, 1.0),
+        belly=DARK_FUR,
+        segments=28,
+    )
+    b.ellipsoid("withers", "chest", (0.0, 0.35, -0.1), (0.72, 0.78, 0.85), FUR, segments=24)
+    # Head: a high domed skull over a deep face, lighter ears lying back along its sides.
+    b.ellipsoid("skull", "head", (0.0, 0.12, 0.05), (0.46, 0.62, 0.5), FUR, segments=24, rings=14)
+    b.ellipsoid("dome", "head", (0.0, 0.42, -0.08), (0.4, 0.44, 0.42), FUR)
+    b.tube(  # the short neck, bending with the head
+        "neck",
+        "chest",
+        [(0.0, 0.4, 0.3), (0.0, 0.35, 0.8), (0.0, 0.3, 1.2)],
+        [0.72, 0.6, 0.45],
+        FUR,
+        squash=(0.75, 1.0),
+        chain=["chest", "head"],
+        segments=24,
+    )
+    b.ellipsoid("face", "head", (0.0, -0.28, 0.33), (0.32, 0.4, 0.28), SKIN)
+    # Trunk: one tapering tube handed over along its three joints, a slight curl at the end.
+    b.tube(
+        "trunk",
+        "trunk_base",
+        [
+            (0.0, 0.32, -0.08),
+            (0.0, 0.0, 0.02),
+            (0.0, -0.32, 0.06),
+            (0.0, -0.6, 0.08),
+            (0.0, -0.88, 0.08),
+            (0.0, -1.15, 0.08),
+            (0.0, -1.42, 0.13),
+            (0.0, -1.58, 0.25),
+        ],
+        [0.27, 0.24, 0.2, 0.17, 0.145, 0.12, 0.1, 0.09],
+        SKIN,
+        chain=["trunk_base", "trunk_mid", "trunk_tip"],
+        up=(0.0, 0.0, 1.0),
+        squash=(1.0, 0.9),
+        tip_color=DARK_SKIN,
+        segments=16,
+    )
+    # Tusks: one rigid, curved piece each on the skull: out, down and forward, then sweeping
+    # up and in, tips pointing towards each other.
+    b.tube(
+        "left_tusk",
         "head",
-        (0.25, -0.45, 0.35),
-        (0.4, -1.2, 0.85),
-        0.1,
+        [
+            (0.2, -0.35, 0.3),
+            (0.33, -0.85, 0.6),
+            (0.45, -1.2, 1.1),
+            (0.4, -1.1, 1.6),
+            (0.18, -0.72, 1.85),
+        ],
+        [0.12, 0.115, 0.1, 0.075, 0.035],
         IVORY,
-        0.08,
+        start="flat",
+        end="point",
+        rigid=True,
+        tip_color=IVORY_TIP,
+        segments=12,
         mirror=True,
     )
-    b.capsule(
-        "left_tusk_tip",
-        "head",
-        (0.4, -1.2, 0.85),
-        (0.22, -1.05, 1.45),
-        0.08,
-        IVORY,
-        0.04,
-        mirror=True,
-    )
-    # Ears: flat lobes hinged at their front edge, lying back along the side of the head.
-    b.capsule(
+    # Ears: big flat lobes hinged at their front edge (the ear joint), lying back along the
+    # side of the head; rigid, so a flap swings the whole ear like a door.
+    b.ellipsoid(
         "left_ear_flap",
         "left_ear",
-        (0.06, -0.05, -0.12),
-        (0.1, -0.45, -0.3),
-        0.34,
+        (0.16, -0.22, -0.4),
+        (0.44, 0.58, 0.07),
         EAR,
-        0.26,
-        squash=(0.16, 1.0),
-        up=(0.0, 0.0, 1.0),
+        orientation=rotation((0, 1, 0), 68.0),
+        rigid=True,
+        segments=22,
+        rings=8,
         mirror=True,
     )
-    b.capsule("tail_hair", "tail", (0, 0, 0), (0, -0.7, -0.15), 0.09, DARK_FUR, 0.05)
-    for leg, knee, foot in (
-        ("left_shoulder", "left_front_knee", "left_front_foot"),
-        ("left_hip", "left_hind_knee", "left_hind_foot"),
+    b.tube(
+        "tail_hair",
+        "tail",
+        [(0, 0.05, 0.1), (0, -0.25, -0.08), (0, -0.6, -0.15), (0, -0.78, -0.18)],
+        [0.1, 0.07, 0.05, 0.08],
+        DARK_FUR,
+        segments=10,
+    )
+    for leg, knee, foot, top in (
+        ("left_shoulder", "left_front_knee", "left_front_foot", 0.4),
+        ("left_hip", "left_hind_knee", "left_hind_foot", 0.42),
     ):
-        b.capsule(f"{leg}_upper", leg, (0, 0.1, 0), (0, -1.0, 0.0), 0.36, FUR, 0.3, mirror=True)
-        b.capsule(f"{knee}_lower", knee, (0, 0, 0), (0, -0.85, 0.05), 0.3, FUR, 0.28, mirror=True)
-        # Feet joints sit 0.3 m up; the round pad reaches the ground.
-        b.capsule(f"{foot}_pad", foot, (0, 0.05, 0.0), (0, -0.01, 0.04), 0.29, TOE, mirror=True)
+        # A column from inside the body to a flat sole on the ground, bending at the knee.
+        k = b.point(knee, (0, 0, 0)) - b.point(leg, (0, 0, 0))
+        f = b.point(foot, (0, 0, 0)) - b.point(leg, (0, 0, 0))
+        b.tube(
+            f"{leg}_leg",
+            leg,
+            [
+                (0.0, 0.2, 0.0),
+                (0.0, -0.1, 0.0),
+                tuple(0.5 * k),
+                tuple(k),
+                tuple(0.5 * (k + f)),
+                tuple(f),
+                (f[0], f[1] - 0.3, f[2]),
+            ],
+            [top, top - 0.04, 0.34, 0.3, 0.27, 0.28, 0.31],
+            FUR,
+            start="round",
+            end="flat",
+            chain=[leg, knee, foot],
+            segments=20,
+            mirror=True,
+        )
+        for n, dx in enumerate((-0.16, 0.0, 0.16)):  # toenails round the front of the sole
+            b.ellipsoid(
+                f"{foot}_nail{n + 1}",
+                foot,
+                (dx, -0.24, float(np.sqrt(0.3**2 - dx**2)) + 0.01),
+                (0.07, 0.06, 0.05),
+                NAIL,
+                rigid=True,
+                segments=10,
+                rings=6,
+                mirror=True,
+            )
 
 
 def _dofs(b: CreatureBuilder) -> None:

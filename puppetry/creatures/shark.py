@@ -22,6 +22,7 @@ BELLY = (0.92, 0.92, 0.90)
 FIN = (0.34, 0.41, 0.49)
 EYE = (0.03, 0.03, 0.04)
 MOUTH = (0.62, 0.35, 0.36)
+TOOTH = (0.96, 0.95, 0.90)
 
 #: The tail's yaw DOFs from the body backwards; the swim wave travels down this chain.
 TAIL_YAWS = ("tail1_yaw", "tail2_yaw", "tail3_yaw", "tail4_yaw", "caudal_yaw")
@@ -61,6 +62,32 @@ def _body(b: CreatureBuilder) -> None:
     b.capsule(
         "jaw", "jaw", (0.0, 0.0, -0.12), (0.0, 0.0, 0.22), 0.14, MOUTH, 0.06, squash=(1.6, 0.5)
     )
+    # Teeth: rows of small white cones round both jaws, rigid; they show when it bites.
+    for k in range(5):
+        a = np.radians(12.0 + 15.0 * k)  # from the front of the mouth round to its corner
+        x, z = 0.14 * np.sin(a), 0.17 * np.cos(a)
+        b.tube(
+            f"left_upper_tooth{k + 1}",
+            "head",  # on the skull, above the jaw joint (head-local)
+            [(x, 0.02, z + 0.24), (x, -0.05, z + 0.24)],
+            [0.016, 0.003],
+            TOOTH,
+            end="point",
+            rigid=True,
+            segments=6,
+            mirror=True,
+        )
+        b.tube(
+            f"left_lower_tooth{k + 1}",
+            "jaw",
+            [(0.9 * x, 0.02, z - 0.08), (0.9 * x, 0.08, z - 0.08)],
+            [0.014, 0.003],
+            TOOTH,
+            end="point",
+            rigid=True,
+            segments=6,
+            mirror=True,
+        )
     b.ellipsoid(
         "left_eye",
         "head",

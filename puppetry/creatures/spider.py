@@ -77,14 +77,17 @@ def _body(b: CreatureBuilder) -> None:
         rings=5,
         mirror=True,
     )
-    b.capsule(
+    # Chelicerae with their fangs: hard, curving down and back, rigid on the body.
+    b.tube(
         "left_fang",
         "body",
-        (0.04, -0.02, 0.3),
-        (0.04, -0.14, 0.36),
-        0.045,
+        [(0.045, 0.0, 0.29), (0.05, -0.08, 0.35), (0.04, -0.16, 0.34), (0.025, -0.2, 0.3)],
+        [0.045, 0.04, 0.025, 0.01],
         CARAPACE,
-        0.02,
+        start="round",
+        end="point",
+        rigid=True,
+        tip_color=EYE,
         segments=8,
         mirror=True,
     )
@@ -98,6 +101,7 @@ def _body(b: CreatureBuilder) -> None:
         0.025,
         segments=8,
         mirror=True,
+        rigid=True,  # exoskeleton: each segment is hard
     )
     for i in range(4):
         s = LEG_SCALE[i]
@@ -112,6 +116,7 @@ def _body(b: CreatureBuilder) -> None:
             0.045,
             segments=10,
             mirror=True,
+            rigid=True,
         )
         b.ellipsoid(
             f"{leg}_band",
@@ -132,6 +137,22 @@ def _body(b: CreatureBuilder) -> None:
             LEG,
             0.015,
             segments=10,
+            mirror=True,
+            rigid=True,
+        )
+        # A small dark claw at the tip, curving down to the ground.
+        t = np.array([0.0, TIBIA[0], TIBIA[1] * s])
+        d = t / np.linalg.norm(t)
+        b.tube(
+            f"{leg}_claw",
+            knee,
+            [t - 0.05 * d, t + 0.01 * d, t + np.array([0.0, -0.012, 0.03])],
+            [0.018, 0.012, 0.004],
+            EYE,
+            start="round",
+            end="point",
+            rigid=True,
+            segments=6,
             mirror=True,
         )
 
