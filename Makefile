@@ -18,11 +18,11 @@ PUPPET := $(VENV)/bin/puppet
 DEMO_SETS :=
 ifneq ($(CREATURE),mammoth)
 DEMO_SETS += --set 'services.*.config.profile=$(DEMO_DIR)/profile.puppet'
-DEMO_SETS += --set services.replay.config.file=$(DEMO_DIR)/test-user.mcap
+DEMO_SETS += --set services.capture.config.replay.path=$(DEMO_DIR)/test-user.mcap
 DEMO_SETS += --set services.servo.enabled=false
 endif
 ifneq ($(TAKE),)
-DEMO_SETS += --set 'services.replay.config.file=$(TAKE)'
+DEMO_SETS += --set 'services.capture.config.replay.path=$(TAKE)'
 endif
 
 .PHONY: setup demo test bench lint clean

@@ -1,12 +1,13 @@
 """End-to-end latency of the puppetry pipeline through real processes, at 30 Hz and 120 Hz input.
 
 The stack runs under the supervisor (``python -m services.supervisor``), every service its own
-process on the ipc:// bus: a replay of the process-replay input restamped as a live capture
-(``t_ns`` and ``src_t_ns`` become the publish time), mapping, classify and blend. 30 Hz is the
+process on the ipc:// bus: the process-replay input played through a capture service
+(``source = "replay"``, as launch/demo.toml does: restamped as a live capture, ``t_ns`` and
+``src_t_ns`` become the publish time, and conditioned there, once), mapping, classify and blend. 30 Hz is the
 recording at speed 1, 120 Hz the same recording at speed 4 (the frames come 4x as often; the
 cost per frame does not depend on the motion). This process is a separate subscriber to
 ``creature.pose``: latency = ``monotonic_ns()`` at receipt (after decoding) minus the frame's
-``src_t_ns``, i.e. capture -> replay publish -> mapping and classify -> blend -> subscriber
+``src_t_ns``, i.e. capture poll -> capture publish -> mapping and classify -> blend -> subscriber
 (3 bus hops, two of them in parallel). The first second of each run is discarded (start-up).
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_latency.py [--quick]
@@ -52,10 +53,10 @@ def run_rate(rate_hz: float, seconds: float) -> dict[str, float]:
         sk.src_t_ns += 1_000_000_000
     write_frames(take, [("capture.skeleton", sk) for sk in frames])
     launch = base / "lat.toml"
-    # mapping/classify/blend fed by the looping replay (no recorder: only the pipeline's hops).
+    # mapping/classify/blend fed by the looping capture (no recorder: only the pipeline's hops).
     launch.write_text(pipeline_launch(
         None, name="lat", heartbeat_s=0.5, heartbeat_timeout_s=3.0, wait_subscribers_s=5.0,
-        take=take, replay={"speed": rate_hz / 30.0, "loop": True, "start_delay_s": 1.0},
+        take=take, replay={"speed": rate_hz / 30.0, "loop": True}, capture=True,
     ))
     proc = subprocess.Popen([sys.executable, "-m", "services.supervisor", str(launch), "--no-table"],
                             cwd=common.REPO_DIR, env=env, stdout=subprocess.DEVNULL,

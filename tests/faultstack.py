@@ -73,6 +73,7 @@ def pipeline_launch(
     replay: dict[str, Any] | None = None,
     replay_extra: str | None = None,
     configs: dict[str, dict[str, Any]] | None = None,
+    capture: bool = False,
 ) -> str:
     """The launch text of the full pipeline; recordings go to ``out_dir/rec-{time}.mcap``.
 
@@ -83,6 +84,9 @@ def pipeline_launch(
     ``recorder_flush_s`` bounds what a killed recorder loses (the demo runs the default, 0.5 s).
     The replay plays ``take`` in a loop unless ``replay`` (extra replay config) says otherwise;
     ``configs`` adds config keys to the mapping, classify and blend services by name.
+    ``capture`` plays the take through a capture service named ``capture`` (``source =
+    "replay"``, as launch/demo.toml does: conditioned once there) instead of a bare replay
+    service; ``replay`` then holds its replay options (``speed``, ``loop``, ``topics``).
     """
     text = f"""
 [launch]
@@ -115,6 +119,12 @@ wait_subscribers_s = {wait_subscribers_s}
         text += service_table("stage", "stage", {"profile": str(PROFILE), "port": 0}, extra=service_extra)
         consumers.append("stage")
     # The replay starts once every consumer is up, so its first frame reaches all of them.
+    if capture:
+        opts = {"path": str(take), "loop": True, **(replay or {})}
+        return text + service_table(
+            "capture", "capture", {"source": "replay", "replay": opts}, after=consumers,
+            extra=service_extra if replay_extra is None else replay_extra,
+        )
     text += service_table(
         "replay", "replay", {"file": str(take), "loop": True, **(replay or {})}, after=consumers,
         extra=service_extra if replay_extra is None else replay_extra,

@@ -33,6 +33,10 @@ def _load(rel: str) -> None:
         f = svc.get("config", {}).get("file")
         if svc.get("type") == "replay" and isinstance(f, str) and f.startswith("build/") and not (REPO / f).exists():
             sets.append((f"services.{name}.config.file", str(REPO / SHIPPED_TAKE)))
+        # A capture service replaying a take (launch/demo.toml: source = "replay").
+        p = svc.get("config", {}).get("replay", {}).get("path")
+        if svc.get("type") == "capture" and isinstance(p, str) and p.startswith("build/") and not (REPO / p).exists():
+            sets.append((f"services.{name}.config.replay.path", str(REPO / SHIPPED_TAKE)))
     load_launch(REPO / rel, sets)
 
 

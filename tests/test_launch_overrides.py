@@ -27,55 +27,56 @@ DEMO = REPO / "launch" / "demo.toml"
 )
 def test_values_are_toml_else_strings(text: str, value: object) -> None:
     assert parse_value(text) == value
-    assert parse_set(f"services.replay.config.file={text}") == ("services.replay.config.file", value)
+    assert parse_set(f"services.capture.config.replay.path={text}") == ("services.capture.config.replay.path", value)
 
 
 def test_set_changes_the_launch_and_is_recorded_in_its_text() -> None:
     launch = load_launch(DEMO, [
-        parse_set("services.replay.config.file=launch/data/cmu131-walk.mcap"),
-        parse_set("services.replay.config.loop=false"),
-        parse_set("services.replay.config.speed=2"),
+        parse_set("services.capture.config.replay.path=launch/data/cmu131-walk.mcap"),
+        parse_set("services.capture.config.replay.loop=false"),
+        parse_set("services.capture.config.replay.speed=2"),
         parse_set("services.servo.enabled=false"),
         parse_set("launch.stop_timeout_s=9"),
         parse_set("services.*.config.profile=build/demo/spider/profile.puppet"),
         parse_set("services.servo.config.port=/dev/ttyUSB0"),  # a key the file does not set yet
     ])
-    replay = launch.services["replay"].config
-    assert replay["file"] == "launch/data/cmu131-walk.mcap" and replay["loop"] is False and replay["speed"] == 2
+    replay = launch.services["capture"].config["replay"]
+    assert replay["path"] == "launch/data/cmu131-walk.mcap" and replay["loop"] is False and replay["speed"] == 2
     assert launch.stop_timeout_s == 9
     assert "servo" not in launch.order and not launch.services["servo"].enabled
     profiles = {n: s.config.get("profile") for n, s in launch.services.items()}
     assert profiles == {"recorder": None, "mapping": "build/demo/spider/profile.puppet",
                         "classify": "build/demo/spider/profile.puppet", "blend": "build/demo/spider/profile.puppet",
                         "servo": "build/demo/spider/profile.puppet", "stage": "build/demo/spider/profile.puppet",
-                        "replay": None}
+                        "capture": None}
     assert launch.services["servo"].config["port"] == "/dev/ttyUSB0"
-    assert "# --set services.replay.config.file=launch/data/cmu131-walk.mcap" in launch.text
-    assert "# --set services.replay.config.loop=false" in launch.text
+    assert "# --set services.capture.config.replay.path=launch/data/cmu131-walk.mcap" in launch.text
+    assert "# --set services.capture.config.replay.loop=false" in launch.text
     # the file itself is untouched
-    assert tomllib.loads(DEMO.read_text())["services"]["replay"]["config"]["file"] == "build/demo/mammoth/test-user.mcap"
+    replay_table = tomllib.loads(DEMO.read_text())["services"]["capture"]["config"]["replay"]
+    assert replay_table["path"] == "build/demo/mammoth/test-user.mcap"
 
 
 @pytest.mark.parametrize(
     ("arg", "message"),
     [
-        ("services.replay.config.file", "expected KEY=VALUE"),
+        ("services.capture.config.replay.path", "expected KEY=VALUE"),
         ("=3", "expected KEY=VALUE"),
         ("services..file=x", "empty part"),
-        ("servics.replay.config.file=x", "unknown table 'servics' (known: launch, bus, services)"),
+        ("servics.capture.config.source=x", "unknown table 'servics' (known: launch, bus, services)"),
         ("services.replai.config.file=x", "no service 'replai' in the launch file (services: recorder,"),
-        ("services.replay.config.fil=x", "a replay service has no config key 'fil' (known: file,"),
-        ("services.replay.restrat=never", "[services.replay] has no key 'restrat' (known: type,"),
-        ("services.replay=x", "expected services.NAME.KEY"),
-        ("services.replay.config=x", "name a config key"),
+        ("services.capture.config.fil=x", "a capture service has no config key 'fil' (known: source,"),
+        ("services.capture.restrat=never", "[services.capture] has no key 'restrat' (known: type,"),
+        ("services.capture=x", "expected services.NAME.KEY"),
+        ("services.capture.config=x", "name a config key"),
         ("launch.stop_timeout=1", "[launch] has no key 'stop_timeout' (known: name,"),
         ("bus.transprt=tcp", "[bus] has no key 'transprt'"),
         ("bus.curve.secret=x", "[bus.curve] has no key 'secret'"),
         ("services.*.config.nothing=1", "no service's config has a key 'nothing'"),
         ("services.*.enabled=false", "'*' is only for config keys"),
-        ("services.replay.config.file.x=1", "services.replay.config.file is a value, not a table"),
+        ("services.capture.config.source.x=1", "services.capture.config.source is a value, not a table"),
         # values are checked with the rest of the file
-        ("services.replay.config.loop=maybe", "loop"),
+        ("services.capture.config.replay.loop=maybe", "loop"),
         ("launch.stop_timeout_s=-1", "stop_timeout_s"),
     ],
 )

@@ -1,11 +1,14 @@
-"""The whole puppetry pipeline under the supervisor: replay -> mapping, classify, blend -> recorder.
+"""The whole puppetry pipeline under the supervisor: capture (replay) -> mapping, classify, blend -> recorder.
 
-Real processes on the real bus: the replay plays a slice of the process-replay input at real
-time (30 Hz, restamped like a live capture), once, and its end shuts the stack down. The
-recorder, started before the replay, keeps everything. Then: no frame is lost on any topic, and
-every output equals what the cores compute in-process, in lockstep, from the very skeleton
-frames the stack received (same values within 1e-9, same seq, flags, classes and frame
-indices; publish times naturally differ), and the blend never had to run without a partner.
+Real processes on the real bus: a capture service with ``source = "replay"`` (as
+launch/demo.toml runs it) plays a slice of the process-replay input at real time (30 Hz,
+restamped like a live capture), once, conditioning it (the one place, issue 15), and its end
+shuts the stack down. The recorder, started before the capture, keeps everything. Then: no frame
+is lost on any topic, the skeletons are the input's where observed and capture's estimates where
+not (``age_s`` says which), and every output equals what the cores compute in-process, in
+lockstep, from the very skeleton frames the stack received (same values within 1e-9, same seq,
+flags, classes and frame indices; publish times naturally differ), and the blend never had to
+run without a partner.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from protocol import frames as f
@@ -52,7 +56,7 @@ def test_pipeline_under_supervisor_loses_nothing_and_equals_lockstep(base: Path)
         None, recording=out, take=take, name="pipeline", heartbeat_s=0.25,
         heartbeat_timeout_s=3.0, start_timeout_s=10.0, stop_timeout_s=3.0,
         wait_subscribers_s=5.0, replay={"speed": 1.0, "loop": False},
-        replay_extra='on_exit = "shutdown"\nrestart = "never"',
+        replay_extra='on_exit = "shutdown"\nrestart = "never"', capture=True,
         # Equality with the lockstep run needs every pose joined with its partner: on a loaded
         # machine classify can lag the 30 ms default by more, and the blend (rightly) goes on
         # without it. The join itself, timeout included, is tested in test_blend.py.
@@ -78,11 +82,18 @@ def test_pipeline_under_supervisor_loses_nothing_and_equals_lockstep(base: Path)
             f"{topic}: {len(stream)} of {SLICE_FRAMES} frames recorded; "
             f"missing seqs {sorted(set(seqs) - {x.seq for x in stream})[:10]}"
         )
-    # The replay restamped times only: the skeletons are the input's.
-    m = pr.compare_streams("capture.skeleton", frames, got["capture.skeleton"], tol=0.0,
-                           skip=("t_ns", "src_t_ns"))
-    assert m is None, str(m)
-    assert all(g.src_t_ns > 0 for g in got["capture.skeleton"])
+    # Capture restamped the times and conditioned once: observed joints are the input's, the
+    # missing ones its estimates (close to the lockstep conditioning: the restamped times carry
+    # the capture loop's own jitter), and every frame says which (age_s).
+    lockstep = pr.condition(frames)
+    for sk, g, c in zip(frames, got["capture.skeleton"], lockstep):
+        assert g.src_t_ns > 0 and g.conditioned and g.flags & f.SKEL_TRACKED
+        est = np.array(g.age_s) > 0
+        np.testing.assert_array_equal(est, np.array(sk.conf) < 0.3)
+        pos, want = np.array(g.pos).reshape(-1, 3), np.array(sk.pos).reshape(-1, 3)
+        np.testing.assert_array_equal(pos[~est], want[~est])
+        assert np.abs(pos[est] - np.array(c.pos).reshape(-1, 3)[est]).max(initial=0.0) < 0.05
+        assert g.flags == c.flags, g.seq
     # Outputs equal the lockstep run on the received frames (t_ns = publish times, not compared).
     partial = sum(1 for p in got["creature.pose"] if p.flags & f.POSE_PARTIAL)
     assert partial == 0, f"{partial} creature poses blended without their coupled partner"

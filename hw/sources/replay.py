@@ -54,6 +54,19 @@ def skeleton_topics(path: str) -> list[str]:
         return [t.topic for t in reader.info().topics if split_namespace(t.topic)[1] == "capture.skeleton"]
 
 
+def check_options(options: ReplayOptions) -> list[str]:
+    """The skeleton topics to play; ValueError (naming the file) unless ``options`` can play:
+    what a launch file is checked against before anything starts (``CaptureNode.declare``)."""
+    if not options.path:
+        raise ValueError("replay source needs a recording (replay.path or --file)")
+    if not options.speed > 0:
+        raise ValueError(f"replay speed must be positive, got {options.speed}")
+    topics = options.topics or skeleton_topics(options.path)
+    if not topics:
+        raise ValueError(f"{options.path} holds no capture.skeleton topic")
+    return topics
+
+
 class ReplaySource:
     """Skeleton frames of a recording at their recorded pace."""
 
@@ -67,13 +80,7 @@ class ReplaySource:
 
     def open(self) -> None:
         """Open the recording (errors name the file)."""
-        if not self.options.path:
-            raise ValueError("replay source needs a recording (replay.path or --file)")
-        topics = self.options.topics or skeleton_topics(self.options.path)
-        if not topics:
-            raise ValueError(f"{self.options.path} holds no capture.skeleton topic")
-        if not self.options.speed > 0:
-            raise ValueError(f"replay speed must be positive, got {self.options.speed}")
+        topics = check_options(self.options)
         self._reader = RecordingReader(self.options.path)
         self._playback = Playback(self._reader, topics, speed=self.options.speed,
                                   loop=self.options.loop, restamp=True)

@@ -396,6 +396,10 @@ class CaptureNode(Node):
 
     @classmethod
     def declare(cls, config: Any) -> Declaration:
+        if config.source == "replay":  # a missing or empty take fails the launch file, as a replay's does
+            from hw.sources.replay import check_options
+
+            check_options(config.replay)
         core = CaptureCore(config)
         return Declaration(outputs=core.topics, tick_hz=config.tick_hz)
 
