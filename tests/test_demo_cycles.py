@@ -2,8 +2,8 @@
 
 The demo's profile and take are built into a temporary folder exactly as ``make demo`` builds
 ``build/demo/mammoth/`` (``puppet design example mammoth --seed 0``, ``puppet design fit
---no-cv``); ``launch/demo.toml`` is loaded as ``make demo CREATURE=...`` runs it (``--set`` the
-profile and the take), and its take is driven through the mapping and classify cores with the
+--no-cv``); ``launch/demo.toml``'s mapping and classify configs are taken as ``make demo CREATURE=...`` runs
+them (the profile set), and its take is driven through the mapping and classify cores with the
 file's own configs, frame by frame (process replay, tests/process_replay.py).
 """
 
@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import json
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -31,8 +32,6 @@ from puppetry.profile import load_profile
 from services.classify.node import ClassifyConfig, ClassifyCore
 from services.cli.main import main as puppet
 from services.mapping.node import MappingConfig, MappingCore
-from services.supervisor.launch import load_launch
-from services.supervisor.overrides import parse_set
 from tests import process_replay as pr
 
 REPO = Path(__file__).resolve().parent.parent
@@ -50,11 +49,16 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _launch_configs(demo: Path) -> dict[str, dict[str, Any]]:
-    launch = load_launch(DEMO, [
-        parse_set(f"services.*.config.profile={demo / 'profile.puppet'}"),
-        parse_set(f"services.replay.config.file={demo / 'test-user.mcap'}"),
-    ])
-    return {n: s.config for n, s in launch.services.items()}
+    """The demo file's service configs with the profile set as ``--set
+    'services.*.config.profile=...'`` sets it (the take is read from ``demo`` directly)."""
+    raw = tomllib.loads(DEMO.read_text())["services"]
+    out = {}
+    for name, svc in raw.items():
+        cfg = dict(svc.get("config", {}))
+        if "profile" in cfg:
+            cfg["profile"] = str(demo / "profile.puppet")
+        out[name] = cfg
+    return out
 
 
 def _labels(path: Path) -> list[tuple[float, float, str]]:

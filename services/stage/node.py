@@ -36,6 +36,10 @@ figure, capture to pixels-about-to-be-drawn, relay delay included. ``lat_ms`` (s
 shown beside it.
 
 A pose whose ``dof_set`` differs from the stage's (another rig) is dropped and counted.
+
+One creature per stage service: a stack that drives several creatures (one pipeline per
+``namespace``) runs one stage service per creature, each on its own ``port``; the page shows the
+creature of the stage it was loaded from, so switching creatures is opening the other URL.
 """
 
 from __future__ import annotations
