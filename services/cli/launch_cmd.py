@@ -5,7 +5,8 @@ it). Ctrl-C (or SIGTERM) stops every service in reverse start order; a second Ct
 grace periods (the servo's ease to rest) but each service still closes (torque off, files
 closed); a third one kills. ``--set KEY=VALUE`` overrides a value of the launch file
 (:mod:`services.supervisor.overrides`). Exit code: 0 after a clean stop, 1 if a service failed (or the stack is already
-running), 2 for an invalid launch file.
+running), 2 for an invalid launch file. ``--graph [text|dot|mermaid]`` prints the file's dataflow
+(publishers, topics, subscribers, machines; :mod:`services.supervisor.graph`) and starts nothing.
 
 Output: on a terminal, a table refreshed twice a second; services' own output then goes to
 ``<run_dir>/logs/<name>.log`` (unless ``--log-dir``) so it cannot tear the table, and their
@@ -48,9 +49,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=[],
         metavar="KEY=VALUE",
         dest="overrides",
-        help="override a launch-file value, e.g. services.replay.config.file=take.mcap or "
+        help="override a launch-file value, e.g. services.capture.config.replay.path=take.mcap or "
         "'services.*.config.profile=build/demo/spider/profile.puppet' (VALUE is read as TOML, "
         "else as a string; repeatable)",
+    )
+    parser.add_argument(
+        "--graph",
+        nargs="?",
+        const="text",
+        choices=("text", "dot", "mermaid"),
+        metavar="FORMAT",
+        help="print the dataflow (who publishes which topic, who subscribes, on which machine) "
+        "and exit without starting anything; FORMAT: text (default), dot (Graphviz) or mermaid",
     )
     parser.add_argument(
         "--log-dir",
@@ -207,6 +217,11 @@ def run(args: argparse.Namespace) -> int:
     except UnicodeDecodeError:
         print(f"puppet launch: error: {args.file} is not a launch file (not UTF-8 text)", file=sys.stderr)
         return 2
+    if getattr(args, "graph", None):
+        from services.supervisor.graph import render
+
+        sys.stdout.write(render(launch, args.graph))
+        return 0
     from services.cli.preflight import check_launch
 
     problems = check_launch(launch)

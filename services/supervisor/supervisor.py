@@ -171,20 +171,34 @@ def _subscribers(
     return [o for o in launch.enabled() if o.name != name and o.name not in not_subscribing]
 
 
+def topic_subscribers(
+    launch: LaunchFile, name: str, not_subscribing: Collection[str] = ()
+) -> dict[str, list[str]]:
+    """For each of service ``name``'s declared outputs, then ``sys.heartbeat`` (every service
+    publishes it): the other enabled services whose declared inputs contain it, skipping
+    ``not_subscribing``, in start order. The supervisor itself is not listed. What
+    :func:`expected_subscribers` counts and ``puppet launch --graph`` draws
+    (:mod:`services.supervisor.graph`)."""
+    svc = launch.services[name]
+    others = _subscribers(launch, name, not_subscribing)
+    return {
+        topic: [other.name for other in others if topic in other.declaration.inputs]
+        for topic in dict.fromkeys([*svc.declaration.outputs, "sys.heartbeat"])
+    }
+
+
 def expected_subscribers(
     launch: LaunchFile, name: str, not_subscribing: Collection[str] = ()
 ) -> dict[str, int]:
     """The ``expect_subscribers`` of service ``name``: topic -> subscribers to wait for.
 
     Counts other enabled services whose declared inputs contain each of ``name``'s declared
-    outputs, skipping ``not_subscribing`` (services that will not subscribe soon); the supervisor
-    adds itself on ``sys.heartbeat``.
+    outputs (:func:`topic_subscribers`), skipping ``not_subscribing`` (services that will not
+    subscribe soon); the supervisor adds itself on ``sys.heartbeat``.
     """
-    svc = launch.services[name]
-    others = _subscribers(launch, name, not_subscribing)
     counts: dict[str, int] = {}
-    for topic in dict.fromkeys([*svc.declaration.outputs, "sys.heartbeat"]):
-        n = sum(1 for other in others if topic in other.declaration.inputs)
+    for topic, subs in topic_subscribers(launch, name, not_subscribing).items():
+        n = len(subs)
         if topic == "sys.heartbeat":
             n += 1  # the supervisor: a service counts as started at its first heartbeat
         if n:
