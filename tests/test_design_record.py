@@ -25,11 +25,7 @@ from protocol.codec import FrameDecoder
 from protocol.recording import RecordingReader
 from puppetry.creatures import load_creature
 from puppetry.design.fit import fit_profile, load_take
-from puppetry.design.spec import load_design
-from puppetry.rig.model import Creature
-from puppetry.synth import designer_takes, preset, rest_take
-from services.cli import design_cmd
-from services.cli.design_record import (
+from puppetry.design.session import (
     DesignFileError,
     Samples,
     SessionError,
@@ -39,6 +35,10 @@ from services.cli.design_record import (
     take_entry,
     to_clip_time,
 )
+from puppetry.design.spec import load_design
+from puppetry.rig.model import Creature
+from puppetry.synth import designer_takes, preset, rest_take
+from services.cli import design_cmd
 from services.cli.synth_cmd import write_performance
 from services.runtime.bus import Bus
 from tests.helpers import short_run_dir
