@@ -14,7 +14,7 @@ effects hit them alike):
   payload])`` / ``recv_multipart``; the payload is the same ``codec.encode`` bytes.
 - ``bus``: :class:`services.runtime.bus.Bus` on both ends (XPUB + SUB, ipc://, peer files),
   ``Bus.publish`` / ``Bus.recv_all``.
-- ``node``: Bus publisher -> a relay :class:`~services.runtime.node.Runner` around a Node that
+- ``node``: Bus publisher -> a relay :class:`~services.runtime.runner.Runner` around a Node that
   republishes on ``h1/capture.skeleton`` -> Bus subscriber. Two figures: the *node hop*
   (measured inside the relay at ``on_frame``, i.e. what a service step sees) and the *2-hop*
   total at the final subscriber.

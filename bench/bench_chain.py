@@ -6,7 +6,7 @@ under /tmp::
     source (Bus) --capture.skeleton--> relay r1 (Runner) --h1/...--> relay r2 (Runner)
         --h2/capture.skeleton--> sink (Bus + Poller)
 
-Each relay is a :class:`services.runtime.node.Runner` around ``bench.relay.RelayNode``, which
+Each relay is a :class:`services.runtime.runner.Runner` around ``bench.relay.RelayNode``, which
 republishes each decoded frame unchanged, so ``t_ns`` set by the source survives to the sink:
 latency there is ``monotonic_ns() - t_ns`` after the sink's decode (3 bus hops, 2 node loops).
 

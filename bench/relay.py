@@ -20,7 +20,8 @@ import msgspec
 
 from protocol import frames as f
 from services.runtime.config import NodeSpec
-from services.runtime.node import Declaration, Node, Outputs, Runner
+from services.runtime.node import Declaration, Node, Outputs
+from services.runtime.runner import Runner
 
 #: ``Skeleton.source`` of frames sent only to warm the path up; never measured.
 WARMUP = "warmup"

@@ -31,7 +31,8 @@ from puppetry.design.classifier import FeatureExtractor, FeatureSettings, Motion
 from puppetry.human import INDEX, NUM_JOINTS
 from puppetry.profile import Profile, ProfileError, load_profile
 from services.classify.node import ClassifyConfig, ClassifyCore
-from services.runtime.node import EXIT_CANNOT_START, NodeSpec
+from services.runtime.config import NodeSpec
+from services.runtime.node import EXIT_CANNOT_START
 from tests import process_replay as pr
 from tests.helpers import short_run_dir
 

@@ -21,7 +21,8 @@ import pytest
 from protocol import codec
 from protocol import frames as f
 from services.runtime.config import NodeSpec
-from services.runtime.node import Declaration, Node, Runner
+from services.runtime.node import Declaration, Node
+from services.runtime.runner import Runner
 from tests.faultstack import PUPPET
 from tests.helpers import skeleton
 

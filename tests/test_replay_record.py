@@ -137,7 +137,7 @@ def test_sigkilled_recorder_leaves_a_readable_file(tmp_path: Path) -> None:
 
 def test_recorder_skips_invalid_frames_and_counts_them(tmp_path: Path) -> None:
     from services.recorder.node import RecorderConfig, RecorderNode
-    from services.runtime.node import Runner
+    from services.runtime.runner import Runner
 
     out = tmp_path / "r.mcap"
     with short_run_dir() as d:

@@ -12,8 +12,9 @@ from protocol import codec
 from protocol import frames as f
 from services.runtime.bus import Bus, read_peers
 from services.runtime.config import ConfigError, NodeSpec, validate_config
-from services.runtime.node import Declaration, Node, Runner
+from services.runtime.node import Declaration, Node
 from services.runtime.rate import RateKeeper
+from services.runtime.runner import Runner
 from tests.helpers import short_run_dir, skeleton, wait_for
 
 

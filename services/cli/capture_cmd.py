@@ -153,7 +153,7 @@ def cmd_capture(args: argparse.Namespace) -> int:
         return _print_loop(node, args.count, args.duration)
 
     from services.runtime.logsetup import setup_logging
-    from services.runtime.node import Runner
+    from services.runtime.runner import Runner
 
     try:
         d = find_stack(args.run)

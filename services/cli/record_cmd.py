@@ -9,7 +9,7 @@ from pathlib import Path
 from protocol.recording import RecordingError, RecordingReader, format_info
 from services.cli.stack import NoStack, UnsafeStack, create_run_dir, find_stack, tool_name
 from services.runtime.config import NodeSpec
-from services.runtime.node import run_node
+from services.runtime.entry import run_node
 
 
 def _run_dir(run: str | None, create: bool) -> Path:

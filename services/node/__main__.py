@@ -2,7 +2,7 @@
 
 import sys
 
-from services.runtime.node import main
+from services.runtime.entry import main
 
 if __name__ == "__main__":
     sys.exit(main())

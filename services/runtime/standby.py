@@ -19,6 +19,7 @@ from __future__ import annotations
 import importlib
 import os
 import sys
+from collections.abc import Callable
 
 import msgspec
 
@@ -52,12 +53,13 @@ def _redirect(log_path: str | None) -> None:
         os.close(fd)
 
 
-def standby_main(modules: list[str], ready_fd: int = -1) -> int:
+def standby_main(modules: list[str], ready_fd: int, run: Callable[[str], int]) -> int:
     """Preload ``modules``, say so on ``ready_fd`` (one byte, then closed), wait for an
-    :class:`Assignment` on stdin, run it; the exit code."""
-    from services.runtime.node import _set_parent_death_signal, main
+    :class:`Assignment` on stdin, and ``run`` its spec file as a cold start would; the exit code.
 
-    _set_parent_death_signal()
+    The caller (:func:`services.runtime.entry.main`, which passes itself as ``run``) has already
+    asked for the parent-death signal; this module imports nothing of the runtime, so the entry
+    point can import it without a circle."""
     _preload(modules)
     if ready_fd >= 0:
         try:
@@ -74,4 +76,4 @@ def standby_main(modules: list[str], ready_fd: int = -1) -> int:
         print(f"standby: bad assignment {line[:200]!r}: {exc}", file=sys.stderr, flush=True)
         return 2
     _redirect(order.log)
-    return main([order.spec])
+    return run(order.spec)

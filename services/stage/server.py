@@ -1,7 +1,7 @@
 """The stage's web server: aiohttp in its own thread, fed newest-only from the bus thread.
 
 Threading (the decision the stage service documents): the service's bus loop (the ordinary
-:class:`services.runtime.node.Runner`) stays exactly as every other service's, and aiohttp runs
+:class:`services.runtime.runner.Runner`) stays exactly as every other service's, and aiohttp runs
 in a second thread with its own asyncio loop. The two meet in one place, :meth:`StageServer.offer`:
 
 - the bus thread puts ``(frame, receive time)`` into a per-topic *latest slot* under a lock

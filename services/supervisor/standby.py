@@ -30,7 +30,7 @@ MAX_DEAD_STANDBYS = 3
 def preload_modules(types: Iterable[str]) -> list[str]:
     """The modules a standby imports for services of these ``types`` (runtime first)."""
     mods = {NODE_TYPES[t].partition(":")[0] for t in types if t in NODE_TYPES}
-    return ["services.runtime.node", *sorted(mods)]
+    return ["services.runtime.entry", *sorted(mods)]
 
 
 class Standby:

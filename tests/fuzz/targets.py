@@ -167,7 +167,7 @@ class Target:
 
 
 class _FakeBus:
-    """What :class:`services.runtime.node.Runner` needs of a bus: an inbox and an outbox."""
+    """What :class:`services.runtime.runner.Runner` needs of a bus: an inbox and an outbox."""
 
     def __init__(self) -> None:
         self.inbox: list[tuple[str, bytes]] = []
@@ -201,7 +201,7 @@ class FramesTarget(Target):
         from services.classify.node import ClassifyConfig, ClassifyNode
         from services.mapping.node import MappingConfig, MappingNode
         from services.runtime.config import NodeSpec
-        from services.runtime.node import Runner
+        from services.runtime.runner import Runner
         from services.servo.node import ServoNode, ServoServiceConfig
 
         # Rejections are counted; their (rate-limited) warnings would only slow the run down.
