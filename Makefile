@@ -62,8 +62,8 @@ bench: setup
 	$(PY) bench/run_all.py $(BENCH_ARGS)
 
 lint: setup
-	$(VENV)/bin/ruff check protocol puppetry services hw tests bench
-	$(VENV)/bin/mypy protocol puppetry services hw
+	$(VENV)/bin/ruff check protocol puppetry services hw tools tests bench
+	$(VENV)/bin/mypy protocol puppetry services hw tools
 
 clean:
 	rm -rf $(VENV) build .pytest_cache .mypy_cache .ruff_cache

@@ -36,10 +36,10 @@ from protocol.recording import write_frames
 from puppetry.creatures import load_creature
 from puppetry.synth import takes
 from puppetry.synth.body import Body
-from services.render.gl import SceneRenderer
-from services.render.hud import HudInfo, draw_hud
-from services.render.take import dof_set_id, read_take, resolve_rig
-from services.render.video import RenderOptions, render_take
+from tools.render.gl import SceneRenderer
+from tools.render.hud import HudInfo, draw_hud
+from tools.render.take import dof_set_id, read_take, resolve_rig
+from tools.render.video import RenderOptions, render_take
 
 SIZES = ((640, 360), (1280, 720))
 

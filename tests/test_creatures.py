@@ -343,7 +343,7 @@ def test_dinosaur_tail_counter_swings() -> None:
 def test_contact_sheet_renders_png(tmp_path) -> None:  # type: ignore[no-untyped-def]
     from matplotlib.image import imread
 
-    from services.viz.contact_sheet import draw_contact_sheet
+    from tools.viz.contact_sheet import draw_contact_sheet
 
     out = draw_contact_sheet(load_creature("shark"), tmp_path / "sheet.png", frames_per_cycle=4)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

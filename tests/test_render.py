@@ -26,10 +26,10 @@ from puppetry.rig.model import Creature
 from puppetry.synth import takes
 from puppetry.synth.body import Body
 from services.cli import render_cmd
-from services.render import gl
-from services.render.export import export_take, resample, take_clip
-from services.render.gl import RenderUnavailableError, SceneRenderer
-from services.render.take import (
+from tools.render import gl
+from tools.render.export import export_take, resample, take_clip
+from tools.render.gl import RenderUnavailableError, SceneRenderer
+from tools.render.take import (
     TakeError,
     dof_set_id,
     frame_times,
@@ -37,7 +37,7 @@ from services.render.take import (
     read_take,
     resolve_rig,
 )
-from services.render.video import RenderOptions, creature_bounds, render_take
+from tools.render.video import RenderOptions, creature_bounds, render_take
 
 N_POSES = 30
 FPS = 30.0
@@ -321,7 +321,7 @@ def test_render_without_hud_equals_the_renderer(
 
 
 def _skel_bounds(take: object) -> tuple[np.ndarray, np.ndarray, float]:
-    from services.render.video import skeleton_bounds
+    from tools.render.video import skeleton_bounds
 
     sb = skeleton_bounds(take)  # type: ignore[arg-type]
     assert sb is not None

@@ -11,9 +11,9 @@ from PIL import Image
 
 from puppetry.creatures import load_creature
 from puppetry.rig.model import Creature
-from services.render.take import dof_set_id, read_take
-from services.render.video import RenderOptions, render_times
 from tests.test_render import N_POSES, T0_NS, H, W, _cli, _write_take
+from tools.render.take import dof_set_id, read_take
+from tools.render.video import RenderOptions, render_times
 
 
 @pytest.fixture(scope="module")

@@ -38,7 +38,7 @@ def cmd_show(args: argparse.Namespace) -> int:
         print(exc, file=sys.stderr)
         return 1
     # matplotlib is imported only when a sheet is drawn: `creature list` stays light.
-    from services.viz.contact_sheet import draw_contact_sheet
+    from tools.viz.contact_sheet import draw_contact_sheet
 
     output = args.output or f"{args.name}.png"
     out = draw_contact_sheet(creature, output, frames_per_cycle=args.frames)

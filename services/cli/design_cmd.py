@@ -83,7 +83,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
               f"{', '.join(report.classes)}, recipe {report.recipe}) in {report.total_s:.2f} s")
         print(f"ROM check: median per-DOF correlation {report.median_rom_correlation():.3f}")
         if args.report:
-            from services.viz.design_report import write_report
+            from tools.viz.design_report import write_report
 
             path = write_report(report, args.report, profile_path=out)
             print(f"wrote report {path}")

@@ -41,7 +41,7 @@ def _seconds(text: str) -> float:
 
 
 def _load(args: argparse.Namespace, prog: str) -> tuple[Any, Any] | int:
-    from services.render.take import TakeError, read_take, resolve_rig
+    from tools.render.take import TakeError, read_take, resolve_rig
 
     try:
         take = read_take(args.recording, namespace=args.namespace)
@@ -54,8 +54,8 @@ def _load(args: argparse.Namespace, prog: str) -> tuple[Any, Any] | int:
 
 def cmd_render(args: argparse.Namespace) -> int:
     """Render the take to MP4 and/or PNG frames."""
-    from services.render.gl import RenderUnavailableError
-    from services.render.video import RenderOptions, render_take
+    from tools.render.gl import RenderUnavailableError
+    from tools.render.video import RenderOptions, render_take
 
     loaded = _load(args, "render")
     if isinstance(loaded, int):
@@ -96,7 +96,7 @@ def cmd_render(args: argparse.Namespace) -> int:
 
 def cmd_export(args: argparse.Namespace) -> int:
     """Write the take as a glTF animation on the creature's rig."""
-    from services.render.export import export_take
+    from tools.render.export import export_take
 
     loaded = _load(args, "export")
     if isinstance(loaded, int):

@@ -1,7 +1,7 @@
 """Render a recorded take to MP4 (imageio-ffmpeg) and/or PNG frames, with a progress bar.
 
-See :mod:`services.render.take` for the clock (sample-and-hold at the output fps on the
-recorder's log time) and :mod:`services.render.gl` for the picture. The cameras frame the
+See :mod:`tools.render.take` for the clock (sample-and-hold at the output fps on the
+recorder's log time) and :mod:`tools.render.gl` for the picture. The cameras frame the
 whole take: the creature's bounds are those of its skinned mesh over (a subsample of) every
 pose in the take, the performer's are robust percentiles of the tracked joints, so one noisy
 joint far away does not shrink the figure.
@@ -20,9 +20,9 @@ from numpy.typing import NDArray
 
 from protocol import frames as f
 from puppetry.human import JOINTS
-from services.render.gl import SceneRenderer, Style
-from services.render.hud import HudInfo, draw_hud
-from services.render.take import RigBinding, Take, frame_times, latest_index
+from tools.render.gl import SceneRenderer, Style
+from tools.render.hud import HudInfo, draw_hud
+from tools.render.take import RigBinding, Take, frame_times, latest_index
 
 FloatArray = NDArray[np.float64]
 
@@ -155,7 +155,7 @@ def render_take(
     """Render ``take`` on ``binding``'s creature to ``output`` (MP4) and/or ``png_dir``.
 
     One frame per ``1 / fps`` from the first to the last pose (see
-    :func:`services.render.take.frame_times`); PNGs are ``frame_00000.png``, ... .
+    :func:`tools.render.take.frame_times`); PNGs are ``frame_00000.png``, ... .
     """
     opts = options or RenderOptions()
     opts.validate()

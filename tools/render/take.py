@@ -12,7 +12,7 @@ Decisions:
   the one clock every topic shares in a recording, so a video shows the show as it ran.
 - Video sampling is sample-and-hold (each video frame shows the newest pose, skeleton and
   classifier state at or before its time), which is what a live stage displays. The glTF export
-  interpolates linearly instead (keyframes at a constant rate), see :mod:`services.render.export`.
+  interpolates linearly instead (keyframes at a constant rate), see :mod:`tools.render.export`.
 - The clock starts at the first ``creature.pose`` and ends at the last one; frames of the other
   topics outside that span are not shown.
 - Creature resolution order: ``--profile``, then ``--creature``, then a profile named in the

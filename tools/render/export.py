@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from puppetry.rig.gltf import save_creature_glb
 from puppetry.rig.model import Clip
-from services.render.take import RigBinding, Take, frame_times
+from tools.render.take import RigBinding, Take, frame_times
 
 FloatArray = NDArray[np.float64]
 
