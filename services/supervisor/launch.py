@@ -377,9 +377,9 @@ def parse_launch(text: str, path: Path, overrides: Sequence[tuple[str, Any]] = (
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{where_file}: not valid TOML: {exc}") from None
     if overrides:
-        from services.supervisor.overrides import apply_overrides, describe
+        from services.supervisor.overrides import Tables, apply_overrides, describe
 
-        apply_overrides(doc, overrides)
+        apply_overrides(doc, overrides, Tables(_LaunchTable, _BusTable, _CurveTable, _ServiceTable))
         text += describe(overrides)
     for key in doc:
         if key not in ("launch", "bus", "services"):

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import tomllib
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 from services.runtime.config import ConfigError
@@ -60,22 +61,32 @@ def _put(table: dict[str, Any], parts: list[str], value: Any, key: str) -> None:
     table[parts[-1]] = value
 
 
-def apply_overrides(doc: dict[str, Any], overrides: Sequence[Override]) -> None:
+@dataclass(frozen=True)
+class Tables:
+    """The launch file's table structs, whose fields say which keys ``--set`` may name (given
+    by :mod:`services.supervisor.launch`, which imports this module, not the other way round)."""
+
+    launch: type
+    bus: type
+    curve: type
+    service: type
+
+
+def apply_overrides(doc: dict[str, Any], overrides: Sequence[Override], tables: Tables) -> None:
     """Apply ``--set`` overrides to a parsed launch file, in order; raises :class:`ConfigError`."""
     from services.registry import node_class
-    from services.supervisor.launch import _BusTable, _CurveTable, _LaunchTable, _ServiceTable
 
     for key, value in overrides:
         top, *rest = key.split(".")
         if top in ("launch", "bus"):
-            cls = _LaunchTable if top == "launch" else _BusTable
+            cls = tables.launch if top == "launch" else tables.bus
             if not rest:
                 raise ConfigError(f"--set {key}: name a key of [{top}] ({', '.join(_fields(cls))})")
             if rest[0] not in _fields(cls):
                 raise ConfigError(f"--set {key}: [{top}] has no key {rest[0]!r} (known: {', '.join(_fields(cls))})")
-            if top == "bus" and rest[0] == "curve" and len(rest) > 1 and rest[1] not in _fields(_CurveTable):
+            if top == "bus" and rest[0] == "curve" and len(rest) > 1 and rest[1] not in _fields(tables.curve):
                 raise ConfigError(f"--set {key}: [bus.curve] has no key {rest[1]!r} "
-                                  f"(known: {', '.join(_fields(_CurveTable))})")
+                                  f"(known: {', '.join(_fields(tables.curve))})")
             _put(doc.setdefault(top, {}), rest, value, key)
             continue
         if top != "services":
@@ -89,9 +100,9 @@ def apply_overrides(doc: dict[str, Any], overrides: Sequence[Override]) -> None:
         if name != "*" and name not in services:
             raise ConfigError(f"--set {key}: no service {name!r} in the launch file "
                               f"(services: {', '.join(services)})")
-        if field not in _fields(_ServiceTable):
+        if field not in _fields(tables.service):
             raise ConfigError(f"--set {key}: [services.{name}] has no key {field!r} "
-                              f"(known: {', '.join(_fields(_ServiceTable))})")
+                              f"(known: {', '.join(_fields(tables.service))})")
         if field != "config":
             if name == "*":
                 raise ConfigError(f"--set {key}: '*' is only for config keys (services.*.config.KEY)")
