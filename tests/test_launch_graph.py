@@ -109,3 +109,18 @@ def test_cli_prints_the_graph_and_starts_nothing() -> None:
     res = subprocess.run([sys.executable, "-m", "services.cli.main", "launch", str(DEMO), "--set", TAKE, "--graph"],
                          cwd=REPO, capture_output=True, text=True, timeout=60, check=False)
     assert res.returncode == 0 and "topics (publisher  topic  -> subscribers):" in res.stdout, res.stderr
+
+
+def test_graph_needs_no_take_but_launching_without_one_is_a_one_line_error(tmp_path: Path) -> None:
+    """A fresh clone has no demo take yet (``make demo`` builds it): the graph still draws, and
+    launching says which take is missing, in one line, before anything starts."""
+    missing = f"services.capture.config.replay.path={tmp_path / 'no-such-take.mcap'}"
+    res = subprocess.run([sys.executable, "-m", "services.cli.main", "launch", str(DEMO), "--set", missing,
+                          "--graph"], cwd=REPO, capture_output=True, text=True, timeout=60, check=False)
+    assert res.returncode == 0, res.stderr
+    assert "capture        capture.skeleton  -> recorder, mapping, classify, stage" in res.stdout
+    res = subprocess.run([sys.executable, "-m", "services.cli.main", "launch", str(DEMO), "--set", missing],
+                         cwd=REPO, capture_output=True, text=True, timeout=60, check=False)
+    assert res.returncode == 2, res.stdout + res.stderr
+    err = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert any("no-such-take.mcap" in ln for ln in err) and "Traceback" not in res.stderr, res.stderr

@@ -396,10 +396,9 @@ class CaptureNode(Node):
 
     @classmethod
     def declare(cls, config: Any) -> Declaration:
-        if config.source == "replay":  # a missing or empty take fails the launch file, as a replay's does
-            from hw.sources.replay import check_options
-
-            check_options(config.replay)
+        # A replay source's take is checked by `puppet launch` before anything starts
+        # (services.cli.preflight) and opened by __init__ (a configuration error), not here: the
+        # declaration (outputs) does not depend on it, so `--graph` works before the take exists.
         core = CaptureCore(config)
         return Declaration(outputs=core.topics, tick_hz=config.tick_hz)
 

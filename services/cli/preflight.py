@@ -20,6 +20,8 @@ import socket
 from pathlib import Path
 from typing import Any
 
+import msgspec
+
 
 def _writable_dir(d: Path) -> str | None:
     """None if files can be created in ``d`` (or in the directory that would hold it)."""
@@ -79,6 +81,16 @@ def _check_service(name: str, type_: str, config: dict[str, Any]) -> list[str]:
         why = _writable_dir(d if d.is_absolute() else Path.cwd() / d)
         if why:
             problems.append(f"{where} output {output!r}: {why}")
+    elif type_ == "capture" and config.get("source") == "replay":
+        # Checked here rather than when the file loads, so `puppet launch FILE --graph` draws a
+        # demo whose take is not built yet; the capture service refuses it at start too.
+        from hw.sources.replay import ReplayOptions, check_options
+        from protocol.recording import RecordingError
+
+        try:
+            check_options(msgspec.convert(config.get("replay", {}), ReplayOptions))
+        except (ValueError, OSError, msgspec.ValidationError, RecordingError) as exc:
+            problems.append(f"{where} replay: {exc}")
     elif type_ == "servo":
         port = config.get("port", "")
         if isinstance(port, str) and port and not config.get("fakebus", 0) and not Path(port).exists():
