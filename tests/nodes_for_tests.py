@@ -1,4 +1,4 @@
-"""Small node types for supervisor tests (registered as ``test.*`` in services.registry).
+"""Small node types for supervisor tests (registered as ``test.*`` by tests/conftest.py).
 
 - ``test.ticker`` publishes valid ``Skeleton`` frames with ``seq`` counting up from 0, and can be
   told to crash (an exception: exit code 1) after N frames, to hang (block inside a tick, so it

@@ -26,7 +26,7 @@ A launch file is TOML with three tables (every key optional unless marked)::
     peer_public = {}            # endpoint -> public cert, when several machines have keys
 
     [services.NAME]
-    type = "replay"             # required: a services.registry.NODE_TYPES name
+    type = "replay"             # required: a services.registry type name
     after = ["recorder"]        # start only once these have sent their first heartbeat
     restart = "on-failure"      # never | on-failure | always
     max_restarts = 5            # restarts allowed within restart_window_s; one more -> failed

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import msgspec
 
-from services.registry import NODE_TYPES
+from services.registry import node_types
 from services.runtime.standby import Assignment
 
 log = logging.getLogger("services.supervisor")
@@ -29,7 +29,8 @@ MAX_DEAD_STANDBYS = 3
 
 def preload_modules(types: Iterable[str]) -> list[str]:
     """The modules a standby imports for services of these ``types`` (runtime first)."""
-    mods = {NODE_TYPES[t].partition(":")[0] for t in types if t in NODE_TYPES}
+    known = node_types()
+    mods = {known[t].partition(":")[0] for t in types if t in known}
     return ["services.runtime.entry", *sorted(mods)]
 
 
