@@ -34,11 +34,12 @@ from common import print_table, write_result
 from protocol import frames as f
 from protocol.recording import write_frames
 from puppetry.creatures import load_creature
+from puppetry.rig.dofs import dof_set_id
 from puppetry.synth import takes
 from puppetry.synth.body import Body
 from tools.render.gl import SceneRenderer
 from tools.render.hud import HudInfo, draw_hud
-from tools.render.take import dof_set_id, read_take, resolve_rig
+from tools.render.take import read_take, resolve_rig
 from tools.render.video import RenderOptions, render_take
 
 SIZES = ((640, 360), (1280, 720))

@@ -42,9 +42,9 @@ import numpy as np
 
 from protocol import frames as f
 from puppetry.creatures import load_creature
+from puppetry.rig.dofs import dof_set_id
 from services.runtime.bus import Bus
 from services.runtime.config import NodeSpec
-from services.stage.node import dof_set_for
 
 CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--headless=new", "--no-sandbox", "--disable-background-networking",
@@ -137,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     seconds = 4.0 if args.quick else 12.0
     run_dir = common.short_run_dir("stage")
     creature = load_creature(args.creature)
-    dof_set = dof_set_for(creature.name, creature.dof_names)
+    dof_set = dof_set_id(creature.name, creature.dof_names)
     proc, url = start_stage(run_dir, args.creature)
     bus = Bus("bench", run_dir, [])
     results: dict[str, Any] = {}

@@ -34,6 +34,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from puppetry.rig.dofs import dof_set_id
+
 FORMAT = "creature-puppetry-profile"
 PROFILE_VERSION = 1
 
@@ -95,9 +97,8 @@ class Profile:
 
     @property
     def dof_set(self) -> str:
-        """Identifier of the DOF list carried in pose frames: creature plus a short hash."""
-        h = hashlib.sha256("\n".join(self.dof_names).encode()).hexdigest()[:8]
-        return f"{self.creature}-{h}"
+        """Identifier of the DOF list carried in pose frames (:func:`puppetry.rig.dofs.dof_set_id`)."""
+        return dof_set_id(self.creature, self.dof_names)
 
     def a_dense(self) -> FloatArray:
         """A as a dense (N, K) array."""

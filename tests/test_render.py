@@ -21,6 +21,7 @@ from protocol.recording import write_frames
 from puppetry.creatures import load_creature
 from puppetry.human import JOINTS
 from puppetry.profile import CycleProfile, Profile
+from puppetry.rig.dofs import dof_set_id
 from puppetry.rig.gltf import fit_dof_values, load_gltf
 from puppetry.rig.model import Creature
 from puppetry.synth import takes
@@ -31,7 +32,6 @@ from tools.render.export import export_take, resample, take_clip
 from tools.render.gl import RenderUnavailableError, SceneRenderer
 from tools.render.take import (
     TakeError,
-    dof_set_id,
     frame_times,
     latest_index,
     read_take,

@@ -10,9 +10,10 @@ import pytest
 from PIL import Image
 
 from puppetry.creatures import load_creature
+from puppetry.rig.dofs import dof_set_id
 from puppetry.rig.model import Creature
 from tests.test_render import N_POSES, T0_NS, H, W, _cli, _write_take
-from tools.render.take import dof_set_id, read_take
+from tools.render.take import read_take
 from tools.render.video import RenderOptions, render_times
 
 

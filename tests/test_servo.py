@@ -30,7 +30,8 @@ from hw.dynamixel.puppet_file import PuppetFileError, load_puppet, update_servo_
 from hw.dynamixel.sdk_bus import DynamixelBus
 from protocol import frames as f
 from puppetry.creatures import load_creature
-from services.servo.core import ServoCore, dof_set_for
+from puppetry.rig.dofs import dof_set_id
+from services.servo.core import ServoCore
 from services.servo.node import ServoNode, ServoServiceConfig
 from tests.helpers import short_run_dir, wait_for
 
@@ -38,7 +39,7 @@ REPO = Path(__file__).resolve().parents[1]
 MAMMOTH = REPO / "hw" / "dynamixel" / "puppets" / "mammoth.toml"
 CREATURE = load_creature("mammoth")
 NAMES = list(CREATURE.dof_names)
-DOF_SET = dof_set_for("mammoth", NAMES)
+DOF_SET = dof_set_id("mammoth", NAMES)
 LO, HI = np.asarray(CREATURE.lower()), np.asarray(CREATURE.upper())
 
 

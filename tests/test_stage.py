@@ -27,9 +27,10 @@ import pytest
 
 from protocol import frames as f
 from puppetry.creatures import load_creature
+from puppetry.rig.dofs import dof_set_id
 from services.runtime.bus import Bus
 from services.runtime.config import NodeSpec
-from services.stage.node import WEB_DIR, dof_set_for
+from services.stage.node import WEB_DIR
 from tests.helpers import short_run_dir, wait_for
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -76,7 +77,7 @@ class Stage:
         self.port = 0
         self.bus = Bus("pub", run_dir, [])
         self.creature = load_creature(CREATURE)
-        self.dof_set = dof_set_for(self.creature.name, self.creature.dof_names)
+        self.dof_set = dof_set_id(self.creature.name, self.creature.dof_names)
         self.seq = 0
         self.skel_seq = 0
 

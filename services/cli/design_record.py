@@ -74,7 +74,6 @@ the designer.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import math
 import sys
 import time
@@ -99,6 +98,7 @@ from puppetry.design.session import (
     plan_takes,
     recorded_take,
 )
+from puppetry.rig import dofs
 from puppetry.rig.model import Creature
 
 EXIT_ERROR = 2
@@ -116,8 +116,7 @@ ANSWERS = {"k": "keep", "keep": "keep", "r": "redo", "redo": "redo", "p": "repla
 
 def dof_set_id(creature: Creature) -> str:
     """The pose DOF-set id for a creature without a profile (as :attr:`Profile.dof_set`)."""
-    h = hashlib.sha256("\n".join(creature.dof_names).encode()).hexdigest()[:8]
-    return f"{creature.name}-{h}"
+    return dofs.dof_set_id(creature.name, creature.dof_names)
 
 
 

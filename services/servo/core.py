@@ -316,13 +316,4 @@ class ServoCore:
         return bool(np.all(np.abs(self.limiter.pos - self.map.rest) < 0.5) and np.all(self.limiter.vel == 0.0))
 
 
-def dof_set_for(creature: str, dof_names: list[str]) -> str:
-    """The ``dof_set`` a profile for ``creature`` with these DOF names carries
-    (same rule as :attr:`puppetry.profile.Profile.dof_set`)."""
-    import hashlib
-
-    h = hashlib.sha256("\n".join(dof_names).encode()).hexdigest()[:8]
-    return f"{creature}-{h}"
-
-
-__all__ = ["PoseCounters", "ServoCore", "TickResult", "dof_set_for"]
+__all__ = ["PoseCounters", "ServoCore", "TickResult"]

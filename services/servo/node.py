@@ -48,7 +48,7 @@ from protocol import frames as f
 from protocol.topics import with_namespace
 from services.runtime.config import ConfigError
 from services.runtime.node import Declaration, Node, Output
-from services.servo.core import RESYNC_NS, ServoCore, dof_set_for
+from services.servo.core import RESYNC_NS, ServoCore
 
 log = logging.getLogger("services.servo")
 
@@ -160,13 +160,14 @@ def _dof_info(cfg: ServoServiceConfig, puppet: Puppet) -> tuple[list[str], str, 
             raise ConfigError(f"profile {cfg.profile} is for {prof.creature!r}, puppet {puppet.path} for {puppet.creature!r}")
         return list(prof.dof_names), prof.dof_set, np.asarray(prof.dof_lower), np.asarray(prof.dof_upper)
     from puppetry.creatures import load_creature
+    from puppetry.rig.dofs import dof_set_id
 
     name = cfg.creature or puppet.creature
     if name != puppet.creature:
         raise ConfigError(f"creature {name!r} differs from the puppet file's {puppet.creature!r} ({puppet.path})")
     c = load_creature(name)
     names = list(c.dof_names)
-    return names, dof_set_for(name, names), np.asarray(c.lower()), np.asarray(c.upper())
+    return names, dof_set_id(name, names), np.asarray(c.lower()), np.asarray(c.upper())
 
 
 class ServoNode(Node):

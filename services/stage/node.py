@@ -44,7 +44,6 @@ creature of the stage it was loaded from, so switching creatures is opening the 
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import os
 import sys
@@ -58,6 +57,7 @@ import numpy as np
 
 from protocol import frames as f
 from protocol.topics import with_namespace
+from puppetry.rig.dofs import dof_set_id
 from puppetry.rig.model import Creature
 from services.runtime.node import Declaration, Node, Outputs
 from services.stage.server import StageAssets, StageServer
@@ -100,12 +100,6 @@ class StageConfig(msgspec.Struct, forbid_unknown_fields=True):
     allow_remote: bool = False
     #: The access token (empty: a random one per start when ``allow_remote``).
     token: str = ""
-
-
-def dof_set_for(creature_name: str, dof_names: list[str]) -> str:
-    """The pose DOF-set id, computed as :attr:`puppetry.profile.Profile.dof_set` does."""
-    h = hashlib.sha256("\n".join(dof_names).encode()).hexdigest()[:8]
-    return f"{creature_name}-{h}"
 
 
 def resolve_creature(ref: str, sidecar: str = "") -> Creature:
@@ -199,7 +193,7 @@ def build_assets(config: StageConfig) -> tuple[StageAssets, str, int]:
         pose_dofs, dof_set = list(profile.dof_names), profile.dof_set
     else:
         pose_dofs = creature.dof_names
-        dof_set = dof_set_for(creature.name, pose_dofs)
+        dof_set = dof_set_id(creature.name, pose_dofs)
     from puppetry.rig.gltf import save_creature_glb
 
     # Clips travel as DOF values (/clips/...), which the page applies exactly like live poses;

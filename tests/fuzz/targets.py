@@ -751,10 +751,11 @@ class PuppetTarget(Target):
 
     def _check_usable(self, puppet: Any) -> None:
         """An accepted puppet must drive a servo core: goals within every servo's limits."""
-        from services.servo.core import ServoCore, dof_set_for
+        from puppetry.rig.dofs import dof_set_id
+        from services.servo.core import ServoCore
 
         lo = np.full(len(self.dof_names), -1.0)
-        core = ServoCore(puppet, self.dof_names, dof_set_for("mammoth", self.dof_names), lo, -lo)
+        core = ServoCore(puppet, self.dof_names, dof_set_id("mammoth", self.dof_names), lo, -lo)
         core.start(0)
         core.on_pose(f.CreaturePose(seq=1, t_ns=1, dof_set=core.dof_set, values=[0.5] * len(self.dof_names)), 1)
         res = core.tick(10_000_000)

@@ -27,7 +27,6 @@ import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -39,6 +38,7 @@ from puppetry.creatures import NAMES as CREATURE_NAMES
 from puppetry.creatures import load_creature
 from puppetry.human import NUM_JOINTS
 from puppetry.profile import Profile, ProfileError, load_profile
+from puppetry.rig.dofs import dof_set_id
 from puppetry.rig.model import Creature
 
 log = logging.getLogger(__name__)
@@ -169,18 +169,6 @@ def read_take(path: str | Path, namespace: str | None = None) -> Take:
 # ---------------------------------------------------------------------------------------------
 # Which creature, which DOF order
 # ---------------------------------------------------------------------------------------------
-
-
-def dof_set_id(creature_name: str, dof_names: list[str]) -> str:
-    """The ``dof_set`` a profile for ``creature_name`` with ``dof_names`` stamps on its poses.
-
-    Evaluates :attr:`puppetry.profile.Profile.dof_set` itself on a stand-in object, so the two
-    can never drift apart.
-    """
-    stand_in = SimpleNamespace(creature=creature_name, dof_names=list(dof_names))
-    prop = Profile.dof_set
-    assert isinstance(prop, property) and prop.fget is not None
-    return str(prop.fget(stand_in))
 
 
 @dataclass
