@@ -46,10 +46,10 @@ from bench.common import print_table, write_result
 from puppetry.classify.model import MotionClassifier
 from puppetry.creatures import CreatureUnavailableError
 from puppetry.design.evaluate import Evaluation, evaluate, naive_session
+from puppetry.design.example import write_example
 from puppetry.design.fit import fit_profile
 from puppetry.design.spec import load_design
 from puppetry.profile import load_profile
-from services.cli.design_cmd import write_example
 
 CREATURES = ("dinosaur", "mammoth", "shark", "spider", "fox")
 USERS = ("child", "tall", "short", "broad", "slim")

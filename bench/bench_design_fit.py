@@ -28,9 +28,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import print_table, write_result
 from puppetry.creatures import CreatureUnavailableError, list_creatures
+from puppetry.design.example import write_example
 from puppetry.design.fit import fit_profile
 from puppetry.design.spec import load_design
-from services.cli.design_cmd import write_example
 
 BUDGET_S = 10.0
 

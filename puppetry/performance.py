@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -296,3 +297,17 @@ class Performance:
             fps=fps,
             performer=frames[0].performer,
         )
+
+
+def write_performance(path: Path, perf: Performance, metadata: dict[str, str],
+                      topic: str = "capture.skeleton") -> int:
+    """Write ``perf`` as a recording of Skeleton frames on ``topic``; returns the frame count.
+
+    The recording's metadata is the performance's source, rate and import details, then
+    ``metadata``.
+    """
+    from protocol.recording import write_frames
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"source": perf.source, "fps": f"{perf.fps:g}", **perf.info, **metadata}
+    return write_frames(path, [(topic, fr) for fr in perf.to_frames()], metadata=meta)

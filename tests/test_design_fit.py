@@ -18,16 +18,15 @@ import pytest
 from puppetry.classify.model import MotionClassifier
 from puppetry.coupling import Coupler
 from puppetry.design.evaluate import evaluate, naive_session
+from puppetry.design.example import write_example
 from puppetry.design.fit import DesignError, FitReport, condition_positions, fit_profile
 from puppetry.design.spec import DesignSpecError, load_design
 from puppetry.direct_mapper import DirectMapper
 from puppetry.features.pool import FeaturePool
-from puppetry.performance import Performance
+from puppetry.performance import Performance, write_performance
 from puppetry.profile import Profile, ProfileError, load_profile
 from puppetry.rig.rom import dof_groups
 from services.cli.design_cmd import main as design_main
-from services.cli.design_cmd import write_example
-from services.cli.synth_cmd import write_performance
 
 CREATURE = "dinosaur"
 

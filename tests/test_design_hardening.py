@@ -9,9 +9,9 @@ import pytest
 
 from protocol.frames import Skeleton
 from protocol.recording import RecordingReader, write_frames
+from puppetry.design.example import write_example
 from puppetry.design.fit import MAX_TAKE_POSITION_M, DesignError, fit_profile
 from puppetry.design.spec import load_design
-from services.cli.design_cmd import write_example
 
 
 @pytest.fixture(scope="module")

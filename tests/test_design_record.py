@@ -36,10 +36,10 @@ from puppetry.design.session import (
     to_clip_time,
 )
 from puppetry.design.spec import load_design
+from puppetry.performance import write_performance
 from puppetry.rig.model import Creature
 from puppetry.synth import designer_takes, preset, rest_take
 from services.cli import design_cmd
-from services.cli.synth_cmd import write_performance
 from services.runtime.bus import Bus
 from tests.helpers import short_run_dir
 

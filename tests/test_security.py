@@ -36,6 +36,7 @@ from services.runtime.bus import (
     read_peers,
 )
 from services.runtime.config import ConfigError, CurveSpec, NodeSpec
+from services.runtime.keys import generate_keypair
 from services.supervisor.launch import parse_launch
 from services.supervisor.supervisor import build_spec
 from tests.helpers import short_run_dir, wait_for
@@ -66,8 +67,8 @@ def tmp() -> Iterator[Path]:
 def keys_dir(tmp: Path) -> Path:
     """A key directory with this machine's stack key, and a 'pi' machine authorized in it."""
     d = tmp / "keys"
-    keys_cmd.generate_keypair(d, "stack")
-    pi = keys_cmd.generate_keypair(tmp / "pi-keys", "pi")
+    generate_keypair(d, "stack")
+    pi = generate_keypair(tmp / "pi-keys", "pi")
     (d / "authorized" / "pi.key").write_bytes(pi.public_file.read_bytes())
     return d
 
@@ -330,7 +331,7 @@ def test_puppet_keys_generate_and_list(tmp: Path, capsys: pytest.CaptureFixture[
     assert code == 0 and zmq.auth.load_certificate(secret)[0] != pub
     assert stat.S_IMODE(secret.stat().st_mode) == 0o600
 
-    other = keys_cmd.generate_keypair(tmp / "elsewhere", "pi")
+    other = generate_keypair(tmp / "elsewhere", "pi")
     (d / "authorized" / "pi.key").write_bytes(other.public_file.read_bytes())
     code, out = _puppet_keys(["keys", "list", "--dir", str(d)], capsys)
     assert code == 0

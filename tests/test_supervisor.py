@@ -268,7 +268,7 @@ def test_launch_defaults_and_order() -> None:
 
 
 def test_standby_state_for_the_live_table() -> None:
-    from services.cli.launch_cmd import _table
+    from services.supervisor.foreground import _table
     from services.supervisor.standby import Standby
     from services.supervisor.supervisor import Supervisor
 

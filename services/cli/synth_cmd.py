@@ -20,15 +20,12 @@ from typing import Any
 
 import numpy as np
 
-from puppetry.performance import Performance
+from puppetry.performance import write_performance
 from puppetry.rig.model import Creature
 from puppetry.synth import body as synth_body
 from puppetry.synth import takes
 
 log = logging.getLogger("puppet.synth")
-
-TOPIC = "capture.skeleton"
-
 
 def _load_creature(name: str) -> Creature:
     """The named built-in creature (imported late: the registry is heavy and optional here)."""
@@ -37,15 +34,6 @@ def _load_creature(name: str) -> Creature:
     except ImportError as exc:
         raise SystemExit(f"puppet synth: no creature registry to load {name!r} from: {exc}") from exc
     return load_creature(name)  # type: ignore[no-any-return]
-
-
-def write_performance(path: Path, perf: Performance, metadata: dict[str, str]) -> int:
-    """Write ``perf`` as Skeleton frames on ``capture.skeleton``; returns the frame count."""
-    from protocol.recording import write_frames
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"source": perf.source, "fps": f"{perf.fps:g}", **perf.info, **metadata}
-    return write_frames(path, [(TOPIC, fr) for fr in perf.to_frames()], metadata=meta)
 
 
 def _body(args: argparse.Namespace) -> synth_body.Body:

@@ -2,7 +2,7 @@
 
 import sys
 
-from services.cli.launch_cmd import main
+from services.supervisor.foreground import main
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -1,4 +1,5 @@
-"""``puppet launch FILE``: run a launch file in the foreground with a live status table.
+"""Run a launch file in the foreground with a live status table: ``puppet launch FILE``
+(:mod:`services.cli.launch_cmd` registers it) and ``python -m services.supervisor FILE``.
 
 The supervisor runs in this process (it is the services' parent, so their PDEATHSIG points at
 it). Ctrl-C (or SIGTERM) stops every service in reverse start order; a second Ctrl-C skips the
@@ -68,17 +69,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="DIR",
         help="append each service's output to DIR/NAME.log instead of the terminal",
     )
-
-
-def register(subparsers: Any) -> None:
-    """Add ``puppet launch`` to the ``puppet`` command line."""
-    parser = subparsers.add_parser(
-        "launch",
-        help="run a launch file: start, watch, restart and stop its services",
-        description="Run a launch file in the foreground; Ctrl-C stops every service.",
-    )
-    add_arguments(parser)
-    parser.set_defaults(func=run)
 
 
 def _num(value: float, fmt: str = "{:.1f}") -> str:
