@@ -397,7 +397,7 @@ class CaptureNode(Node):
     @classmethod
     def declare(cls, config: Any) -> Declaration:
         # A replay source's take is checked by `puppet launch` before anything starts
-        # (services.cli.preflight) and opened by __init__ (a configuration error), not here: the
+        # (services.supervisor.preflight) and opened by __init__ (a configuration error), not here: the
         # declaration (outputs) does not depend on it, so `--graph` works before the take exists.
         core = CaptureCore(config)
         return Declaration(outputs=core.topics, tick_hz=config.tick_hz)

@@ -212,7 +212,7 @@ def run(args: argparse.Namespace) -> int:
 
         sys.stdout.write(render(launch, args.graph))
         return 0
-    from services.cli.preflight import check_launch
+    from services.supervisor.preflight import check_launch
 
     problems = check_launch(launch)
     for p in problems:
