@@ -22,7 +22,6 @@ from mcap.stream_reader import breakup_chunk
 from mcap.writer import Writer as McapWriter
 
 from protocol import frames as f
-from protocol import recording
 from protocol.codec import decode_strict, encode
 from protocol.recording import (
     RecordedMessage,
@@ -32,6 +31,7 @@ from protocol.recording import (
     format_info,
     write_frames,
 )
+from protocol.recording import writer as recording_writer
 from protocol.version import PROTOCOL_VERSION
 
 REPO = Path(__file__).resolve().parents[1]
@@ -508,7 +508,7 @@ def test_sigkilled_recorder_leaves_a_readable_prefix(tmp_path: Path) -> None:
 def test_newer_protocol_version_is_refused(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     path = tmp_path / "future.mcap"
     with monkeypatch.context() as m:
-        m.setattr(recording, "PROTOCOL_VERSION", PROTOCOL_VERSION + 1)
+        m.setattr(recording_writer, "PROTOCOL_VERSION", PROTOCOL_VERSION + 1)
         write_frames(path, [("sys.heartbeat", heartbeat(0, 1))])
     with pytest.raises(RecordingError) as err:
         RecordingReader(path)
@@ -518,7 +518,7 @@ def test_newer_protocol_version_is_refused(tmp_path: Path, monkeypatch: pytest.M
     )
     # Older recordings are read.
     with monkeypatch.context() as m:
-        m.setattr(recording, "PROTOCOL_VERSION", 0)
+        m.setattr(recording_writer, "PROTOCOL_VERSION", 0)
         write_frames(path, [("sys.heartbeat", heartbeat(0, 1))])
     with RecordingReader(path) as reader:
         assert reader.protocol_version == 0

@@ -98,7 +98,7 @@ def test_replay_speed_factor(tmp_path: Path) -> None:
 
 def test_replay_refuses_newer_protocol(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     src = tmp_path / "new.mcap"
-    import protocol.recording as rec_mod
+    import protocol.recording.writer as rec_mod  # the writer stamps the version
 
     monkeypatch.setattr(rec_mod, "PROTOCOL_VERSION", 99)
     with RecordingWriter(src) as w:
