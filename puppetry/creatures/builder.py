@@ -42,9 +42,9 @@ from puppetry.rig.model import (
     Mesh,
     Rig,
     VertexGroup,
-    axis_angle_matrix,
 )
 from puppetry.rig.rom import generate_rom
+from puppetry.rotations import axis_angle_matrix
 
 Vec3 = tuple[float, float, float]
 #: A point or direction given as three numbers (a tuple or an array).

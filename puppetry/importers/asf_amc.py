@@ -113,6 +113,7 @@ from puppetry.importers.errors import PerformanceImportError
 from puppetry.importers.joint_maps import JointMap, ResolvedMap, get_joint_map
 from puppetry.importers.limits import MAX_POSITION_M, check_performance
 from puppetry.performance import Performance
+from puppetry.rotations import axis_rotation, euler_fixed
 
 #: Frame rate assumed for AMC files, which carry none (HDM05 and CMU record at 120 Hz).
 DEFAULT_FPS = 120.0
@@ -132,36 +133,6 @@ _FK_CHUNK = 8192
 _DOFS = ("rx", "ry", "rz", "tx", "ty", "tz", "l")
 _AXIS = {"x": 0, "y": 1, "z": 2}
 _ROOT_NAME = "root"
-
-
-# -- rotations ------------------------------------------------------------------------------------
-
-
-def _axis_rotation(axis: int, angle: np.ndarray) -> np.ndarray:
-    """(F, 3, 3) right-handed rotations by ``angle`` (radians, shape (F,)) about a world axis."""
-    c, s = np.cos(angle), np.sin(angle)
-    m = np.zeros(angle.shape + (3, 3))
-    a, b = [(1, 2), (2, 0), (0, 1)][axis]
-    m[..., axis, axis] = 1.0
-    m[..., a, a] = c
-    m[..., a, b] = -s
-    m[..., b, a] = s
-    m[..., b, b] = c
-    return m
-
-
-def euler_fixed(angles: np.ndarray, order: str) -> np.ndarray:
-    """Rotation(s) about the fixed axes in ``order`` (e.g. ``"XYZ"`` -> ``Rz @ Ry @ Rx``).
-
-    ``angles`` is (3,) or (F, 3) radians, one per letter of ``order``; returns (3, 3) or
-    (F, 3, 3).
-    """
-    a = np.asarray(angles, dtype=np.float64)
-    flat = a.reshape(-1, len(order))
-    r = np.broadcast_to(np.eye(3), (flat.shape[0], 3, 3)).copy()
-    for k, letter in enumerate(order.lower()):
-        r = _axis_rotation(_AXIS[letter], flat[:, k]) @ r
-    return r[0] if a.ndim == 1 else r
 
 
 # -- data types -----------------------------------------------------------------------------------
@@ -281,7 +252,7 @@ class AsfSkeleton:
             for k, d in enumerate(b.dof):
                 x = v[:, col + k]
                 if d[0] == "r":
-                    r = _axis_rotation(_AXIS[d[1]], x * conv)
+                    r = axis_rotation(_AXIS[d[1]], x * conv)
                     m = r if m is None else r @ m
                 elif d[0] == "t":
                     if t is None:

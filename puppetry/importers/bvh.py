@@ -51,6 +51,7 @@ from puppetry.importers.errors import PerformanceImportError
 from puppetry.importers.joint_maps import JointMap, ResolvedMap, auto_joint_map, get_joint_map
 from puppetry.importers.limits import check_performance
 from puppetry.performance import Performance
+from puppetry.rotations import axis_rotation
 
 # -- limits (size bombs, absurd values) ----------------------------------------------------------
 #: Longest line read (characters): a motion line of 100 joints x 6 channels is about 8 KB.
@@ -199,7 +200,7 @@ class BvhFile:
             for k, ch in enumerate(j.channels):
                 if ch.endswith("rotation"):
                     angle = np.radians(self.motion[:, j.channel_start + k])
-                    rot = rot @ _axis_rotation(_AXIS[ch[0]], angle)
+                    rot = rot @ axis_rotation(_AXIS[ch[0]], angle)
             if j.parent < 0:
                 world_p[:, i] = trans
                 world_r[:, i] = rot
@@ -222,19 +223,6 @@ def _position_columns(j: BvhJoint) -> list[int] | None:
     if len(cols) != 3:
         return None
     return [cols["X"], cols["Y"], cols["Z"]]
-
-
-def _axis_rotation(axis: int, angle: np.ndarray) -> np.ndarray:
-    """(F, 3, 3) right-handed rotations by ``angle`` (radians) about a coordinate axis."""
-    c, s = np.cos(angle), np.sin(angle)
-    m = np.zeros(angle.shape + (3, 3))
-    a, b = [(1, 2), (2, 0), (0, 1)][axis]
-    m[..., axis, axis] = 1.0
-    m[..., a, a] = c
-    m[..., a, b] = -s
-    m[..., b, a] = s
-    m[..., b, b] = c
-    return m
 
 
 # -- parsing --------------------------------------------------------------------------------------

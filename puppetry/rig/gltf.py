@@ -48,9 +48,9 @@ from puppetry.rig.model import (
     IntArray,
     Mesh,
     Rig,
-    axis_angle_matrix,
     trs_matrix,
 )
+from puppetry.rotations import axis_angle_matrix
 
 __all__ = [
     "GltfAsset",

@@ -26,6 +26,9 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+# axis_angle_matrix and quat_to_matrix live in puppetry.rotations; imported from here too.
+from puppetry.rotations import axis_angle_matrix, quat_to_matrix  # noqa: F401
+
 if TYPE_CHECKING:
     import scipy.sparse as sp
 
@@ -34,45 +37,6 @@ IntArray = NDArray[np.int64]
 
 DofKind = Literal["rot", "trans"]
 ClipRole = Literal["rom", "cycle"]
-
-
-def quat_to_matrix(q: FloatArray) -> FloatArray:
-    """Rotation matrices (..., 3, 3) from quaternions (..., 4) in glTF order x, y, z, w."""
-    q = np.asarray(q, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    m = np.empty(q.shape[:-1] + (3, 3))
-    m[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    m[..., 0, 1] = 2 * (x * y - z * w)
-    m[..., 0, 2] = 2 * (x * z + y * w)
-    m[..., 1, 0] = 2 * (x * y + z * w)
-    m[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    m[..., 1, 2] = 2 * (y * z - x * w)
-    m[..., 2, 0] = 2 * (x * z - y * w)
-    m[..., 2, 1] = 2 * (y * z + x * w)
-    m[..., 2, 2] = 1 - 2 * (x * x + y * y)
-    return m
-
-
-def axis_angle_matrix(axis: FloatArray, angle: FloatArray) -> FloatArray:
-    """Rotation matrices (..., 3, 3) about the unit ``axis`` (3,) by ``angle`` (...,) radians."""
-    a = np.asarray(axis, dtype=np.float64)
-    a = a / np.linalg.norm(a)
-    ang = np.asarray(angle, dtype=np.float64)
-    c, s = np.cos(ang), np.sin(ang)
-    t = 1.0 - c
-    x, y, z = a
-    m = np.empty(ang.shape + (3, 3))
-    m[..., 0, 0] = t * x * x + c
-    m[..., 0, 1] = t * x * y - s * z
-    m[..., 0, 2] = t * x * z + s * y
-    m[..., 1, 0] = t * x * y + s * z
-    m[..., 1, 1] = t * y * y + c
-    m[..., 1, 2] = t * y * z - s * x
-    m[..., 2, 0] = t * x * z - s * y
-    m[..., 2, 1] = t * y * z + s * x
-    m[..., 2, 2] = t * z * z + c
-    return m
 
 
 def trs_matrix(t: FloatArray, r: FloatArray, s: FloatArray) -> FloatArray:

@@ -52,6 +52,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from puppetry.human import INDEX, NUM_JOINTS
+from puppetry.rotations import rot_x, rot_y, rot_z
 
 FloatArray = NDArray[np.float64]
 
@@ -61,39 +62,6 @@ FLOOR_Y = -1.0
 DEFAULT_DISTANCE_M = 2.5
 
 SIDES: tuple[str, str] = ("left", "right")
-
-
-# -- rotations, vectorized -----------------------------------------------------------------------
-
-
-def rot_x(a: FloatArray) -> FloatArray:
-    """Rotation matrices (T, 3, 3) about +x by angles ``a`` (T,)."""
-    c, s = np.cos(a), np.sin(a)
-    m = np.zeros(np.shape(a) + (3, 3))
-    m[..., 0, 0] = 1.0
-    m[..., 1, 1], m[..., 1, 2] = c, -s
-    m[..., 2, 1], m[..., 2, 2] = s, c
-    return m
-
-
-def rot_y(a: FloatArray) -> FloatArray:
-    """Rotation matrices (T, 3, 3) about +y by angles ``a`` (T,)."""
-    c, s = np.cos(a), np.sin(a)
-    m = np.zeros(np.shape(a) + (3, 3))
-    m[..., 1, 1] = 1.0
-    m[..., 0, 0], m[..., 0, 2] = c, s
-    m[..., 2, 0], m[..., 2, 2] = -s, c
-    return m
-
-
-def rot_z(a: FloatArray) -> FloatArray:
-    """Rotation matrices (T, 3, 3) about +z by angles ``a`` (T,)."""
-    c, s = np.cos(a), np.sin(a)
-    m = np.zeros(np.shape(a) + (3, 3))
-    m[..., 2, 2] = 1.0
-    m[..., 0, 0], m[..., 0, 1] = c, -s
-    m[..., 1, 0], m[..., 1, 1] = s, c
-    return m
 
 
 def _apply(r: FloatArray, v: FloatArray) -> FloatArray:
