@@ -70,34 +70,37 @@ def _require_browser() -> Any:
 class Stage:
     """The stage service process plus a publisher on its bus."""
 
-    def __init__(self, run_dir: Path) -> None:
+    def __init__(self, run_dir: Path, name: str = "stage", creature: str = CREATURE, url_file: bool = True) -> None:
         self.run_dir = run_dir
+        self.name = name
+        self.creature_name = creature
+        self.use_url_file = url_file  # False: the stage writes its run directory's files itself
         self.proc: subprocess.Popen[bytes] | None = None
         self.url = ""
         self.port = 0
-        self.bus = Bus("pub", run_dir, [])
-        self.creature = load_creature(CREATURE)
+        self.bus = Bus("pub" if name == "stage" else f"pub-{name}", run_dir, [])
+        self.creature = load_creature(creature)
         self.dof_set = dof_set_id(self.creature.name, self.creature.dof_names)
         self.seq = 0
         self.skel_seq = 0
 
     def start(self, port: int = 0) -> None:
-        url_file = self.run_dir / "stage.url"
+        config: dict[str, Any] = {"creature": self.creature_name, "port": port, "stall_timeout_s": 2.0}
+        if self.use_url_file:
+            url_file = self.run_dir / "stage.url"
+            config["url_file"] = str(url_file)
+        else:
+            url_file = self.run_dir / f"stage-{self.name}.url"
         url_file.unlink(missing_ok=True)
-        spec = NodeSpec(
-            name="stage",
-            type="stage",
-            run_dir=str(self.run_dir),
-            config={"creature": CREATURE, "port": port, "stall_timeout_s": 2.0, "url_file": str(url_file)},
-        )
-        path = self.run_dir / "stage.spec.json"
+        spec = NodeSpec(name=self.name, type="stage", run_dir=str(self.run_dir), config=config)
+        path = self.run_dir / f"{self.name}.spec.json"
         path.write_bytes(msgspec.json.encode(spec))
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "services.node", str(path)],
             stdout=subprocess.DEVNULL,
-            stderr=open(self.run_dir / "stage.log", "ab"),  # noqa: SIM115 - the child owns it
+            stderr=open(self.run_dir / f"{self.name}.log", "ab"),  # noqa: SIM115 - the child owns it
         )
-        wait_for(url_file.exists, timeout_s=20, what="stage.url written")
+        wait_for(url_file.exists, timeout_s=20, what=f"{url_file.name} written")
         self.url = url_file.read_text().strip()
         self.port = int(self.url.rsplit(":", 1)[1].strip("/"))
         missing = self.bus.wait_for_subscribers({"creature.pose": 1, "capture.skeleton": 1}, 10.0)
@@ -476,5 +479,73 @@ def test_page_reconnects_after_the_stage_restarts(browser: Any, stage: Stage) ->
         assert time.monotonic() - t0 < 10, "no poses applied after the restart"
         stage.pose(rest)
         time.sleep(0.03)
+    assert not page.errors  # type: ignore[attr-defined]
+    page.close()
+
+
+# -- several creatures: one stage service each, a selector on the page --------------------------
+
+
+@pytest.fixture(scope="module")
+def two_stages() -> Iterator[tuple[Stage, Stage]]:
+    """Two stage services of one stack (one run directory), each with its own creature."""
+    with short_run_dir() as d:
+        a = Stage(d, name="left", creature="mammoth", url_file=False)
+        b = Stage(d, name="right", creature="spider", url_file=False)
+        try:
+            a.start()
+            b.start()
+            yield a, b
+        finally:
+            for s in (b, a):
+                s.stop()
+                s.bus.close()
+
+
+def test_each_stage_lists_the_stacks_stages(two_stages: tuple[Stage, Stage]) -> None:
+    a, b = two_stages
+    d = a.run_dir
+    # Per service files, 0600; stage.url stays with the first stage to start.
+    for s in (a, b):
+        assert (d / f"stage-{s.name}.url").read_text().strip() == s.url
+        assert json.loads((d / f"stage-{s.name}.json").read_text())["url"] == s.url
+        for suffix in ("url", "json"):
+            assert (d / f"stage-{s.name}.{suffix}").stat().st_mode & 0o777 == 0o600
+    assert (d / "stage.url").read_text().strip() == a.url
+    for me in (a, b):
+        got = me.api("/api/stages")
+        assert [(e["name"], e["creature"], e["url"]) for e in got] == [
+            ("left", "mammoth", a.url), ("right", "spider", b.url)
+        ], got
+        assert [e["current"] for e in got] == [me is a, me is b]
+
+
+def test_one_stage_shows_no_creature_selector(browser: Any, stage: Stage) -> None:
+    page = open_page(browser, stage)
+    page.wait_for_function("stageStats.stages.length === 1", timeout=10000)
+    assert not page.is_visible("#hud-stages")
+    page.close()
+
+
+def test_the_page_switches_to_the_other_creatures_stage(browser: Any, two_stages: tuple[Stage, Stage]) -> None:
+    a, b = two_stages
+    page = open_page(browser, a, "?transparent=1&legend=0")
+    page.wait_for_function("stageStats.stages.length === 2", timeout=10000)
+    assert page.is_visible("#hud-stages")
+    options = page.eval_on_selector_all("#hud-stage-select option", "os => os.map(o => [o.value, o.textContent, o.selected])")
+    assert options == [["left", "mammoth (left)", True], ["right", "spider (right)", False]], options
+    # Key c: the next stage, with the page's options.
+    page.keyboard.press("c")
+    page.wait_for_url(f"{b.url}?transparent=1&legend=0", timeout=10000)
+    page.wait_for_function("window.stageStats && stageStats.ready && stageStats.connected", timeout=20000)
+    assert page.evaluate("stageStats.creature") == "spider"
+    assert page.evaluate("stageStats.grid") is False  # ?transparent=1 came along
+    assert not page.is_visible("#hud-legend")
+    # The selector: back to the first.
+    page.wait_for_function("stageStats.stages.length === 2", timeout=10000)
+    page.select_option("#hud-stage-select", "left")
+    page.wait_for_url(f"{a.url}?transparent=1&legend=0", timeout=10000)
+    page.wait_for_function("window.stageStats && stageStats.ready", timeout=20000)
+    assert page.evaluate("stageStats.creature") == "mammoth"
     assert not page.errors  # type: ignore[attr-defined]
     page.close()

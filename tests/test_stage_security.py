@@ -192,3 +192,34 @@ def test_stage_config_takes_the_access_keys() -> None:
 
     c = msgspec.convert({"creature": "mammoth", "allowed_origins": ["http://a:1"], "allow_remote": True, "token": "t"}, StageConfig)
     assert c.allow_remote and c.allowed_origins == ["http://a:1"]
+
+
+def test_stage_list_follows_the_access_rules() -> None:
+    """``GET /api/stages``: same-origin and token checks as every endpoint; a stage without a
+    token lists the others' URLs without theirs; a peer on every interface under the request's host."""
+    peers = [
+        {"name": "a", "creature": "mammoth", "url": "http://127.0.0.1:1/", "host": "127.0.0.1"},
+        {"name": "b", "creature": "spider", "url": "http://192.0.2.7:2/?token=secret", "host": "192.0.2.7"},
+        {"name": "c", "creature": "fox", "url": "http://127.0.0.1:3/?token=other", "host": "0.0.0.0"},
+    ]
+    open_stage = StageServer(_assets(), port=0, name="a", peers=lambda: peers)
+    guarded = StageServer(_assets(), port=0, name="a", peers=lambda: peers, token="mine")
+    for s in (open_stage, guarded):
+        s.start()
+    try:
+        code, body = http(_base(open_stage) + "api/stages")
+        assert code == 200
+        got = json.loads(body)
+        assert [(e["name"], e["current"]) for e in got] == [("a", True), ("b", False), ("c", False)]
+        assert got[0]["url"] == open_stage.url  # this stage: its own URL
+        assert got[1]["url"] == "http://192.0.2.7:2/" and got[2]["url"] == "http://127.0.0.1:3/"
+        port = open_stage.url.rsplit(":", 1)[1].strip("/")
+        assert http(_base(open_stage) + "api/stages", headers={"Origin": "http://evil.example"})[0] == 403
+        got = json.loads(http(_base(open_stage) + "api/stages", headers={"Host": f"localhost:{port}"})[1])
+        assert got[2]["url"] == "http://localhost:3/"
+        assert http(_base(guarded) + "api/stages")[0] == 403  # no token
+        got = json.loads(http(guarded.url.replace("/?", "/api/stages?"))[1])
+        assert got[1]["url"] == "http://192.0.2.7:2/?token=secret" and got[2]["url"] == "http://127.0.0.1:3/?token=other"
+    finally:
+        for s in (open_stage, guarded):
+            s.stop()

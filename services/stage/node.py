@@ -38,14 +38,21 @@ shown beside it.
 A pose whose ``dof_set`` differs from the stage's (another rig) is dropped and counted.
 
 One creature per stage service: a stack that drives several creatures (one pipeline per
-``namespace``) runs one stage service per creature, each on its own ``port``; the page shows the
-creature of the stage it was loaded from, so switching creatures is opening the other URL.
+``namespace``) runs one stage service per creature, each on its own ``port``
+(``launch/two-creatures.toml``). The stages of a stack find each other in the run directory:
+each writes ``stage-<name>.url`` (its URL) and ``stage-<name>.json`` (name, creature, DOF set,
+URL, pid; both mode 0600, removed at close) beside ``stage.url``, which the first stage to start
+keeps (one stage: as before). ``GET /api/stages`` lists the stages whose process is alive
+(:func:`list_stages`), and the page shows a creature selector (key ``c`` cycles) when there is
+more than one; choosing opens the other stage's URL with the page's query options.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
+import re
 import sys
 import tempfile
 import time
@@ -67,8 +74,55 @@ log = logging.getLogger("services.stage")
 WEB_DIR = Path(__file__).resolve().parent / "web"
 #: The topics relayed (base names; the namespace is prefixed).
 RELAYED = ("creature.pose", "capture.skeleton", "classify.state")
-#: File in the run directory holding the URL actually served.
+#: File in the run directory holding the URL actually served (by the first stage to start).
 URL_FILE = "stage.url"
+#: Per-service files in the run directory: ``stage-<name>.url`` and ``stage-<name>.json``.
+STAGE_PREFIX = "stage-"
+
+
+def _safe_name(name: str) -> str:
+    """A service name as a file-name part (launch names are plain; anything else is replaced)."""
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", name) or "_"
+
+
+def _alive(pid: int) -> bool:
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _write_private(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` atomically with mode 0600 (the URL may hold the access token)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
+
+
+def list_stages(run_dir: Path) -> list[dict[str, Any]]:
+    """The stage services of the stack in ``run_dir`` that are up, by name.
+
+    Read from their ``stage-<name>.json`` records; a record whose process is gone (a stage
+    that was killed) is left out. Each entry: ``name``, ``creature``, ``dof_set``, ``url`` (with
+    the access token when the stage has one), ``host`` (its bind address), ``pid``.
+    """
+    out = []
+    for path in sorted(Path(run_dir).glob(f"{STAGE_PREFIX}*.json")):
+        try:
+            rec = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+        if not isinstance(rec, dict) or not isinstance(rec.get("url"), str) or not _alive(int(rec.get("pid", 0))):
+            continue
+        out.append({k: rec.get(k, "") for k in ("name", "creature", "dof_set", "url", "host", "pid")})
+    return sorted(out, key=lambda r: str(r["name"]))
 
 
 class StageConfig(msgspec.Struct, forbid_unknown_fields=True):
@@ -77,7 +131,8 @@ class StageConfig(msgspec.Struct, forbid_unknown_fields=True):
     ``creature`` is a built-in creature name or a ``.glb`` path (with ``sidecar``, default the
     same stem ``.toml``); ``profile`` gives the pose DOF order and ``dof_set`` and names the
     creature when ``creature`` is empty. One of the two is needed. ``port`` 0 picks a free port;
-    the URL is written to ``<run_dir>/stage.url`` (or ``url_file``, mode 0600) and logged either way.
+    the URL is written to ``<run_dir>/stage-<name>.url`` and, by the first stage of the stack to
+    start, ``<run_dir>/stage.url`` (or ``url_file``; mode 0600), and logged either way.
 
     Access (docs/security.md): pages from other origins are refused (``allowed_origins`` adds
     some), POSTs must be JSON, a loopback stage answers only to loopback host names. A ``host``
@@ -239,27 +294,76 @@ class StageNode(Node):
     def declare(cls, config: StageConfig) -> Declaration:
         return Declaration(inputs={t: "latest" for t in (with_namespace(config.namespace, b) for b in RELAYED)})
 
-    def _url_path(self) -> Path | None:
-        if self.config.url_file:
-            return Path(self.config.url_file)
+    def _run_dir(self) -> Path | None:
         # The run directory: given to nodes by build_node when it sets `run_dir`; otherwise the
         # supervisor's default location for this stack's name.
         run_dir = getattr(self, "run_dir", "") or ""
         if run_dir:
-            return Path(run_dir) / URL_FILE
+            return Path(run_dir)
         if self.run_name:
             from services.runtime.paths import run_dir as default_run_dir
 
             d = default_run_dir(self.run_name)
             if d.is_dir():
-                return d / URL_FILE
+                return d
         return None
+
+    def _url_path(self) -> Path | None:
+        if self.config.url_file:
+            return Path(self.config.url_file)
+        d = self._run_dir()
+        return d / URL_FILE if d is not None else None
+
+    def _own_files(self) -> tuple[Path, Path] | None:
+        d = self._run_dir()
+        if d is None:
+            return None
+        stem = STAGE_PREFIX + _safe_name(self.name)
+        return d / f"{stem}.url", d / f"{stem}.json"
+
+    def _write_url_files(self, creature: str) -> None:
+        own = self._own_files()
+        if own is not None:
+            record = {
+                "name": self.name, "creature": creature, "dof_set": self.dof_set, "url": self.url,
+                "host": self.config.host, "pid": os.getpid(),
+            }
+            _write_private(own[0], self.url + "\n")
+            _write_private(own[1], json.dumps(record) + "\n")
+        path = self._url_path()
+        if path is None:
+            return
+        if self.config.url_file:
+            _write_private(path, self.url + "\n")
+            return
+        # stage.url belongs to the first stage of the stack to start: create it only if it is
+        # missing (os.link fails on an existing name: two stages starting together cannot both
+        # win), or take it over from a stage that is no longer up.
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as fh:
+            fh.write(self.url + "\n")
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            try:
+                current = path.read_text().strip()
+            except OSError:
+                current = ""
+            others = {r["url"] for r in list_stages(path.parent) if r["name"] != self.name}
+            if current not in others:
+                os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
 
     def start(self, now_ns: int) -> Outputs:
         t0 = time.monotonic()
         assets, self.dof_set, self.num_values = build_assets(self.config)
+        run_dir = self._run_dir()
         self.server = StageServer(
             assets,
+            name=self.name,
+            peers=(lambda: list_stages(run_dir)) if run_dir is not None else None,
             host=self.config.host,
             port=self.config.port,
             stall_timeout_s=self.config.stall_timeout_s,
@@ -269,14 +373,7 @@ class StageNode(Node):
             token=self.config.token,
         )
         self.url = self.server.start()
-        path = self._url_path()
-        if path is not None:
-            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-            # 0600: the URL may hold the access token.
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-            with os.fdopen(fd, "w") as fh:
-                fh.write(self.url + "\n")
-            os.replace(tmp, path)
+        self._write_url_files(str(assets.hello["creature"]))
         log.info(
             "stage for %s (%d DOFs, %s) at %s (ready in %.2f s)",
             assets.hello["creature"], self.num_values, self.dof_set, self.url, time.monotonic() - t0,
@@ -308,11 +405,15 @@ class StageNode(Node):
     def close(self, now_ns: int) -> Outputs:
         if self.server is not None:
             self.server.stop()
-        path = self._url_path()
-        if path is not None and path.exists():
+        own = self._own_files()
+        for path in (self._url_path(), *(own or ())):
+            if path is None or not path.exists() or not self.url:
+                continue
             try:
-                if path.read_text().strip() == self.url:
+                text = path.read_text()
+                # The record by pid, the URL files by content: a file another process wrote stays.
+                if (json.loads(text).get("pid") == os.getpid()) if path.suffix == ".json" else text.strip() == self.url:
                     path.unlink()
-            except OSError:
+            except (OSError, ValueError, AttributeError):
                 pass
         return None

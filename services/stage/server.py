@@ -30,6 +30,7 @@ import secrets
 import socket
 import threading
 import time
+import urllib.parse
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -172,6 +173,8 @@ class StageServer:
         allowed_origins: tuple[str, ...] | list[str] = (),
         allow_remote: bool = False,
         token: str = "",
+        name: str = "",
+        peers: Callable[[], list[dict[str, Any]]] | None = None,
     ) -> None:
         if not is_loopback(host) and not allow_remote:
             raise ValueError(
@@ -181,6 +184,10 @@ class StageServer:
             )
         self.assets = assets
         self.host = host
+        #: This stage's service name, and the stage services of its stack (``GET /api/stages``:
+        #: records with ``name``, ``creature``, ``url``, ``host``; see services.stage.node.list_stages).
+        self.name = name
+        self._peers = peers
         self.allowed_origins = frozenset(o.rstrip("/").lower() for o in allowed_origins)
         #: Access token every request must carry (``?token=``, the cookie or an
         #: ``Authorization: token ...`` header); empty on a loopback-only stage without one.
@@ -288,6 +295,7 @@ class StageServer:
         app.router.add_get("/clips/{name}.json", self._clip)
         app.router.add_get("/api/stats", self._stats)
         app.router.add_get("/api/events", self._events_get)
+        app.router.add_get("/api/stages", self._stages)
         app.router.add_post("/api/control", self._control_post)
         app.router.add_static("/app/", self.assets.web_dir, show_index=False)
         if self.assets.three_dir is not None:
@@ -584,6 +592,28 @@ class StageServer:
             raise web.HTTPBadRequest(text=f"since must be an integer event seq, not {request.query['since']!r}") from None
         return web.json_response([e for e in self._events if e["seq"] > since])
 
+    def stages(self, request_host: str = "") -> list[dict[str, Any]]:
+        """The stage services of this stack, this one included (``current``), by name.
+
+        A peer's URL carries its access token only when this stage checks one too: a stage
+        without a token would hand the other stages' tokens to anyone who can reach it. A peer
+        bound to every interface is shown under the host name this request came by.
+        """
+        records = [dict(r) for r in (self._peers() if self._peers is not None else [])]
+        if not any(r.get("name") == self.name for r in records):
+            records.append({"name": self.name, "creature": self.assets.hello.get("creature", ""), "host": self.host})
+        out = []
+        for r in sorted(records, key=lambda r: str(r.get("name", ""))):
+            current = r.get("name") == self.name
+            url = self.url if current else _peer_url(
+                str(r.get("url", "")), str(r.get("host", "")), request_host, keep_token=bool(self.token)
+            )
+            out.append({"name": r.get("name", ""), "creature": r.get("creature", ""), "url": url, "current": current})
+        return out
+
+    async def _stages(self, request: web.Request) -> web.StreamResponse:
+        return web.json_response(self.stages(request.headers.get("Host", "")))
+
     async def _control_post(self, request: web.Request) -> web.StreamResponse:
         try:
             body = await request.json()
@@ -600,3 +630,16 @@ def _shown_host(host: str) -> str:
     if host in ("0.0.0.0", "", "::"):
         return "127.0.0.1"
     return f"[{host}]" if ":" in host else host
+
+
+def _peer_url(url: str, bind_host: str, request_host: str, keep_token: bool) -> str:
+    """Another stage's URL as this stage lists it (see :meth:`StageServer.stages`)."""
+    parts = urllib.parse.urlsplit(url)
+    query = urllib.parse.parse_qsl(parts.query, keep_blank_values=True)
+    if not keep_token:
+        query = [(k, v) for k, v in query if k != "token"]
+    netloc = parts.netloc
+    if bind_host in ("0.0.0.0", "", "::") and request_host and parts.port is not None:
+        name = request_host.rsplit(":", 1)[0] if not request_host.endswith("]") else request_host
+        netloc = f"{name}:{parts.port}"
+    return urllib.parse.urlunsplit((parts.scheme, netloc, parts.path, urllib.parse.urlencode(query), ""))

@@ -10,15 +10,19 @@
 //   ?aa=0           no antialiasing (faster in software rendering)
 //   ?ws=URL         another relay (default: this server's /ws)
 //   ?log=N          keep the last N applied poses' timings in stageStats.poseLog (default 5000)
-// Keys: h HUD, f fullscreen, s skeleton. Mouse: orbit camera (OrbitControls).
+// Keys: h HUD, f fullscreen, s skeleton, c next creature (several stages). Mouse: orbit camera
+// (OrbitControls).
 //
 // The performer's skeleton stands beside the creature (on its +x side, clear of its bounding
 // box), scaled to about 0.85 of the creature's height (a 1.75 m person; never below life size),
 // feet on the floor; stage.skeletonInfo() reports its placement.
 //
 // One creature per stage service: a stack with several creatures runs one stage service per
-// creature (each with its own namespace and port; docs in services/stage/node.py), so a page
-// switches creatures by opening the other stage's URL.
+// creature (each with its own namespace and port; docs in services/stage/node.py). The page asks
+// its stage for the stack's stages (GET /api/stages, again every few seconds) and, when there is
+// more than one, shows a creature selector in the HUD (key c: the next one); choosing opens the
+// other stage's URL (its access token included) with this page's query options (?transparent=1,
+// ?hud=0, ...; not ?ws, ?clock or ?token, which belong to this stage).
 //
 // Clocks: every time in stageStats.poseLog is in the stage service's CLOCK_MONOTONIC
 // milliseconds: performance.now() + clockOffsetMs, the offset estimated by ping/pong with the
@@ -77,6 +81,7 @@ const stats = {
   fps: 0, frames: 0,
   latencyMs: null, stageLatencyMs: null, clockOffsetMs: null, rttMs: null,
   clip: null, live: true, grid: false, calibrating: null, calibratedAs: null,
+  stages: [],  // the stack's stage services (GET /api/stages): {name, creature, url, current}
   poseLog: [],  // {seq, src, rx, relay, arrive, apply, drawn}: stage-clock ms
 };
 window.stageStats = stats;
@@ -140,6 +145,57 @@ window.addEventListener('keydown', (e) => {
     if (document.fullscreenElement) document.exitFullscreen();
     else document.documentElement.requestFullscreen().catch(() => {});
   } else if (e.key === 's') skelGroup.visible = !skelGroup.visible;
+  else if (e.key === 'c' && stats.stages.length > 1) {
+    const i = stats.stages.findIndex((st) => st.current);
+    switchStage(stats.stages[(i + 1) % stats.stages.length].name);
+  }
+});
+
+// -- the stack's other stages (one creature each) -------------------------------------------------
+
+// Options that belong to this stage's page, not to the one switched to.
+const OWN_PARAMS = new Set(['token', 'ws', 'clock']);
+
+function stageUrl(st) {
+  const u = new URL(st.url, location.href);
+  for (const [k, v] of params) if (!OWN_PARAMS.has(k) && !u.searchParams.has(k)) u.searchParams.set(k, v);
+  return u.toString();
+}
+
+function switchStage(name) {
+  const st = stats.stages.find((s) => s.name === name);
+  if (!st || st.current) return false;
+  location.assign(stageUrl(st));
+  return true;
+}
+
+function showStages(list, force = false) {
+  const box = $('hud-stages');
+  const sel = $('hud-stage-select');
+  if (!force && JSON.stringify(list) === JSON.stringify(stats.stages)) return;
+  stats.stages = list;
+  box.hidden = list.length < 2;
+  sel.innerHTML = '';
+  for (const st of list) {
+    const o = document.createElement('option');
+    o.value = st.name;
+    o.textContent = st.creature && st.creature !== st.name ? `${st.creature} (${st.name})` : st.name;
+    o.selected = !!st.current;
+    sel.appendChild(o);
+  }
+}
+
+async function refreshStages() {
+  try {
+    const r = await fetch('/api/stages', { cache: 'no-store' });
+    if (r.ok) {
+      const list = await r.json();
+      if (Array.isArray(list)) showStages(list);
+    }
+  } catch (e) { /* the stage is restarting: the next poll tells */ }
+}
+$('hud-stage-select').addEventListener('change', (e) => {
+  if (!switchStage(e.target.value)) showStages(stats.stages, true);
 });
 
 let queueBars = [];
@@ -608,6 +664,8 @@ async function init() {
   $('hud-creature').textContent = desc.creature;
   frameCamera();
   applyCreatureValues(restValues);
+  refreshStages();
+  setInterval(refreshStages, 3000);  // a stage that starts later (or stops) shows up
   connect();
   requestAnimationFrame(frame);
   stats.ready = true;
@@ -629,6 +687,8 @@ window.stage = {
   prompt,                    // (text | null)
   setLive,                   // (on): apply live poses or not (the skeleton stays live)
   setHud,
+  switchStage,               // (name): open that stage of the stack (false: unknown or this one)
+  refreshStages,             // ask GET /api/stages again now (-> stageStats.stages)
   description: () => desc,
   skeletonInfo,              // the skeleton's scale, anchor and world bounds beside the creature
   serverNow,                 // stage-clock ms, or null before the first pong
