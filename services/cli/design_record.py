@@ -82,10 +82,8 @@ from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
-import zmq
 
 from protocol import frames as f
-from protocol.codec import FrameDecoder
 from protocol.topics import with_namespace
 from puppetry.design.session import (
     REPETITIONS,
@@ -164,7 +162,7 @@ class Session:
     def __init__(self, args: argparse.Namespace, creature: Creature, run_dir: Path,
                  out: IO[str] = sys.stdout) -> None:
         from services.cli.stack import tool_name
-        from services.runtime.bus import Bus
+        from services.runtime.submaster import SubMaster
 
         self.args = args
         self.creature = creature
@@ -173,15 +171,16 @@ class Session:
         self.dof_set = dof_set_id(creature)
         self.skel_topic = with_namespace(args.namespace, "capture.skeleton")
         self.pose_topic = with_namespace(args.namespace, "creature.pose")
-        self.bus = Bus(tool_name("design-record"), run_dir, [self.skel_topic], recv_hwm=10_000)
-        self.dec = FrameDecoder()
+        # Peers are read again every 0.5 s: a capture started or restarted.
+        self.sm = SubMaster(tool_name("design-record"), run_dir, [self.skel_topic], publish=True,
+                            recv_hwm=10_000, refresh_s=0.5)
+        self.bus = self.sm.bus  # poses and log lines go out on it
         self.pose_seq = 0
         self.skel_seq = 0
         self.log_seq = 0
-        self._last_refresh = 0.0
 
     def close(self) -> None:
-        self.bus.close()
+        self.sm.close()
 
     def say(self, msg: str) -> None:
         print(msg, file=self.out, flush=True)
@@ -196,30 +195,18 @@ class Session:
 
     def _receive(self, until_ns: int, sink: list[tuple[int, f.Skeleton]] | None) -> None:
         """Receive skeleton frames until ``until_ns`` (monotonic), appending (time, frame)."""
-        while True:
-            now = time.monotonic_ns()
-            if time.monotonic() - self._last_refresh > 0.5:
-                self.bus.refresh_peers()  # a capture started or restarted
-                self._last_refresh = time.monotonic()
-            wait_ms = (until_ns - now) / 1e6
-            if wait_ms <= 0:
-                return
-            if not self.bus.sub.poll(max(1, math.ceil(wait_ms)), zmq.POLLIN):
+        for got in self.sm.collect(until_ns):
+            fr, rx = got.frame, got.rx_ns
+            if not isinstance(fr, f.Skeleton):
                 continue
-            rx = time.monotonic_ns()
-            for topic, payload in self.bus.recv_all():
-                fr = self.dec.decode(topic, payload)
-                if not isinstance(fr, f.Skeleton):
-                    continue
-                if self.args.performer_id >= 0 and fr.performer != self.args.performer_id:
-                    continue
-                if sink is not None:
-                    ts = fr.src_t_ns if 0 <= rx - fr.src_t_ns <= SRC_TRUST_NS else rx
-                    sink.append((ts, fr))
+            if self.args.performer_id >= 0 and fr.performer != self.args.performer_id:
+                continue
+            if sink is not None:
+                ts = fr.src_t_ns if 0 <= rx - fr.src_t_ns <= SRC_TRUST_NS else rx
+                sink.append((ts, fr))
 
     def _drain(self) -> None:
-        while self.bus.recv_all():
-            pass
+        self.sm.drain()
 
     def wait_ready(self) -> None:
         """Wait for the stage's subscription and the first skeleton frame (bounded)."""

@@ -13,39 +13,30 @@ import sys
 import time
 
 import numpy as np
-import zmq
 
 from protocol import frames as f
-from protocol.codec import FrameDecoder
 from protocol.recording import RecordingError, RecordingReader
 from protocol.topics import with_namespace
 from puppetry.performer import PerformerError, performer_path, rest_pose_from_frames, save_performer
 from services.cli.stack import NoStack, find_stack, tool_name
-from services.runtime.bus import Bus
+from services.runtime.submaster import SubMaster
 
 
 def _live_frames(args: argparse.Namespace) -> list[f.Skeleton]:
     topic = with_namespace(args.namespace, "capture.skeleton")
-    bus = Bus(tool_name("rest"), find_stack(args.run), [topic], publish=False, recv_hwm=10_000)
-    dec = FrameDecoder()
     frames: list[f.Skeleton] = []
-    try:
+    with SubMaster(tool_name("rest"), find_stack(args.run), [topic], recv_hwm=10_000) as sm:
         wait_end = time.monotonic() + args.timeout
         start: float | None = None
         while time.monotonic() < wait_end:
             if start is not None and time.monotonic() - start >= args.seconds:
                 break
-            if bus.sub.poll(50, zmq.POLLIN):
-                for t, payload in bus.recv_all():
-                    frame = dec.decode(t, payload)
-                    if isinstance(frame, f.Skeleton) and (args.performer_id < 0 or frame.performer == args.performer_id):
-                        frames.append(frame)
-                        if start is None:
-                            start = time.monotonic()
-            else:
-                bus.refresh_peers()
-    finally:
-        bus.close()
+            for rx in sm.update(0.05):
+                frame = rx.frame
+                if isinstance(frame, f.Skeleton) and (args.performer_id < 0 or frame.performer == args.performer_id):
+                    frames.append(frame)
+                    if start is None:
+                        start = time.monotonic()
     if not frames:
         raise PerformerError(f"no skeleton frames on {topic} within {args.timeout:g} s: is a capture running?")
     return frames

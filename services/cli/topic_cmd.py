@@ -8,45 +8,27 @@ import json
 import statistics
 import sys
 import time
-from collections import defaultdict
 
 import msgspec
-import zmq
 
 from protocol import frames as f
-from protocol.codec import FrameDecoder
 from protocol.topics import TOPICS, UnknownTopic, spec
 from services.cli.stack import NoStack, find_stack, tool_name
-from services.runtime.bus import Bus, read_peers
+from services.runtime.bus import read_peers
 from services.runtime.paths import pid_alive
+from services.runtime.submaster import SubMaster
 
 
-def _bus(run: str | None, topics: list[str]) -> Bus:
-    return Bus(tool_name("topic"), find_stack(run), topics, publish=False, recv_hwm=100_000)
-
-
-def _wait(bus: Bus, seconds: float) -> list[tuple[str, bytes]]:
-    """Collect messages for ``seconds`` (refreshing peers)."""
-    out: list[tuple[str, bytes]] = []
-    end = time.monotonic() + seconds
-    while (left := end - time.monotonic()) > 0:
-        if bus.sub.poll(min(100, int(left * 1000) + 1), zmq.POLLIN):
-            out.extend(bus.recv_all())
-        bus.refresh_peers()
-    return out
+def _sub(run: str | None, topics: list[str], window: int = 300) -> SubMaster:
+    return SubMaster(tool_name("topic"), find_stack(run), topics, recv_hwm=100_000, window=window)
 
 
 def cmd_list(args: argparse.Namespace) -> int:
     run = find_stack(args.run)
     topics = [t.name for t in TOPICS.values()]
-    bus = Bus(tool_name("topic"), run, topics, publish=False, recv_hwm=100_000)
-    try:
-        msgs = _wait(bus, args.seconds)
-    finally:
-        bus.close()
-    counts: dict[str, int] = defaultdict(int)
-    for t, _ in msgs:
-        counts[t] += 1
+    with SubMaster(tool_name("topic"), run, topics, recv_hwm=100_000) as sm:
+        sm.collect(time.monotonic_ns() + round(args.seconds * 1e9))
+        counts = dict(sm.count)
     peers = [p.name for p in read_peers(run) if pid_alive(p.pid)]
     print(f"stack {run.name}: {len(peers)} publishers ({', '.join(peers)})")
     print(f"{'topic':<20} {'type':<18} {'nominal Hz':>10} {'measured Hz':>12}  recorded")
@@ -81,18 +63,12 @@ def format_frame(frame: object, full: bool = False) -> list[str]:
 
 def cmd_echo(args: argparse.Namespace) -> int:
     spec(args.topic)  # raises UnknownTopic with the list of topics
-    bus = _bus(args.run, [args.topic])
-    dec = FrameDecoder()
+    sm = _sub(args.run, [args.topic])
     shown = 0
     try:
         while args.count <= 0 or shown < args.count:
-            if not bus.sub.poll(200, zmq.POLLIN):
-                bus.refresh_peers()
-                continue
-            for topic, payload in bus.recv_all():
-                frame = dec.decode(topic, payload)
-                if frame is None:
-                    continue
+            for rx in sm.update(0.2):
+                topic, frame = rx.topic, rx.frame
                 data = msgspec.to_builtins(frame)
                 if args.json:
                     print(json.dumps(data), flush=True)
@@ -107,26 +83,22 @@ def cmd_echo(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         pass
     finally:
-        bus.close()
+        sm.close()
     return 0
 
 
 def cmd_hz(args: argparse.Namespace) -> int:
     spec(args.topic)
-    bus = _bus(args.run, [args.topic])
-    stamps: list[int] = []
+    sm = _sub(args.run, [args.topic], window=args.window)
     reports = 0
     try:
         next_report = time.monotonic() + 1.0
         while args.reports <= 0 or reports < args.reports:
-            if bus.sub.poll(50, zmq.POLLIN):
-                now = time.monotonic_ns()
-                stamps.extend(now for _ in bus.recv_all())
-                stamps = stamps[-args.window :]
+            sm.update(0.05)
             if time.monotonic() >= next_report:
                 next_report += 1.0
-                bus.refresh_peers()
                 reports += 1
+                stamps = sm.arrivals(args.topic)
                 if len(stamps) < 2:
                     print(f"{args.topic}: no new messages", flush=True)
                     continue
@@ -141,7 +113,7 @@ def cmd_hz(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         pass
     finally:
-        bus.close()
+        sm.close()
     return 0
 
 
