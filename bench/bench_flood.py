@@ -192,7 +192,8 @@ def _counts(hbs: list[Any], t_from: int, t_to: int) -> dict[str, float]:
             "refused": float(b.refused - a.refused), "dropped": float(b.dropped - a.dropped)}
 
 
-def run(seconds: float, rate: float, settle_s: float) -> dict[str, Any]:
+def run(seconds: float, rate: float, settle_s: float, recorder_nice: int = 10,
+        servo_nice: int = 0) -> dict[str, Any]:
     sys.path.insert(0, str(REPO_DIR))
     from protocol import frames as f
     from tests.faultstack import Watcher, pipeline_launch
@@ -202,6 +203,16 @@ def run(seconds: float, rate: float, settle_s: float) -> dict[str, Any]:
     os.environ["PUPPET_RUN_BASE"] = str(base / "run")
     text = pipeline_launch(base / "rec", name="flood", heartbeat_s=HEARTBEAT_S,
                            heartbeat_timeout_s=HEARTBEAT_TIMEOUT_S, servos={"servo": {}})
+    if recorder_nice:
+        # As launch/demo.toml: the recorder can wait, the servo cannot.
+        text = text.replace('[services.recorder]\ntype = "recorder"\n',
+                            f'[services.recorder]\ntype = "recorder"\nnice = {recorder_nice}\n', 1)
+        assert f"nice = {recorder_nice}" in text, "the recorder's table was not found"
+    if servo_nice:
+        # A show machine that grants the servo a higher priority (root or CAP_SYS_NICE).
+        text = text.replace('[services.servo]\ntype = "servo"\n',
+                            f'[services.servo]\ntype = "servo"\nnice = {servo_nice}\n', 1)
+        assert f"nice = {servo_nice}" in text, "the servo's table was not found"
     stack = Stack(base, "flood", text)
     watch = Watcher(stack.run_dir, ["servo.command", "sys.heartbeat"], keep=["servo.command", "sys.heartbeat"])
     rogue: subprocess.Popen[bytes] | None = None
@@ -306,8 +317,12 @@ def main() -> int:
     ap.add_argument("--settle", type=float, default=5.0, help="seconds measured before and after the flood")
     ap.add_argument("--label", default="", help="a note stored with the figures (e.g. before/after)")
     ap.add_argument("--no-write", action="store_true", help="print only")
+    ap.add_argument("--recorder-nice", type=int, default=10,
+                    help="the recorder's launch-file nice (default 10, as launch/demo.toml; 0 = as the servo)")
+    ap.add_argument("--servo-nice", type=int, default=0,
+                    help="the servo's launch-file nice (negative needs root or CAP_SYS_NICE; default 0)")
     args = ap.parse_args()
-    res = run(args.seconds, args.rate, args.settle)
+    res = run(args.seconds, args.rate, args.settle, args.recorder_nice, args.servo_nice)
     print(json.dumps(res["rogue"]))
     print_table(res["figures"], f"garbage flood: {args.rate:g} msg/s for {args.seconds:g} s")
     if args.no_write:

@@ -828,3 +828,26 @@ def test_device_unavailable_exit_is_not_restarted(base: Path, stacks: list[Stack
     assert sensor["state"] == "failed" and sensor["spawns"] == 1
     assert "device or library unavailable" in sensor["reason"]
     s.assert_all_gone(timeout=2.0)
+
+
+def test_a_service_runs_as_nice_as_its_launch_file_says_after_restarts_too(base: Path, stacks: list[Stack]) -> None:
+    """``nice = 7`` makes that service's process 7 nicer than the supervisor (cold start and a
+    restart that adopts the warm standby alike); the others keep the supervisor's niceness."""
+    mine = os.getpriority(os.PRIO_PROCESS, 0)  # the supervisor inherits it
+    s = Stack(base, "nice", GOOD_SERVICE + "nice = 7\n[services.other]\ntype = \"test.ticker\"\n")
+    stacks.append(s)
+    tick = s.wait_state("tick", "running")
+    other = s.wait_state("other", "running")
+    assert os.getpriority(os.PRIO_PROCESS, tick["pid"]) == min(19, mine + 7)
+    assert os.getpriority(os.PRIO_PROCESS, other["pid"]) == mine
+    s.wait_standby()
+    os.kill(tick["pid"], signal.SIGKILL)
+    again = wait_for(lambda: (t := s.svc("tick")) and t["restarts"] == 1 and t["state"] == "running" and t,
+                     10.0, "tick restarted")
+    assert again["pid"] != tick["pid"]
+    assert os.getpriority(os.PRIO_PROCESS, again["pid"]) == min(19, mine + 7)
+
+
+def test_nice_out_of_range_is_a_config_error() -> None:
+    with pytest.raises(ConfigError, match="nice"):
+        _parse(GOOD_SERVICE + "nice = 25\n")

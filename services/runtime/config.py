@@ -64,6 +64,8 @@ class NodeSpec(msgspec.Struct, forbid_unknown_fields=True):
     launch_text: str = ""
     supervisor_pid: int = 0
     curve: CurveSpec | None = None  # None: plain ZeroMQ (loopback only)
+    #: Niceness increment the process applies to itself before it starts (launch ``nice``).
+    nice: int = 0
 
 
 _FIELD = re.compile(r"`\$(?:\.(\w+))?")

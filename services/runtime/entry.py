@@ -72,6 +72,22 @@ def build_node(spec: NodeSpec) -> Node:
     return node
 
 
+def apply_nice(name: str, increment: int) -> int:
+    """Make this process ``increment`` nicer than it started (launch file ``nice``; 0 keeps
+    the supervisor's), before the bus creates its I/O threads (threads inherit it); returns the
+    niceness in effect. A negative increment (a higher priority) needs root or CAP_SYS_NICE:
+    without it, a warning says so and the process keeps its niceness."""
+    if increment == 0:
+        return os.getpriority(os.PRIO_PROCESS, 0)
+    try:
+        return os.nice(increment)
+    except PermissionError:
+        now = os.getpriority(os.PRIO_PROCESS, 0)
+        log.warning("%s: cannot raise its priority by %d (needs root or CAP_SYS_NICE); running at "
+                    "nice %d", name, -increment, now)
+        return now
+
+
 def run_node(spec: NodeSpec) -> int:
     """Run a service process from its spec: logging, signals, loop, close."""
     bridge = setup_logging(spec.name, spec.log_level)
@@ -80,6 +96,7 @@ def run_node(spec: NodeSpec) -> int:
         if os.getppid() != spec.supervisor_pid:
             log.error("supervisor %d is gone before start; exiting", spec.supervisor_pid)
             return 1
+    apply_nice(spec.name, spec.nice)
     node = build_node(spec)
     runner = Runner(node, spec)
     runner.bridge = bridge

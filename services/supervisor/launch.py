@@ -135,6 +135,11 @@ class _ServiceTable(msgspec.Struct, forbid_unknown_fields=True):
     port: Annotated[int, Meta(ge=0, le=65535)] = 0
     connect: list[str] = []
     stall_timeout_s: _NonNegFloat = 5.0
+    #: How much nicer than the supervisor the process runs (``nice -n``: 1..19 lower its CPU
+    #: priority; a negative value raises it and needs root or CAP_SYS_NICE, else the service
+    #: warns and keeps the supervisor's). On a loaded 2-core machine the servo keeps its rate
+    #: when the services that can wait (recorder, stage) run nicer.
+    nice: Annotated[int, Meta(ge=-20, le=19)] = 0
     config: dict[str, Any] = {}
 
 
@@ -163,6 +168,8 @@ class ServiceDef:
     #: Alive but no output for this long while valid inputs arrive: *stalled* (0: never);
     #: shown, and handled as a failure (restarted unless ``restart = "never"``).
     stall_timeout_s: float = 5.0
+    #: Niceness increment the service process applies to itself at start (see the table).
+    nice: int = 0
 
 
 @dataclass(frozen=True)
@@ -468,6 +475,7 @@ def parse_launch(text: str, path: Path, overrides: Sequence[tuple[str, Any]] = (
             port=st.port,
             connect=tuple(st.connect),
             stall_timeout_s=st.stall_timeout_s,
+            nice=st.nice,
         )
     order = start_order(services)
     if not order:

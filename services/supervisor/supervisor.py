@@ -256,6 +256,7 @@ def build_spec(
         launch_text=launch.text,
         supervisor_pid=supervisor_pid,
         curve=launch.curve,
+        nice=svc.nice,
     )
 
 
