@@ -36,8 +36,8 @@ def test_every_built_in_creature_is_listed() -> None:
 def test_built_in_ids_are_unchanged(name: str) -> None:
     try:
         creature = load_creature(name)
-    except CreatureUnavailableError as exc:  # the Fox without its Fox.glb
-        pytest.skip(str(exc))
+    except CreatureUnavailableError as exc:  # the Fox without its Fox.glb (../shared/data/fox)
+        pytest.fail(f"shared test data missing: {exc}")
     names = list(creature.dof_names)
     assert dof_set_id(name, names) == BUILT_IN[name] == _old_rule(name, names)
     # The profile's property, on a stand-in (a fitted profile is not needed for the rule).
