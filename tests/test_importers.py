@@ -7,7 +7,6 @@ message when they are missing.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import math
 from pathlib import Path
@@ -26,6 +25,7 @@ from puppetry.importers import (
 from puppetry.importers.bvh import detect_scale, parse_bvh, read_bvh
 from puppetry.importers.skeleton_csv import KINECT_JOINTS
 from puppetry.performance import Performance
+from tests.helpers import import_cli
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"
@@ -789,13 +789,7 @@ def test_load_performance_argument_errors(tmp_path: Path) -> None:
 # -- CLI -----------------------------------------------------------------------------------------
 
 
-def cli(argv: list[str]) -> int:
-    from services.cli import import_cmd
-
-    parser = argparse.ArgumentParser(prog="puppet")
-    import_cmd.register(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(argv)
-    return int(args.func(args))
+cli = import_cli
 
 
 def test_cli_writes_a_readable_recording(

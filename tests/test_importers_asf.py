@@ -7,7 +7,6 @@ missing. Small synthetic skeletons check the rotation conventions exactly.
 
 from __future__ import annotations
 
-import argparse
 import math
 import re
 from pathlib import Path
@@ -28,6 +27,7 @@ from puppetry.importers.asf_amc import (
 )
 from puppetry.importers.errors import PerformanceImportError
 from puppetry.performance import Performance
+from tests.helpers import import_cli
 
 REPO = Path(__file__).resolve().parents[1]
 HDM05 = REPO.parent / "shared" / "data" / "hdm05"
@@ -674,13 +674,7 @@ def test_asf_errors_name_file_and_line(tmp_path: Path, monkeypatch: pytest.Monke
 # -- CLI ------------------------------------------------------------------------------------------
 
 
-def cli(argv: list[str]) -> int:
-    from services.cli import import_cmd
-
-    parser = argparse.ArgumentParser(prog="puppet")
-    import_cmd.register(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(argv)
-    return int(args.func(args))
+cli = import_cli
 
 
 def test_cli_imports_amc_and_puppet_info_reads_it(

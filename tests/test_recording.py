@@ -6,7 +6,6 @@ import io
 import os
 import random
 import signal
-import struct
 import subprocess
 import sys
 import textwrap
@@ -33,6 +32,7 @@ from protocol.recording import (
 )
 from protocol.recording import writer as recording_writer
 from protocol.version import PROTOCOL_VERSION
+from tests.helpers import top_level_records
 
 REPO = Path(__file__).resolve().parents[1]
 MAGIC = b"\x89MCAP0\r\n"
@@ -82,23 +82,6 @@ def expected_messages(frames: list[tuple[str, f.Frame]]) -> list[RecordedMessage
         RecordedMessage(topic, fr.t_ns, fr.t_ns, fr.seq, encode(fr))
         for topic, fr in sorted(frames, key=lambda tf: tf[1].t_ns)
     ]
-
-
-def top_level_records(data: bytes) -> list[tuple[int, int, int]]:
-    """(offset, opcode, end offset) of the complete top-level records: an independent parser."""
-    assert data[:8] == MAGIC
-    out = []
-    pos = 8
-    while pos + 9 <= len(data):
-        opcode, length = struct.unpack_from("<BQ", data, pos)
-        end = pos + 9 + length
-        if end > len(data):
-            break
-        out.append((pos, opcode, end))
-        if opcode == OP_FOOTER:
-            break
-        pos = end
-    return out
 
 
 def chunk_message_counts(data: bytes) -> list[tuple[int, int]]:

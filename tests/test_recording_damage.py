@@ -23,32 +23,17 @@ from protocol import recording
 from protocol.codec import encode
 from protocol.recording import RecordingReader, RecordingWriter, format_info, write_frames
 from services.cli.main import main as puppet
-from tests.helpers import skeleton
+from tests.helpers import skeleton, top_level_records
 
 MAGIC = b"\x89MCAP0\r\n"
 OP_CHUNK, OP_FOOTER = 0x06, 0x02
 PERIOD_NS = 33_333_333
 
 
-def records(data: bytes) -> list[tuple[int, int, int]]:
-    """(offset, opcode, end) of the top-level records (an independent parser)."""
-    out, pos = [], 8
-    while pos + 9 <= len(data):
-        opcode, length = struct.unpack_from("<BQ", data, pos)
-        end = pos + 9 + length
-        if end > len(data):
-            break
-        out.append((pos, opcode, end))
-        if opcode == OP_FOOTER:
-            break
-        pos = end
-    return out
-
-
 def chunks(data: bytes) -> list[tuple[int, int, int]]:
     """(offset, end, messages) of each chunk."""
     out = []
-    for pos, op, end in records(data):
+    for pos, op, end in top_level_records(data):
         if op == OP_CHUNK:
             c = Chunk.read(ReadDataStream(io.BytesIO(data[pos + 9 : end])))
             n = 0
