@@ -444,7 +444,11 @@ def test_two_pages_receive_and_a_stalled_client_does_not_slow_them(browser: Any,
             # This test's n poses only: seq last - n is the previous test's final pose, which the
             # stage hands a new page on connect, possibly before its clock handshake (arrive null).
             log = p.evaluate(f"stageStats.poseLog.filter(e => e.seq > {last - n})")
-            assert len(log) > 30, len(log)  # kept applying poses through the stall
+            # Enough poses for the medians below; that they kept coming through the stall is the
+            # gap bound further down. How many a page applies is its render rate (newest-only
+            # per page): two software-GL pages with the outlined meshes on 2 cores measured
+            # 21-28 in CI-like runs, so a count near the publish rate would test the renderer.
+            assert len(log) >= 10, len(log)
             relay = sorted(e["relay"] - e["rx"] for e in log)
             deliver = sorted(e["arrive"] - e["relay"] for e in log)
             assert relay[len(relay) // 2] < 5.0, relay  # the service side stays fast
