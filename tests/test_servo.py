@@ -25,7 +25,7 @@ from hw.dynamixel.bus import (
     ADDR_TORQUE_ENABLE,
 )
 from hw.dynamixel.fake import fakebus_for, fakebus_toml
-from hw.dynamixel.portlock import PortBusyError
+from hw.dynamixel.portlock import PortBusyError, lock_holder
 from hw.dynamixel.puppet_file import PuppetFileError, load_puppet, update_servo_limits
 from hw.dynamixel.sdk_bus import DynamixelBus
 from protocol import frames as f
@@ -515,11 +515,15 @@ def _spawn_service(run_dir: Path, puppet: Path, port: str) -> subprocess.Popen[b
 
 
 def _holding_port(port: str, pid: int) -> bool:
-    try:
+    """Whether ``pid`` holds the port's lock, read from /proc/locks without opening the port:
+    a probing open() that won the race would itself lock the service out of its port."""
+    holder = lock_holder(port)
+    return holder is not None and holder.startswith(f"pid {pid} ")
+
+
+def _assert_open_refused_naming(port: str, pid: int) -> None:
+    with pytest.raises(PortBusyError, match=f"pid {pid} "):
         DynamixelBus(port).open()
-    except PortBusyError as exc:
-        return f"pid {pid}" in str(exc)
-    return False
 
 
 def test_sigkill_servos_stop_by_bus_watchdog_and_sigterm_leaves_torque_off(tmp_path: Path) -> None:
@@ -535,6 +539,7 @@ def test_sigkill_servos_stop_by_bus_watchdog_and_sigterm_leaves_torque_off(tmp_p
         try:
             # a second process cannot open the port; the error names the holder
             wait_for(lambda: _holding_port(fb.port, proc.pid), 10.0, "the service to hold the port")
+            _assert_open_refused_naming(fb.port, proc.pid)
             time.sleep(0.5)  # T2 (0.3 s) passed: easing to rest at 200 ticks/s
             proc.kill()
             proc.wait(5)
