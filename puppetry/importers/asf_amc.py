@@ -107,11 +107,21 @@ from pathlib import Path
 
 import numpy as np
 
-from puppetry.human import INDEX, JOINTS, NUM_JOINTS, PARENT_INDEX
-from puppetry.importers.bvh import heading_of
+from puppetry.human import NUM_JOINTS
 from puppetry.importers.errors import PerformanceImportError
-from puppetry.importers.joint_maps import JointMap, ResolvedMap, get_joint_map
-from puppetry.importers.limits import MAX_POSITION_M, check_performance
+from puppetry.importers.joint_maps import JointMap, get_joint_map
+from puppetry.importers.limits import MAX_POSITION_M
+from puppetry.importers.placement import (
+    FACING,
+    anchor_on_floor,
+    check_bones,
+    check_placement_args,
+    facing_rotation,
+    heading_of,
+    map_positions,
+    placed_performance,
+)
+from puppetry.importers.text_lines import bounded_lines
 from puppetry.performance import Performance
 from puppetry.rotations import axis_rotation, euler_fixed
 
@@ -679,22 +689,8 @@ def _lines(path: Path) -> Iterator[tuple[int, str]]:
     except OSError as e:
         raise PerformanceImportError(path, None, f"cannot read: {e.strerror or e}") from None
     with fh:
-        no = 0
-        while True:
-            try:
-                raw = fh.readline(MAX_LINE_CHARS + 1)
-            except OSError as e:
-                raise PerformanceImportError(
-                    path, no + 1, f"cannot read: {e.strerror or e}"
-                ) from None
-            if not raw:
-                return
-            no += 1
-            if len(raw) > MAX_LINE_CHARS and not raw.endswith("\n"):
-                raise PerformanceImportError(
-                    path, no, f"line longer than {MAX_LINE_CHARS} characters"
-                )
-            yield no, raw
+        too_long = f"line longer than {MAX_LINE_CHARS} characters"
+        yield from bounded_lines(fh, path, MAX_LINE_CHARS, too_long)
 
 
 def parse_amc_lines(
@@ -902,18 +898,6 @@ ACCLAIM_MAP = JointMap(
     },
 )
 
-_FACING = {"+z": 0.0, "-z": math.pi, "+x": math.pi / 2, "-x": -math.pi / 2}
-#: Bones shorter than this (median, metres) mean the map put two joints at one node.
-_MIN_BONE_M = 0.02
-
-
-def _map_positions(world: np.ndarray, resolved: ResolvedMap) -> np.ndarray:
-    out = np.empty((world.shape[0], NUM_JOINTS, 3))
-    for name, nodes in resolved.nodes.items():
-        out[:, INDEX[name]] = world[:, list(nodes)].mean(axis=1)
-    return out
-
-
 def _check_translations(skeleton: AsfSkeleton, motion: AmcMotion, scale: float) -> None:
     """Refuse translation and length values beyond MAX_POSITION_M before the FK loses precision."""
     cols = [
@@ -964,12 +948,7 @@ def acclaim_to_performance(
     """
     if not (math.isfinite(fps) and fps > 0):
         raise ValueError(f"fps must be positive, got {fps}")
-    if facing != "auto" and facing not in _FACING:
-        raise ValueError(f"facing must be auto, +z, -z, +x or -x, got {facing!r}")
-    if anchor not in ("mean", "first"):
-        raise ValueError(f"anchor must be 'mean' or 'first', got {anchor!r}")
-    if not (math.isfinite(distance) and math.isfinite(floor_y)):
-        raise ValueError("distance and floor_y must be finite")
+    check_placement_args(facing, anchor, distance, floor_y)
     if scale is None:
         scale = skeleton.metres_per_unit
         unit = f"acclaim length {skeleton.length_unit:g} (1/{skeleton.length_unit:g} in)"
@@ -994,28 +973,13 @@ def acclaim_to_performance(
         world = skeleton.global_positions(
             motion.values[s : s + _FK_CHUNK], degrees=motion.degrees, scale=scale
         )
-        j15[s : s + _FK_CHUNK] = _map_positions(world, resolved)
+        j15[s : s + _FK_CHUNK] = map_positions(world, resolved)
         lowest[s : s + _FK_CHUNK] = world[:, :, 1].min(axis=1)
-    for c, p in enumerate(PARENT_INDEX):
-        if p >= 0:
-            length = float(np.median(np.linalg.norm(j15[:, c] - j15[:, p], axis=1)))
-            if length < _MIN_BONE_M:
-                raise PerformanceImportError(
-                    skeleton.path,
-                    None,
-                    f"joint map {jm.name!r} puts {JOINTS[c]} and {JOINTS[p]} at the same place "
-                    f"(bone {length * 100:.1f} cm); map them to different bones",
-                )
+    check_bones(j15, jm, skeleton.path, "bones")
 
-    heading = heading_of(j15) if facing == "auto" else _FACING[facing]
-    theta = math.pi - heading  # turns the heading onto -z
-    co, si = math.cos(theta), math.sin(theta)
-    rot = np.array([[co, 0.0, si], [0.0, 1.0, 0.0], [-si, 0.0, co]])
-    j15 = j15 @ rot.T
-    floor = float(np.percentile(lowest, 5))
-    torso = j15[:, INDEX["torso"], :]
-    ref = torso.mean(axis=0) if anchor == "mean" else torso[0]
-    j15 += np.array([-ref[0], floor_y - floor, distance - ref[2]])
+    heading = heading_of(j15) if facing == "auto" else FACING[facing]
+    rot = facing_rotation(heading)
+    j15 = anchor_on_floor(j15 @ rot.T, lowest, anchor=anchor, distance=distance, floor_y=floor_y)
 
     rest = skeleton.rest_positions() * scale
     info = {
@@ -1033,16 +997,14 @@ def acclaim_to_performance(
         "amc_fps": f"{fps:g}",
         "amc_fps_from": "given (AMC files carry no frame rate)",
     }
-    perf = Performance(
-        times_s=np.arange(n, dtype=np.float64) / fps,
-        positions=j15,
-        conf=np.ones((n, NUM_JOINTS)),
+    return placed_performance(
+        j15,
+        fps,
         source=source if source is not None else f"amc:{Path(motion.path).name}",
-        fps=fps,
         performer=performer,
         info=info,
+        path=motion.path,
     )
-    return check_performance(perf, motion.path)  # the limits every importer applies
 
 
 def load_amc(

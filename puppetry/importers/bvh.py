@@ -46,10 +46,18 @@ from pathlib import Path
 
 import numpy as np
 
-from puppetry.human import INDEX, JOINTS, NUM_JOINTS, PARENT_INDEX
 from puppetry.importers.errors import PerformanceImportError
-from puppetry.importers.joint_maps import JointMap, ResolvedMap, auto_joint_map, get_joint_map
-from puppetry.importers.limits import check_performance
+from puppetry.importers.joint_maps import JointMap, auto_joint_map, get_joint_map
+from puppetry.importers.placement import (
+    FACING,
+    anchor_on_floor,
+    check_bones,
+    check_placement_args,
+    facing_rotation,
+    heading_of,
+    map_positions,
+    placed_performance,
+)
 from puppetry.performance import Performance
 from puppetry.rotations import axis_rotation
 
@@ -560,38 +568,6 @@ _UP = {
     "y": np.eye(3),
     "z": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]),
 }
-_FACING = {"+z": 0.0, "-z": math.pi, "+x": math.pi / 2, "-x": -math.pi / 2}
-
-
-def _map_positions(world: np.ndarray, resolved: ResolvedMap) -> np.ndarray:
-    """(F, 15, 3) stack joints from (F, J, 3) BVH nodes: each joint a node or a node mean."""
-    out = np.empty((world.shape[0], NUM_JOINTS, 3))
-    for name, nodes in resolved.nodes.items():
-        out[:, INDEX[name]] = world[:, list(nodes)].mean(axis=1)
-    return out
-
-
-def heading_of(joints15: np.ndarray) -> float:
-    """Mean facing direction of a y-up 15-joint trajectory as an angle about y.
-
-    The performer's left is estimated from (left - right) hips plus shoulders, projected on the
-    floor and averaged over frames as unit vectors; facing = left x up. The angle is measured
-    from +z towards +x (0 = facing +z).
-    """
-    lat = (
-        joints15[:, INDEX["left_hip"]]
-        - joints15[:, INDEX["right_hip"]]
-        + joints15[:, INDEX["left_shoulder"]]
-        - joints15[:, INDEX["right_shoulder"]]
-    )
-    lat = lat[:, [0, 2]]
-    norm = np.linalg.norm(lat, axis=1, keepdims=True)
-    ok = norm[:, 0] > 1e-9
-    if not ok.any():
-        return 0.0
-    lx, lz = (lat[ok] / norm[ok]).mean(axis=0)
-    # facing = (lx, 0, lz) x (0, 1, 0) = (-lz, 0, lx)
-    return math.atan2(-lz, lx)
 
 
 def bvh_to_performance(
@@ -630,12 +606,7 @@ def bvh_to_performance(
     """
     if up not in _UP:
         raise ValueError(f"up must be 'y' or 'z', got {up!r}")
-    if facing != "auto" and facing not in _FACING:
-        raise ValueError(f"facing must be auto, +z, -z, +x or -x, got {facing!r}")
-    if anchor not in ("mean", "first"):
-        raise ValueError(f"anchor must be 'mean' or 'first', got {anchor!r}")
-    if not (math.isfinite(distance) and math.isfinite(floor_y)):
-        raise ValueError("distance and floor_y must be finite")
+    check_placement_args(facing, anchor, distance, floor_y)
     if bvh.num_frames == 0:
         raise PerformanceImportError(bvh.path, None, "the BVH file has no motion frames")
     jm = auto_joint_map(bvh.names, bvh.path) if joint_map is None else get_joint_map(joint_map)
@@ -647,23 +618,15 @@ def bvh_to_performance(
             raise ValueError(f"scale must be positive, got {scale}")
         unit = "given"
     world = bvh.global_positions(scale, position_channels) @ _UP[up].T
-    j15 = _map_positions(world, resolved)
-    _check_bones(j15, jm, bvh.path)
+    j15 = map_positions(world, resolved)
+    check_bones(j15, jm, bvh.path, "BVH joints")
 
-    heading = heading_of(j15) if facing == "auto" else _FACING[facing]
-    theta = math.pi - heading  # turns the heading onto -z (heading pi)
-    c, s = math.cos(theta), math.sin(theta)
-    rot = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    heading = heading_of(j15) if facing == "auto" else FACING[facing]
+    rot = facing_rotation(heading)
     world = world @ rot.T
-    j15 = j15 @ rot.T
-
-    # Floor: a low percentile of each frame's lowest point (soles/toes), robust to a glitch
-    # frame and to hops; the file's own y = 0 is not trusted, as exporters place it anywhere.
-    floor = float(np.percentile(world[:, :, 1].min(axis=1), 5))
-    torso = j15[:, INDEX["torso"], :]
-    ref = torso.mean(axis=0) if anchor == "mean" else torso[0]
-    shift = np.array([-ref[0], floor_y - floor, distance - ref[2]])
-    j15 = j15 + shift
+    j15 = anchor_on_floor(
+        j15 @ rot.T, world[:, :, 1].min(axis=1), anchor=anchor, distance=distance, floor_y=floor_y
+    )
 
     n = bvh.num_frames
     name = Path(bvh.path).name
@@ -679,31 +642,11 @@ def bvh_to_performance(
         "bvh_frames": str(n),
         "bvh_fps": f"{bvh.fps:.6g}",
     }
-    return check_performance(Performance(
-        times_s=np.arange(n, dtype=np.float64) / bvh.fps,
-        positions=j15,
-        conf=np.ones((n, NUM_JOINTS)),
+    return placed_performance(
+        j15,
+        bvh.fps,
         source=source if source is not None else f"bvh:{name}",
-        fps=bvh.fps,
         performer=performer,
         info=info,
-    ), bvh.path)
-
-
-#: Bones shorter than this (median, metres) mean the map put two joints at one node.
-_MIN_BONE_M = 0.02
-
-
-def _check_bones(j15: np.ndarray, jm: JointMap, path: str) -> None:
-    """Reject a map that collapses a bone (e.g. a clavicle mapped as the shoulder)."""
-    for c, p in enumerate(PARENT_INDEX):
-        if p < 0:
-            continue
-        length = float(np.median(np.linalg.norm(j15[:, c] - j15[:, p], axis=1)))
-        if length < _MIN_BONE_M:
-            raise PerformanceImportError(
-                path,
-                None,
-                f"joint map {jm.name!r} puts {JOINTS[c]} and {JOINTS[p]} at the same place "
-                f"(bone {length * 100:.1f} cm); map them to different BVH joints",
-            )
+        path=bvh.path,
+    )

@@ -49,11 +49,15 @@ import numpy as np
 from puppetry.human import INDEX, JOINTS, NUM_JOINTS
 from puppetry.importers.errors import PerformanceImportError
 from puppetry.importers.limits import check_performance
+from puppetry.importers.text_lines import bounded_lines
 from puppetry.performance import Performance
 
 # -- limits (size bombs) -------------------------------------------------------------------------
 #: Longest line read (characters); a row of 81 numbers is about 2 KB.
 MAX_LINE_CHARS = 64 * 1024
+_TOO_LONG = (
+    f"line is longer than {MAX_LINE_CHARS} characters (MAX_LINE_CHARS): not a skeleton CSV row"
+)
 #: Most data rows (an hour at 100 Hz, three at 30 Hz).
 MAX_ROWS = 360_000
 #: A plain decimal number (no underscores, no hex, no nan/inf).
@@ -146,24 +150,6 @@ def _delimiter(line: str) -> str:
     return ","
 
 
-def _lines(fh: io.TextIOBase, path: Path) -> Iterator[tuple[int, str]]:
-    """``(line number, text)`` of every line, each at most :data:`MAX_LINE_CHARS` long."""
-    no = 0
-    while True:
-        try:
-            text = fh.readline(MAX_LINE_CHARS + 1)
-        except OSError as e:
-            raise PerformanceImportError(path, no + 1, f"cannot read: {e.strerror or e}") from None
-        if not text:
-            return
-        no += 1
-        if len(text) > MAX_LINE_CHARS and not text.endswith("\n"):
-            raise PerformanceImportError(
-                path, no, f"line is longer than {MAX_LINE_CHARS} characters (MAX_LINE_CHARS): not a skeleton CSV row"
-            )
-        yield no, text
-
-
 def _cells(text: str, delimiter: str, path: Path, line: int) -> list[str]:
     try:
         return next(csv.reader([text], delimiter=delimiter), [])
@@ -186,10 +172,7 @@ def _prescan(path: Path) -> None:
                     # bytes >= characters in UTF-8: a line this many bytes may still be short
                     # enough in characters; only a line that is also long in text is refused.
                     if len(raw.decode("utf-8", errors="replace")) > MAX_LINE_CHARS:
-                        raise PerformanceImportError(
-                            path, no,
-                            f"line is longer than {MAX_LINE_CHARS} characters (MAX_LINE_CHARS): not a skeleton CSV row",
-                        )
+                        raise PerformanceImportError(path, no, _TOO_LONG)
                     while raw and not raw.endswith(b"\n"):  # the rest of this line
                         raw = fb.readline(MAX_LINE_CHARS + 1)
                 if raw.strip():
@@ -211,7 +194,7 @@ def _read_rows(path: Path) -> tuple[list[str], int, str, Iterator[tuple[int, lis
     except OSError as e:
         raise PerformanceImportError(path, None, f"cannot read: {e.strerror or e}") from None
     try:
-        lines = _lines(fh, path)  # type: ignore[arg-type]
+        lines = bounded_lines(fh, path, MAX_LINE_CHARS, _TOO_LONG)
         header: list[str] | None = None
         header_line, delimiter = 1, ","
         for no, text in lines:

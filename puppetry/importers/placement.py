@@ -1,0 +1,134 @@
+"""Placing an imported skeleton in the stack: its nodes onto the 15 joints, then the figure in
+front of the sensor.
+
+Shared by the skeleton importers (:mod:`~puppetry.importers.bvh` and
+:mod:`~puppetry.importers.asf_amc`): the joint map's nodes averaged into the 15 stack joints, the
+check that no bone collapsed, the facing direction, and the turn about the vertical and the
+translation that put the figure on the floor at its distance from the sensor, facing it. Only a
+rotation about the vertical and a translation are applied, never a mirror, so left stays left.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from puppetry.human import INDEX, JOINTS, NUM_JOINTS, PARENT_INDEX
+from puppetry.importers.errors import PerformanceImportError
+from puppetry.importers.joint_maps import JointMap, ResolvedMap
+from puppetry.importers.limits import check_performance
+from puppetry.performance import Performance
+
+#: ``facing`` values other than ``auto``: the file direction the figure faces, as a heading.
+FACING: dict[str, float] = {"+z": 0.0, "-z": math.pi, "+x": math.pi / 2, "-x": -math.pi / 2}
+#: Bones shorter than this (median, metres) mean the map put two joints at one node.
+MIN_BONE_M = 0.02
+
+
+def check_placement_args(facing: str, anchor: str, distance: float, floor_y: float) -> None:
+    """Raise ``ValueError`` for a ``facing``, ``anchor``, ``distance`` or ``floor_y`` out of range."""
+    if facing != "auto" and facing not in FACING:
+        raise ValueError(f"facing must be auto, +z, -z, +x or -x, got {facing!r}")
+    if anchor not in ("mean", "first"):
+        raise ValueError(f"anchor must be 'mean' or 'first', got {anchor!r}")
+    if not (math.isfinite(distance) and math.isfinite(floor_y)):
+        raise ValueError("distance and floor_y must be finite")
+
+
+def map_positions(world: np.ndarray, resolved: ResolvedMap) -> np.ndarray:
+    """(F, 15, 3) stack joints from (F, J, 3) skeleton nodes: each joint a node or a node mean."""
+    out = np.empty((world.shape[0], NUM_JOINTS, 3))
+    for name, nodes in resolved.nodes.items():
+        out[:, INDEX[name]] = world[:, list(nodes)].mean(axis=1)
+    return out
+
+
+def check_bones(j15: np.ndarray, jm: JointMap, path: str | Path, nodes: str) -> None:
+    """Reject a map that collapses a bone (e.g. a clavicle mapped as the shoulder).
+
+    ``nodes`` names what the map should tell apart in the message ("BVH joints", "bones").
+    """
+    for c, p in enumerate(PARENT_INDEX):
+        if p < 0:
+            continue
+        length = float(np.median(np.linalg.norm(j15[:, c] - j15[:, p], axis=1)))
+        if length < MIN_BONE_M:
+            raise PerformanceImportError(
+                path,
+                None,
+                f"joint map {jm.name!r} puts {JOINTS[c]} and {JOINTS[p]} at the same place "
+                f"(bone {length * 100:.1f} cm); map them to different {nodes}",
+            )
+
+
+def heading_of(joints15: np.ndarray) -> float:
+    """Mean facing direction of a y-up 15-joint trajectory as an angle about y.
+
+    The performer's left is estimated from (left - right) hips plus shoulders, projected on the
+    floor and averaged over frames as unit vectors; facing = left x up. The angle is measured
+    from +z towards +x (0 = facing +z).
+    """
+    lat = (
+        joints15[:, INDEX["left_hip"]]
+        - joints15[:, INDEX["right_hip"]]
+        + joints15[:, INDEX["left_shoulder"]]
+        - joints15[:, INDEX["right_shoulder"]]
+    )
+    lat = lat[:, [0, 2]]
+    norm = np.linalg.norm(lat, axis=1, keepdims=True)
+    ok = norm[:, 0] > 1e-9
+    if not ok.any():
+        return 0.0
+    lx, lz = (lat[ok] / norm[ok]).mean(axis=0)
+    # facing = (lx, 0, lz) x (0, 1, 0) = (-lz, 0, lx)
+    return math.atan2(-lz, lx)
+
+
+def facing_rotation(heading: float) -> np.ndarray:
+    """The 3x3 rotation about y that turns ``heading`` onto -z (heading pi): facing the sensor."""
+    theta = math.pi - heading
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def anchor_on_floor(
+    j15: np.ndarray, lowest: np.ndarray, *, anchor: str, distance: float, floor_y: float
+) -> np.ndarray:
+    """``j15`` (turned to face the sensor) moved onto the floor in front of the sensor.
+
+    The floor is a low percentile (5 %) of ``lowest``, each frame's lowest point (soles, toes):
+    robust to a glitch frame and to hops; the file's own y = 0 is not trusted, as exporters place
+    it anywhere. It goes to ``floor_y``; the torso's floor position (its clip mean for ``anchor``
+    ``mean``, its first frame's for ``first``) goes to (0, ``distance``).
+    """
+    floor = float(np.percentile(lowest, 5))
+    torso = j15[:, INDEX["torso"], :]
+    ref = torso.mean(axis=0) if anchor == "mean" else torso[0]
+    return j15 + np.array([-ref[0], floor_y - floor, distance - ref[2]])
+
+
+def placed_performance(
+    j15: np.ndarray,
+    fps: float,
+    *,
+    source: str,
+    performer: int,
+    info: dict[str, str],
+    path: str | Path,
+) -> Performance:
+    """The placed joints as a fully confident :class:`Performance` at ``fps``, frame 0 at t = 0,
+    after the limits every importer applies (:func:`~puppetry.importers.limits.check_performance`).
+    """
+    n = j15.shape[0]
+    perf = Performance(
+        times_s=np.arange(n, dtype=np.float64) / fps,
+        positions=j15,
+        conf=np.ones((n, NUM_JOINTS)),
+        source=source,
+        fps=fps,
+        performer=performer,
+        info=info,
+    )
+    return check_performance(perf, path)
