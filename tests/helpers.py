@@ -1,4 +1,5 @@
-"""Shared test helpers: short run dirs, bounded waiting, sample frames."""
+"""Shared test helpers: short run dirs, bounded waiting, sample frames, recording and import
+checks."""
 
 from __future__ import annotations
 
@@ -9,8 +10,12 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from protocol import frames as f
+
+if TYPE_CHECKING:
+    from puppetry.performance import Performance
 
 
 @contextmanager
@@ -73,3 +78,23 @@ def import_cli(argv: list[str]) -> int:
     import_cmd.register(parser.add_subparsers(dest="command"))
     args = parser.parse_args(argv)
     return int(args.func(args))
+
+
+def assert_adult_limbs(perf: Performance, rigid: tuple[str, ...]) -> dict[str, float]:
+    """Assert an imported figure's limbs have an adult's bone lengths (upper arm, forearm, thigh,
+    shin, both sides), and that the bones ending at the ``rigid`` joints (``elbow``, ``knee``...,
+    both sides) keep their length over the take: FK must not stretch them. Returns the median
+    bone lengths (:meth:`Performance.bone_lengths`)."""
+    import numpy as np
+
+    bones = perf.bone_lengths()
+    for side in ("left", "right"):
+        assert 0.2 <= bones[f"{side}_elbow"] <= 0.4, f"upper arm {bones[f'{side}_elbow']}"
+        assert 0.15 <= bones[f"{side}_hand"] <= 0.35, f"forearm {bones[f'{side}_hand']}"
+        assert 0.3 <= bones[f"{side}_knee"] <= 0.55, f"thigh {bones[f'{side}_knee']}"
+        assert 0.25 <= bones[f"{side}_foot"] <= 0.5, f"shin {bones[f'{side}_foot']}"
+    series = perf.bone_lengths(reduce=None)
+    for side in ("left", "right"):
+        for j in rigid:
+            assert float(np.std(series[f"{side}_{j}"])) < 1e-4, f"{side}_{j}"
+    return bones

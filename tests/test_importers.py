@@ -25,7 +25,7 @@ from puppetry.importers import (
 from puppetry.importers.bvh import detect_scale, parse_bvh, read_bvh
 from puppetry.importers.skeleton_csv import KINECT_JOINTS
 from puppetry.performance import Performance
-from tests.helpers import import_cli
+from tests.helpers import assert_adult_limbs, import_cli
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"
@@ -96,18 +96,9 @@ def test_real_bvh_bone_lengths_and_height(
     directory: str, name: str, frames: int, fps: float
 ) -> None:
     perf = real(directory, name)
-    bones = perf.bone_lengths()
-    for side in ("left", "right"):
-        assert 0.2 <= bones[f"{side}_elbow"] <= 0.4, f"upper arm {bones[f'{side}_elbow']}"
-        assert 0.15 <= bones[f"{side}_hand"] <= 0.35, f"forearm {bones[f'{side}_hand']}"
-        assert 0.3 <= bones[f"{side}_knee"] <= 0.55, f"thigh {bones[f'{side}_knee']}"
-        assert 0.25 <= bones[f"{side}_foot"] <= 0.5, f"shin {bones[f'{side}_foot']}"
     # Limb bones are rigid: FK must not stretch them (spine-derived bones do bend: torso is
     # a mean of spine joints in the CMU map).
-    series = perf.bone_lengths(reduce=None)
-    for side in ("left", "right"):
-        for j in ("elbow", "hand", "knee", "foot"):
-            assert float(np.std(series[f"{side}_{j}"])) < 1e-4, f"{side}_{j}"
+    assert_adult_limbs(perf, rigid=("elbow", "hand", "knee", "foot"))
     # The head joint (mid-head, ~10 cm below the crown) of an adult-sized figure; the ReActIdle
     # performers' head joints stand 1.22-1.69 m above the floor, CMU 131's 1.3 m.
     head_height = float(np.median(col(perf, "head", 1))) - (-1.0)

@@ -27,7 +27,7 @@ from puppetry.importers.asf_amc import (
 )
 from puppetry.importers.errors import PerformanceImportError
 from puppetry.performance import Performance
-from tests.helpers import import_cli
+from tests.helpers import assert_adult_limbs, import_cli
 
 REPO = Path(__file__).resolve().parents[1]
 HDM05 = REPO.parent / "shared" / "data" / "hdm05"
@@ -129,19 +129,10 @@ def test_hdm05_height_bones_and_floor(actor: str) -> None:
     feet = np.minimum(col(perf, "left_foot", 1), col(perf, "right_foot", 1))
     rise = float(np.percentile(col(perf, "head", 1) - feet, 95))
     assert 1.4 <= rise <= 2.1, rise
-    bones = perf.bone_lengths()
-    for side in ("left", "right"):
-        assert 0.2 <= bones[f"{side}_elbow"] <= 0.4, f"upper arm {bones[f'{side}_elbow']}"
-        assert 0.15 <= bones[f"{side}_hand"] <= 0.35, f"forearm {bones[f'{side}_hand']}"
-        assert 0.3 <= bones[f"{side}_knee"] <= 0.55, f"thigh {bones[f'{side}_knee']}"
-        assert 0.25 <= bones[f"{side}_foot"] <= 0.5, f"shin {bones[f'{side}_foot']}"
     # Rigid FK: the limb bones keep their lengths (the head, neck and torso span bending spine
     # bones). The forearm too, although its lwrist part twists: dof ry turns about the bone's
     # own axis in the fixed-axis convention, and about a crosswise one in the moving-axes one.
-    series = perf.bone_lengths(reduce=None)
-    for side in ("left", "right"):
-        for j in ("shoulder", "elbow", "hand", "knee", "foot"):
-            assert float(np.std(series[f"{side}_{j}"])) < 1e-4, f"{side}_{j}"
+    bones = assert_adult_limbs(perf, rigid=("shoulder", "elbow", "hand", "knee", "foot"))
     sk = read_asf(hdm05("asf", f"HDM_{actor}.asf"))
     femur = sk.bones[sk.index("lfemur")].length * M_PER_UNIT
     assert bones["left_knee"] == pytest.approx(femur, abs=1e-9)
