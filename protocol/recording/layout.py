@@ -1,12 +1,16 @@
 """The recording file's layout, shared by :mod:`~protocol.recording.writer` and
 :mod:`~protocol.recording.reader`: record names and encodings, MCAP framing constants, the
-reader's size limits, the error type and the message type (see :mod:`protocol.recording`)."""
+reader's size limits, the error type, the message type and the context-manager base both are
+(see :mod:`protocol.recording`)."""
 
 from __future__ import annotations
 
 import logging
 import struct
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from types import TracebackType
+from typing import Self
 
 from protocol import frames as f
 
@@ -56,3 +60,23 @@ def frame_kind(frame_type: type[f.Frame]) -> str:
     """The ``kind`` tag of a frame type (``"skeleton"`` for :class:`protocol.frames.Skeleton`)."""
     tag = frame_type.__struct_config__.tag
     return str(tag) if tag is not None else frame_type.__name__
+
+
+class ClosingContext(ABC):
+    """A context manager that is its own ``with`` target and calls :meth:`close` on leaving the
+    block, also when the block raised (a writer then still finishes its file)."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Release the file; idempotent."""
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()

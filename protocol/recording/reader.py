@@ -12,8 +12,7 @@ import zlib
 from collections.abc import Collection, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import TracebackType
-from typing import IO, Self, TypeVar
+from typing import IO, TypeVar
 
 import msgspec
 from mcap.data_stream import ReadDataStream
@@ -43,6 +42,7 @@ from protocol.recording.layout import (
     RECORD_HEADER,
     SCHEMA_PREFIX,
     U64,
+    ClosingContext,
     RecordedMessage,
     RecordingError,
     frame_kind,
@@ -92,7 +92,7 @@ class _ChunkDamaged(Exception):
 R = TypeVar("R")
 
 
-class RecordingReader:
+class RecordingReader(ClosingContext):
     """Reads a recording; use as a context manager (or call :meth:`close`).
 
     Complete files are read through their summary (indexes); files without a footer (the
@@ -124,19 +124,6 @@ class RecordingReader:
         except BaseException:
             self._file.close()
             raise
-
-    # -- context manager
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     def close(self) -> None:
         """Close the file. Idempotent; iterators still running fail with RecordingError."""

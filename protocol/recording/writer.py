@@ -13,8 +13,7 @@ from datetime import UTC, datetime
 from importlib.metadata import PackageNotFoundError
 from importlib.metadata import version as _dist_version
 from pathlib import Path
-from types import TracebackType
-from typing import IO, Self
+from typing import IO
 
 from mcap.writer import CompressionType
 from mcap.writer import Writer as _McapWriter
@@ -29,6 +28,7 @@ from protocol.recording.layout import (
     SCHEMA_PREFIX,
     U32,
     U64,
+    ClosingContext,
     RecordingError,
     frame_kind,
 )
@@ -83,7 +83,7 @@ def _build_metadata(user: Mapping[str, str] | None) -> dict[str, str]:
 # -- writing ------------------------------------------------------------------------------------
 
 
-class RecordingWriter:
+class RecordingWriter(ClosingContext):
     """Writes one recording file; use as a context manager (or call :meth:`close`).
 
     ``chunk_size`` is the uncompressed size at which a chunk is cut; ``flush_interval_s`` bounds
@@ -156,20 +156,6 @@ class RecordingWriter:
             target=self._flusher, name=f"recording-flusher:{self.path.name}", daemon=True
         )
         self._thread.start()
-
-    # -- context manager
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        # Finish the file even when the body raised: a complete file is always better.
-        self.close()
 
     # -- writing
 
