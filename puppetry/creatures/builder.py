@@ -585,6 +585,18 @@ class CreatureBuilder:
                 segments,
             )
 
+    def spike(
+        self, name: str, joint: str, path: Sequence[Point], radii: Sequence[float], color: Color,
+        segments: int = 6, tip_color: Color | None = None,
+    ) -> None:
+        """A claw, tooth or fang: a :meth:`tube` (same ``path``, ``radii``, ``color``) with a
+        round base and a point, skinned rigidly to ``joint``, on the left (``name`` has a
+        ``left`` token) and mirrored to the right."""
+        self.tube(
+            name, joint, path, radii, color, start="round", end="point", rigid=True,
+            tip_color=tip_color, segments=segments, mirror=True,
+        )
+
     def _chain_skin(
         self,
         chain: list[str],

@@ -137,58 +137,39 @@ def _body(b: CreatureBuilder) -> None:
             mirror=True,
         )
         # A hooked claw on each toe, rigid on the toe bone.
-        b.tube(
+        b.spike(
             f"left_toe_{name}_claw",
             "left_toe",
             [(dx, -0.01, 0.3), (dx * 1.05, 0.0, 0.4), (dx * 1.1, -0.05, 0.47)],
             [0.035, 0.025, 0.008],
             CLAW,
-            start="round",
-            end="point",
-            rigid=True,
             segments=8,
-            mirror=True,
         )
     for k, dx in enumerate((-0.025, 0.025)):  # two fingers, each with a claw
-        b.tube(
+        b.spike(
             f"left_hand_claw{k + 1}",
             "left_elbow",
             [(dx, -0.1, 0.27), (dx, -0.13, 0.34), (dx, -0.19, 0.37)],
             [0.022, 0.016, 0.005],
             CLAW,
-            start="round",
-            end="point",
-            rigid=True,
-            segments=6,
-            mirror=True,
         )
     # Teeth along both jaws: short cones, rigid on the skull and on the jaw.
     for k in range(6):
         t = 0.18 + 0.1 * k
         half = 0.2 * (1.0 - 0.55 * (t - 0.18) / 0.5)  # the snout narrows to the front
-        b.tube(
+        b.spike(
             f"left_upper_tooth{k + 1}",
             "head",
             [(half, -0.13, t), (half, -0.21, t + 0.01)],
             [0.022, 0.004],
             TOOTH,
-            start="round",
-            end="point",
-            rigid=True,
-            segments=6,
-            mirror=True,
         )
-        b.tube(
+        b.spike(
             f"left_lower_tooth{k + 1}",
             "jaw",
             [(0.85 * half, 0.0, t - 0.04), (0.85 * half, 0.07, t - 0.03)],
             [0.018, 0.004],
             TOOTH,
-            start="round",
-            end="point",
-            rigid=True,
-            segments=6,
-            mirror=True,
         )
 
 

@@ -66,27 +66,19 @@ def _body(b: CreatureBuilder) -> None:
     for k in range(5):
         a = np.radians(12.0 + 15.0 * k)  # from the front of the mouth round to its corner
         x, z = 0.14 * np.sin(a), 0.17 * np.cos(a)
-        b.tube(
+        b.spike(
             f"left_upper_tooth{k + 1}",
             "head",  # on the skull, above the jaw joint (head-local)
             [(x, 0.02, z + 0.24), (x, -0.05, z + 0.24)],
             [0.016, 0.003],
             TOOTH,
-            end="point",
-            rigid=True,
-            segments=6,
-            mirror=True,
         )
-        b.tube(
+        b.spike(
             f"left_lower_tooth{k + 1}",
             "jaw",
             [(0.9 * x, 0.02, z - 0.08), (0.9 * x, 0.08, z - 0.08)],
             [0.014, 0.003],
             TOOTH,
-            end="point",
-            rigid=True,
-            segments=6,
-            mirror=True,
         )
     b.ellipsoid(
         "left_eye",

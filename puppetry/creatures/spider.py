@@ -78,18 +78,14 @@ def _body(b: CreatureBuilder) -> None:
         mirror=True,
     )
     # Chelicerae with their fangs: hard, curving down and back, rigid on the body.
-    b.tube(
+    b.spike(
         "left_fang",
         "body",
         [(0.045, 0.0, 0.29), (0.05, -0.08, 0.35), (0.04, -0.16, 0.34), (0.025, -0.2, 0.3)],
         [0.045, 0.04, 0.025, 0.01],
         CARAPACE,
-        start="round",
-        end="point",
-        rigid=True,
-        tip_color=EYE,
         segments=8,
-        mirror=True,
+        tip_color=EYE,
     )
     b.capsule(
         "left_palp",
@@ -143,17 +139,12 @@ def _body(b: CreatureBuilder) -> None:
         # A small dark claw at the tip, curving down to the ground.
         t = np.array([0.0, TIBIA[0], TIBIA[1] * s])
         d = t / np.linalg.norm(t)
-        b.tube(
+        b.spike(
             f"{leg}_claw",
             knee,
             [t - 0.05 * d, t + 0.01 * d, t + np.array([0.0, -0.012, 0.03])],
             [0.018, 0.012, 0.004],
             EYE,
-            start="round",
-            end="point",
-            rigid=True,
-            segments=6,
-            mirror=True,
         )
 
 
