@@ -3,6 +3,7 @@ checks."""
 
 from __future__ import annotations
 
+import math
 import shutil
 import struct
 import tempfile
@@ -15,6 +16,8 @@ from typing import TYPE_CHECKING
 from protocol import frames as f
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from puppetry.performance import Performance
 
 
@@ -98,3 +101,16 @@ def assert_adult_limbs(perf: Performance, rigid: tuple[str, ...]) -> dict[str, f
         for j in rigid:
             assert float(np.std(series[f"{side}_{j}"])) < 1e-4, f"{side}_{j}"
     return bones
+
+
+def axis_rot(axis: str, deg: float) -> np.ndarray:
+    """Rotation by ``deg`` degrees about the world ``axis`` (``X``, ``Y`` or ``Z``), written out
+    by hand: an independent reference for the importers' forward kinematics."""
+    import numpy as np
+
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return {
+        "X": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]),
+        "Y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
+        "Z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]),
+    }[axis]

@@ -25,7 +25,7 @@ from puppetry.importers import (
 from puppetry.importers.bvh import detect_scale, parse_bvh, read_bvh
 from puppetry.importers.skeleton_csv import KINECT_JOINTS
 from puppetry.performance import Performance
-from tests.helpers import assert_adult_limbs, import_cli
+from tests.helpers import assert_adult_limbs, axis_rot, import_cli
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"
@@ -301,19 +301,13 @@ def test_fk_follows_channel_order() -> None:
     p0 = zx.global_positions()[0]
     assert np.allclose(p0, [[0, 0, 0], [0, 1, 0], [0, 2, 0]])
 
-    def rot(axis: str, deg: float) -> np.ndarray:
-        c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
-        return {
-            "X": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]),
-            "Y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
-            "Z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]),
-        }[axis]
-
-    for bvh, r_root in ((zx, rot("Z", 90) @ rot("X", 90)), (xz, rot("X", 90) @ rot("Z", 90))):
+    zx_root = axis_rot("Z", 90) @ axis_rot("X", 90)
+    xz_root = axis_rot("X", 90) @ axis_rot("Z", 90)
+    for bvh, r_root in ((zx, zx_root), (xz, xz_root)):
         p1 = bvh.global_positions()[1]
         t = np.array([1.0, 2.0, 3.0])
         upper = t + r_root @ [0, 1, 0]
-        end = upper + r_root @ rot("X", 90) @ [0, 1, 0]
+        end = upper + r_root @ axis_rot("X", 90) @ [0, 1, 0]
         assert np.allclose(p1, [t, upper, end])
     assert not np.allclose(zx.global_positions()[1], xz.global_positions()[1])
 

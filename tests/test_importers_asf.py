@@ -27,7 +27,7 @@ from puppetry.importers.asf_amc import (
 )
 from puppetry.importers.errors import PerformanceImportError
 from puppetry.performance import Performance
-from tests.helpers import assert_adult_limbs, import_cli
+from tests.helpers import assert_adult_limbs, axis_rot, import_cli
 
 REPO = Path(__file__).resolve().parents[1]
 HDM05 = REPO.parent / "shared" / "data" / "hdm05"
@@ -271,19 +271,12 @@ def positions(sk: AsfSkeleton, body: str) -> np.ndarray:
     return sk.global_positions(motion.values, degrees=motion.degrees)
 
 
-def rot(axis: str, deg: float) -> np.ndarray:
-    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
-    return {
-        "X": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]),
-        "Y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
-        "Z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]),
-    }[axis]
-
-
 def test_euler_fixed_axes() -> None:
     a = np.radians([30.0, 40.0, 50.0])
-    assert np.allclose(euler_fixed(a, "XYZ"), rot("Z", 50) @ rot("Y", 40) @ rot("X", 30))
-    assert np.allclose(euler_fixed(a, "ZXY"), rot("Y", 50) @ rot("X", 40) @ rot("Z", 30))
+    xyz = axis_rot("Z", 50) @ axis_rot("Y", 40) @ axis_rot("X", 30)
+    zxy = axis_rot("Y", 50) @ axis_rot("X", 40) @ axis_rot("Z", 30)
+    assert np.allclose(euler_fixed(a, "XYZ"), xyz)
+    assert np.allclose(euler_fixed(a, "ZXY"), zxy)
 
 
 def test_rest_pose_and_bone_axis() -> None:
@@ -317,7 +310,8 @@ def test_dof_order_gives_value_order_and_rotation_order() -> None:
     body = "1\nroot 0 0 0 0 0 0\nupper 0\nlower 90 {second}\n"
     # dof "rz rx", values (90, 90): rz first, then rx, about fixed axes: M = Rx @ Rz.
     p = positions(arm(lower_dof="rz rx"), body.format(second=90))[0]
-    assert np.allclose(p[2], np.array([2, 0, 0]) + rot("X", 90) @ rot("Z", 90) @ [0, 0, 1])
+    r_lower = axis_rot("X", 90) @ axis_rot("Z", 90)
+    assert np.allclose(p[2], np.array([2, 0, 0]) + r_lower @ [0, 0, 1])
     assert np.allclose(p[2], [2, -1, 0])
     # dof "rx rz", values (90, 90): M = Rz @ Rx.
     p = positions(arm(lower_dof="rx rz"), body.format(second=90))[0]
@@ -332,7 +326,7 @@ def test_root_order_translation_and_rotation() -> None:
     # the order listed (here Z before X).
     sk = arm(order="RZ TX RX TY TZ RY", upper_axis="0 0 0 XYZ")
     p = positions(sk, "1\nroot 90 1 90 2 3 0\nupper 0\nlower 0 0\n")[0]
-    r = rot("X", 90) @ rot("Z", 90)
+    r = axis_rot("X", 90) @ axis_rot("Z", 90)
     t = np.array([1.0, 2.0, 3.0])
     assert np.allclose(p[0], t)
     assert np.allclose(p[1], t + r @ [2, 0, 0])
