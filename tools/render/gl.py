@@ -311,61 +311,61 @@ vec4 flatten(vec4 w) {
 }
 """
 
-_MESH_VS = """
+_LIT_VS = """
 #version 330
 uniform mat4 u_vp;
-uniform mat4 u_bones[NUM_BONES];
+MODEL_UNIFORMS
 uniform int u_shadow;
 uniform vec3 u_to_light;
 uniform float u_ground;
 in vec3 in_pos;
 in vec3 in_nrm;
-in vec3 in_col;
-in vec4 in_jnt;
-in vec4 in_wgt;
+MODEL_INPUTS
 out vec3 v_world;
 out vec3 v_nrm;
 out vec3 v_col;
 SHADOW
 void main() {
-    mat4 m = in_wgt.x * u_bones[int(in_jnt.x)] + in_wgt.y * u_bones[int(in_jnt.y)]
-           + in_wgt.z * u_bones[int(in_jnt.z)] + in_wgt.w * u_bones[int(in_jnt.w)];
+MODEL_MATRIX
     vec4 w = m * vec4(in_pos, 1.0);
     if (u_shadow == 1) w = flatten(w);
     v_world = w.xyz;
     v_nrm = mat3(m) * in_nrm;
-    v_col = in_col;
+    v_col = VERTEX_COLOR;
     gl_Position = u_vp * w;
 }
 """
 
-_INSTANCED_VS = """
-#version 330
-uniform mat4 u_vp;
-uniform int u_shadow;
-uniform vec3 u_to_light;
-uniform float u_ground;
-in vec3 in_pos;
-in vec3 in_nrm;
-in vec4 i_m0;
-in vec4 i_m1;
-in vec4 i_m2;
-in vec4 i_m3;
-in vec3 i_col;
-out vec3 v_world;
-out vec3 v_nrm;
-out vec3 v_col;
-SHADOW
-void main() {
-    mat4 m = mat4(i_m0, i_m1, i_m2, i_m3);
-    vec4 w = m * vec4(in_pos, 1.0);
-    if (u_shadow == 1) w = flatten(w);
-    v_world = w.xyz;
-    v_nrm = mat3(m) * in_nrm;
-    v_col = i_col;
-    gl_Position = u_vp * w;
-}
-"""
+
+def _lit_vs(uniforms: str, inputs: str, matrix: str, color: str) -> str:
+    """The vertex shader of :data:`_LIT_FS`: a vertex placed by a model matrix ``m`` (the GLSL
+    ``matrix`` lines compute it from the extra ``uniforms`` and ``inputs``), flattened onto the
+    ground along the light in the shadow pass (``SHADOW`` is replaced by :data:`_SHADOW_GLSL`
+    when the program is built), with the colour ``color``."""
+    return (
+        _LIT_VS.replace("MODEL_UNIFORMS\n", uniforms)
+        .replace("MODEL_INPUTS\n", inputs)
+        .replace("MODEL_MATRIX\n", matrix)
+        .replace("VERTEX_COLOR", color)
+    )
+
+
+#: Skinned: four bone influences a vertex (``NUM_BONES`` is replaced by the rig's joint count).
+_MESH_VS = _lit_vs(
+    "uniform mat4 u_bones[NUM_BONES];\n",
+    "in vec3 in_col;\nin vec4 in_jnt;\nin vec4 in_wgt;\n",
+    """    mat4 m = in_wgt.x * u_bones[int(in_jnt.x)] + in_wgt.y * u_bones[int(in_jnt.y)]
+           + in_wgt.z * u_bones[int(in_jnt.z)] + in_wgt.w * u_bones[int(in_jnt.w)];
+""",
+    "in_col",
+)
+#: Instanced: a model matrix and a colour per instance.
+_INSTANCED_VS = _lit_vs(
+    "",
+    "in vec4 i_m0;\nin vec4 i_m1;\nin vec4 i_m2;\nin vec4 i_m3;\nin vec3 i_col;\n",
+    "    mat4 m = mat4(i_m0, i_m1, i_m2, i_m3);\n",
+    "i_col",
+)
 
 _BG_VS = """
 #version 330
