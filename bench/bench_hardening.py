@@ -26,7 +26,7 @@ import sys
 import tempfile
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 from common import REPO_DIR, RESULTS_DIR, print_table, write_result
 
@@ -150,14 +150,20 @@ def _copy_profile(dst: Path) -> tuple[zipfile.ZipFile, dict[str, Any]]:
     return zf, header
 
 
+def _write_fill(w: IO[bytes], size: int, fill: bytes) -> None:
+    """Write ``size`` bytes of ``fill`` repeated to ``w``, about a MiB at a time (a bomb is never
+    held in memory whole)."""
+    block = fill * (MiB // len(fill))
+    left = size
+    while left:
+        k = min(left, len(block))
+        w.write(block[:k])
+        left -= k
+
+
 def _stream_member(zf: zipfile.ZipFile, name: str, size: int, fill: bytes) -> None:
     with zf.open(name, "w", force_zip64=True) as w:
-        block = fill * (MiB // len(fill))
-        left = size
-        while left:
-            k = min(left, len(block))
-            w.write(block[:k])
-            left -= k
+        _write_fill(w, size, fill)
 
 
 def profile_big_json(d: Path, size: int) -> Path:
@@ -166,12 +172,7 @@ def profile_big_json(d: Path, size: int) -> Path:
     text = json.dumps(header).encode()
     with zf.open("profile.json", "w", force_zip64=True) as w:
         w.write(text[:-1] + b',"pad": "')
-        block = b"x" * MiB
-        left = size
-        while left:
-            k = min(left, len(block))
-            w.write(block[:k])
-            left -= k
+        _write_fill(w, size, b"x")
         w.write(b'"}')
     zf.close()
     return out
@@ -193,12 +194,7 @@ def csv_long_line(d: Path, size: int) -> Path:
     out = d / "long-line.csv"
     with out.open("wb") as fh:
         fh.write(b"t,head_x,head_y,head_z\n0,")
-        block = b"1" * MiB
-        left = size
-        while left:
-            k = min(left, len(block))
-            fh.write(block[:k])
-            left -= k
+        _write_fill(fh, size, b"1")
         fh.write(b",1,2\n")
     return out
 
