@@ -16,6 +16,8 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -66,6 +68,25 @@ latency_timer_ms = 50
     return p
 
 
+def _env(d: Path) -> dict[str, str]:
+    return dict(os.environ, PUPPET_RUN_BASE=str(d / "run"), PYTHONPATH=str(REPO))
+
+
+@contextmanager
+def _supervisor(d: Path, module_argv: list[str]) -> Iterator[subprocess.Popen[bytes]]:
+    """``python -m MODULE_ARGV`` (a stack's supervisor) with its run base under ``d`` and its
+    output in ``d/launch.log``; killed on leaving the block if it is still running."""
+    with (d / "launch.log").open("wb") as out:
+        proc = subprocess.Popen([sys.executable, "-m", *module_argv], cwd=REPO, env=_env(d),
+                                stdout=out, stderr=subprocess.STDOUT)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+
+
 def _status(run: Path) -> dict:  # type: ignore[type-arg]
     try:
         return json.loads((run / "ctrlc" / "supervisor.json").read_text())  # type: ignore[no-any-return]
@@ -85,13 +106,8 @@ def test_second_sigint_cuts_the_ease_short_but_torque_reaches_its_safe_state(est
         cfg = d / "fb.toml"
         cfg.write_text(fakebus_toml(load_puppet(puppet)).replace("start_position = 2048", f"start_position = {START}"))
         with running_fakebus(servos=len(ids), config=str(cfg)) as fb:
-            env = dict(os.environ, PUPPET_RUN_BASE=str(d / "run"), PYTHONPATH=str(REPO))
-            log = d / "launch.log"
-            with log.open("wb") as out:
-                proc = subprocess.Popen(
-                    [sys.executable, "-m", "services.cli.main", "launch", str(_launch(d, puppet, fb.port)),
-                     "--no-table"], cwd=REPO, env=env, stdout=out, stderr=subprocess.STDOUT)
-            try:
+            launch = _launch(d, puppet, fb.port)
+            with _supervisor(d, ["services.cli.main", "launch", str(launch), "--no-table"]) as proc:
                 wait_for(lambda: _state(d / "run", "servo") == "running", 30.0, "the servo running")
                 time.sleep(1.5)  # a few chunks of servo.state in the recording
                 proc.send_signal(signal.SIGINT)
@@ -102,11 +118,7 @@ def test_second_sigint_cuts_the_ease_short_but_torque_reaches_its_safe_state(est
                 proc.send_signal(signal.SIGINT)
                 code = proc.wait(15)
                 took = time.monotonic() - t0
-            finally:
-                if proc.poll() is None:
-                    proc.kill()
-                    proc.wait(5)
-            text = log.read_text()
+            text = (d / "launch.log").read_text()
             assert code == 0, text
             assert took < 5.0, (took, text)  # far below stop_timeout_s (30 s) and close_timeout_s
             with DynamixelBus(fb.port, latency_timer_ms=50) as bus:
@@ -127,7 +139,7 @@ def test_second_sigint_cuts_the_ease_short_but_torque_reaches_its_safe_state(est
         assert all(s["state"] == "stopped" and "hurried stop" in s["reason"]
                    for s in status["services"].values()), status
         info = subprocess.run([sys.executable, "-m", "services.cli.main", "info", str(d / "take.mcap")],
-                              cwd=REPO, env=env, capture_output=True, text=True, timeout=60, check=False)
+                              cwd=REPO, env=_env(d), capture_output=True, text=True, timeout=60, check=False)
         assert info.returncode == 0, info.stderr
         assert re.search(r"(?m)^State:?\s+complete", info.stdout), info.stdout
         assert "servo.state" in info.stdout, info.stdout
@@ -141,12 +153,8 @@ def test_third_sigint_kills_at_once() -> None:
         launch.write_text('[launch]\nname = "ctrlc"\nstop_timeout_s = 30.0\nheartbeat_timeout_s = 30.0\n'
                           'warm_standby = false\n[services.tick]\ntype = "test.ticker"\n'
                           "config = { rate_hz = 20 }\n")
-        env = dict(os.environ, PUPPET_RUN_BASE=str(d / "run"), PYTHONPATH=str(REPO))
         log = d / "launch.log"
-        with log.open("wb") as out:
-            proc = subprocess.Popen([sys.executable, "-m", "services.supervisor", str(launch), "--no-table"],
-                                    cwd=REPO, env=env, stdout=out, stderr=subprocess.STDOUT)
-        try:
+        with _supervisor(d, ["services.supervisor", str(launch), "--no-table"]) as proc:
             wait_for(lambda: _state(d / "run", "tick") == "running", 30.0, "the ticker running")
             pid = _status(d / "run")["services"]["tick"]["pid"]
             os.kill(pid, signal.SIGSTOP)
@@ -158,10 +166,6 @@ def test_third_sigint_kills_at_once() -> None:
             proc.send_signal(signal.SIGINT)
             assert proc.wait(10) == 0
             took = time.monotonic() - t0
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(5)
         text = log.read_text()
         assert took < 1.0, (took, text)  # not the hurried stop's 2 s grace
         assert "third SIGINT: killing every service left (SIGKILL)" in text, text
