@@ -35,6 +35,17 @@ def launch_file(tmp_path: Path, body: str) -> Path:
     return p
 
 
+def refused_at_load(tmp_path: Path, body: str, capsys: pytest.CaptureFixture[str]) -> str:
+    """``puppet launch`` of a launch file with ``body`` exits 2 with one error line: that line."""
+    code, err = run(["launch", str(launch_file(tmp_path, body))], capsys)
+    assert code == 2
+    return one_line(err)
+
+
+#: A stage service's table, its config table open for more keys.
+STAGE = '[services.stage]\ntype = "stage"\n[services.stage.config]\n'
+
+
 def test_a_binary_launch_file_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     p = tmp_path / "binary.toml"
     p.write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe\x00\x00")
@@ -43,9 +54,7 @@ def test_a_binary_launch_file_is_one_line(tmp_path: Path, capsys: pytest.Capture
 
 
 def test_stage_port_70000_is_refused_at_load(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    p = launch_file(tmp_path, '[services.stage]\ntype = "stage"\n[services.stage.config]\ncreature = "mammoth"\nport = 70000\n')
-    code, err = run(["launch", str(p)], capsys)
-    assert code == 2 and "port" in one_line(err)
+    assert "port" in refused_at_load(tmp_path, STAGE + 'creature = "mammoth"\nport = 70000\n', capsys)
 
 
 def test_stage_port_in_use_is_refused_at_load(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -53,32 +62,27 @@ def test_stage_port_in_use_is_refused_at_load(tmp_path: Path, capsys: pytest.Cap
         s.bind(("127.0.0.1", 0))
         s.listen()
         port = s.getsockname()[1]
-        p = launch_file(tmp_path, f'[services.stage]\ntype = "stage"\n[services.stage.config]\ncreature = "mammoth"\nport = {port}\n')
-        code, err = run(["launch", str(p)], capsys)
-    assert code == 2 and "in use" in one_line(err)
+        line = refused_at_load(tmp_path, STAGE + f'creature = "mammoth"\nport = {port}\n', capsys)
+    assert "in use" in line
 
 
 def test_a_non_loopback_stage_needs_the_opt_in(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    p = launch_file(tmp_path, '[services.stage]\ntype = "stage"\n[services.stage.config]\ncreature = "mammoth"\nhost = "0.0.0.0"\nport = 0\n')
-    code, err = run(["launch", str(p)], capsys)
-    assert code == 2 and "allow_remote" in one_line(err)
+    body = STAGE + 'creature = "mammoth"\nhost = "0.0.0.0"\nport = 0\n'
+    assert "allow_remote" in refused_at_load(tmp_path, body, capsys)
 
 
 def test_unwritable_recorder_output_is_refused_at_load(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     (tmp_path / "afile").write_text("x")
-    p = launch_file(tmp_path, f'[services.rec]\ntype = "recorder"\n[services.rec.config]\noutput = "{tmp_path}/afile/r.mcap"\n')
-    code, err = run(["launch", str(p)], capsys)
-    assert code == 2 and "not a directory" in one_line(err)
+    body = f'[services.rec]\ntype = "recorder"\n[services.rec.config]\noutput = "{tmp_path}/afile/r.mcap"\n'
+    assert "not a directory" in refused_at_load(tmp_path, body, capsys)
 
 
 def test_missing_serial_port_is_refused_at_load(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    p = launch_file(
-        tmp_path,
+    body = (
         f'[services.servo]\ntype = "servo"\n[services.servo.config]\npuppet = "{REPO}/hw/dynamixel/puppets/mammoth.toml"\n'
-        'port = "/dev/ttyNOSUCHPORT"\n',
+        'port = "/dev/ttyNOSUCHPORT"\n'
     )
-    code, err = run(["launch", str(p)], capsys)
-    assert code == 2 and "/dev/ttyNOSUCHPORT does not exist" in one_line(err)
+    assert "/dev/ttyNOSUCHPORT does not exist" in refused_at_load(tmp_path, body, capsys)
 
 
 def test_a_corrupt_profile_is_refused_at_load(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -86,9 +90,7 @@ def test_a_corrupt_profile_is_refused_at_load(tmp_path: Path, capsys: pytest.Cap
     data = bytearray(PROFILE.read_bytes())
     data[len(data) // 2 : len(data) // 2 + 64] = bytes(64)
     bad.write_bytes(bytes(data))
-    p = launch_file(tmp_path, f'[services.stage]\ntype = "stage"\n[services.stage.config]\nprofile = "{bad}"\nport = 0\n')
-    code, err = run(["launch", str(p)], capsys)
-    assert code == 2 and "bad.puppet" in one_line(err)
+    assert "bad.puppet" in refused_at_load(tmp_path, STAGE + f'profile = "{bad}"\nport = 0\n', capsys)
 
 
 def test_replay_of_a_file_without_readable_messages_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
