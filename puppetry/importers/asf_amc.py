@@ -108,19 +108,10 @@ from pathlib import Path
 import numpy as np
 
 from puppetry.human import NUM_JOINTS
+from puppetry.importers import placement
 from puppetry.importers.errors import PerformanceImportError
 from puppetry.importers.joint_maps import JointMap, get_joint_map
 from puppetry.importers.limits import MAX_POSITION_M
-from puppetry.importers.placement import (
-    FACING,
-    anchor_on_floor,
-    check_bones,
-    check_placement_args,
-    facing_rotation,
-    heading_of,
-    map_positions,
-    placed_performance,
-)
 from puppetry.importers.text_lines import bounded_lines
 from puppetry.performance import Performance
 from puppetry.rotations import axis_rotation, euler_fixed
@@ -948,7 +939,7 @@ def acclaim_to_performance(
     """
     if not (math.isfinite(fps) and fps > 0):
         raise ValueError(f"fps must be positive, got {fps}")
-    check_placement_args(facing, anchor, distance, floor_y)
+    placement.check_placement_args(facing, anchor, distance, floor_y)
     if scale is None:
         scale = skeleton.metres_per_unit
         unit = f"acclaim length {skeleton.length_unit:g} (1/{skeleton.length_unit:g} in)"
@@ -973,13 +964,15 @@ def acclaim_to_performance(
         world = skeleton.global_positions(
             motion.values[s : s + _FK_CHUNK], degrees=motion.degrees, scale=scale
         )
-        j15[s : s + _FK_CHUNK] = map_positions(world, resolved)
+        j15[s : s + _FK_CHUNK] = placement.map_positions(world, resolved)
         lowest[s : s + _FK_CHUNK] = world[:, :, 1].min(axis=1)
-    check_bones(j15, jm, skeleton.path, "bones")
+    placement.check_bones(j15, jm, skeleton.path, "bones")
 
-    heading = heading_of(j15) if facing == "auto" else FACING[facing]
-    rot = facing_rotation(heading)
-    j15 = anchor_on_floor(j15 @ rot.T, lowest, anchor=anchor, distance=distance, floor_y=floor_y)
+    heading = placement.heading_of(j15) if facing == "auto" else placement.FACING[facing]
+    rot = placement.facing_rotation(heading)
+    j15 = placement.anchor_on_floor(
+        j15 @ rot.T, lowest, anchor=anchor, distance=distance, floor_y=floor_y
+    )
 
     rest = skeleton.rest_positions() * scale
     info = {
@@ -997,7 +990,7 @@ def acclaim_to_performance(
         "amc_fps": f"{fps:g}",
         "amc_fps_from": "given (AMC files carry no frame rate)",
     }
-    return placed_performance(
+    return placement.placed_performance(
         j15,
         fps,
         source=source if source is not None else f"amc:{Path(motion.path).name}",
