@@ -16,7 +16,12 @@ onset/offset latencies, and the designer's own held-out repetitions; writes
     OPENBLAS_NUM_THREADS=1 python bench/bench_real_people.py [--quick] [--sets utd-arms,hdm05]
         [--recipe robust|paper] [--no-self]
 
-``--quick``: designers 1-2 only and no held-out repetitions (a smoke run).
+``--quick``: designers 1-2 only, no held-out repetitions, no enrolment (a smoke run).
+
+Performer enrolment (``--no-enrol`` skips it): every user also does each cycle once (their first
+repetition), the classifier is refitted with it (``puppet design enrol``), and the user's
+session without those repetitions is scored, beside the zero-shot classifier on the same
+sessions.
 """
 
 from __future__ import annotations
@@ -47,6 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sets", default="utd-arms,utd-legs,hdm05", help="comma-separated cycle sets")
     ap.add_argument("--recipe", default="robust", choices=("robust", "paper"))
     ap.add_argument("--no-self", action="store_true", help="skip the designer's held-out repetitions")
+    ap.add_argument("--no-enrol", action="store_true",
+                    help="skip performer enrolment (each user's first repetition of each cycle)")
     ap.add_argument("--data", type=Path, default=DATA, help="folder holding utd-mhad/, hdm05/, reactidle/")
     args = ap.parse_args(argv)
 
@@ -99,6 +106,19 @@ def main(argv: list[str] | None = None) -> int:
             row["heldout_s5_s8_raw_pct"] = ph["class_accuracy_raw"]
             row["heldout_s5_s8_false_other_pct"] = ph["false_trigger_other_pct"]
             summ["heldout_s5_s8"] = ph
+        if not (args.quick or args.no_enrol):
+            # Performer enrolment (optional item 7): each user's first repetition of every cycle
+            # joins the designer's takes; both figures score the same sessions, which leave
+            # those repetitions out.
+            zero = rp.run_lopo(ds, cset, trainer, designers=designers, enrol_sessions=True)
+            enrolled = rp.run_lopo(ds, cset, trainer, designers=designers, enrol=True,
+                                   progress=lambda m: print("  enrolled " + m, flush=True))
+            pz, pe = zero.summary()["pooled"], enrolled.summary()["pooled"]
+            row["enrol_zero_shot_raw_pct"] = pz["class_accuracy_raw"]
+            row["enrolled_raw_pct"] = pe["class_accuracy_raw"]
+            row["enrolled_false_other_pct"] = pe["false_trigger_other_pct"]
+            row["enrol_fit_s"] = pe["train_s_mean"]
+            summ["enrolment"] = {"zero_shot_same_sessions": pz, "enrolled": pe}
         figures[name] = row
         details[name] = summ
         print(f"\n{name} pooled Table 5 (raw, % of each true class; rows true, columns decided):")

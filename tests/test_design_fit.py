@@ -352,9 +352,11 @@ def test_free_motion_takes_reach_the_classifier(
 
     seen: dict[str, object] = {}
 
-    def fake_train(cycle_takes, rest_take, fps, config=None, rng=None, none_takes=None):  # type: ignore[no-untyped-def]
+    def fake_train(cycle_takes, rest_take, fps, config=None, rng=None, none_takes=None,  # type: ignore[no-untyped-def]
+                   performer_takes=None):
         seen["cycles"] = list(cycle_takes)
         seen["none"] = none_takes
+        seen["performers"] = performer_takes
         raise _StopAtClassifier
 
     monkeypatch.setattr("puppetry.design.fit.train_classifier", fake_train)
@@ -371,7 +373,7 @@ def test_free_motion_takes_reach_the_classifier(
     seen.clear()
     with pytest.raises(_StopAtClassifier):
         fit_profile(load_design(_design(tmp_path, example, BASE)), cv=False)
-    assert seen["none"] is None
+    assert seen["none"] is None and seen["performers"] is None
 
 
 def test_example_free_motion_take(tmp_path: Path, example: dict[str, Path]) -> None:

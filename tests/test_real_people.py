@@ -113,6 +113,29 @@ CLASS_MIN = 52.0
 FALSE_MAX = 23.0
 
 
+def test_performer_enrolment_gains_on_the_same_sessions(utd: rp.Dataset) -> None:
+    """Each user also does every cycle once (their first repetition): refitted with it, the
+    classifier recognises their other repetitions better than zero-shot on the same sessions.
+
+    Measured on this subset (designers s1, s2; 2026-12-20): zero-shot 79.3 %, enrolled 84.4 %
+    (clap 53.4 -> 68.5, curl 87.3 -> 95.8).
+    """
+    cset = rp.CYCLE_SETS["utd-arms"]
+    enrol = rp.enrolment_takes(utd, cset, "s2")
+    assert list(enrol) == ["wave", "clap", "curl"]
+    assert len(rp.enrolment_rest(utd, cset, "s2")) == len(utd.of("s2")) - 3
+    zero = rp.run_lopo(utd, cset, designers=["s1", "s2"], enrol_sessions=True).pooled()
+    enrolled = rp.run_lopo(utd, cset, designers=["s1", "s2"], enrol=True).pooled()
+    z, e = zero.class_accuracy("raw"), enrolled.class_accuracy("raw")
+    assert e >= ENROLLED_MIN and e >= z + ENROL_GAIN_MIN, f"enrolled {e:.1f} % vs zero-shot {z:.1f} %"
+
+
+#: Bounds of :func:`test_performer_enrolment_gains_on_the_same_sessions` (measured 84.4 % and
+#: +5.1 points).
+ENROLLED_MIN = 81.0
+ENROL_GAIN_MIN = 3.0
+
+
 def test_hdm05_actor_imports_through_the_amc_importer() -> None:
     _need(DATA / "hdm05")
     ds = rp.load_hdm05(DATA / "hdm05", people=["bd"], actions=["squat1Reps", "hopBothLegs1hops"])

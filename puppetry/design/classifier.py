@@ -75,7 +75,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -516,6 +516,7 @@ def train_classifier(
     config: ClassifierConfig | None = None,
     rng: np.random.Generator | None = None,
     none_takes: list[Any] | None = None,
+    performer_takes: Sequence[tuple[Mapping[str, Any], Any]] | None = None,
 ) -> MotionClassifier:
     """Train the motion classifier from the designer's takes.
 
@@ -529,6 +530,10 @@ def train_classifier(
         rng: randomness for background points and augmentation (default: seed 0).
         none_takes: optional extra takes of the designer doing anything but the cycles
             (labelled None).
+        performer_takes: optional enrolment (:mod:`puppetry.design.enrol`): per performer,
+            ``(cycles, rest)``, their own short take of some cycles (class name -> (T, 15, 3))
+            and their rest take. Each is seen through the performer's own calibration, as the
+            live classifier sees them once calibrated on that rest take.
 
     Returns:
         the classifier; ``info`` holds the chosen C and gamma, the CV scores, sample counts and
@@ -575,6 +580,24 @@ def train_classifier(
             hold = max(settings.summary_frames, settings.derivative_window)
             for x, src in _perturbed(body, rest_body, fps, hold, gen, cfg.scrambled_none):
                 add(generated, x, src, n, NONE)
+    for p_cycles, p_rest in performer_takes or []:
+        # The performer calibrated on their own rest take: their cycles in the designer's body
+        # coordinates, exactly what the live extractor computes for them after calibration.
+        other = ext.clone()
+        other.calibrate(_positions(p_rest))
+        for name, take in p_cycles.items():
+            if name not in names:
+                raise ValueError(f"enrolment take {name!r} is not a cycle ({', '.join(names)})")
+            c = names.index(name)
+            body = other.body_coordinates(_positions(take))
+            n = body.shape[0]
+            add(samples, body, np.arange(n, dtype=np.float64), n, c)
+            for _ in range(int(cfg.augment_copies or 0)):
+                x, src = _augment(body, rest_body, cfg, fps, gen)
+                add(samples, x, src, n, c)
+        p_body = other.body_coordinates(_positions(p_rest))
+        n = p_body.shape[0]
+        add(samples, p_body, np.arange(n, dtype=np.float64), n, NONE)
     rest_body_take = ext.body_coordinates(rest_pos)
     n = rest_body_take.shape[0]
     add(samples, rest_body_take, np.arange(n, dtype=np.float64), n, NONE)

@@ -635,6 +635,25 @@ def fit_profile(
         none_pos.append(p)
         reports.append(TakeReport(str(t.file), "none", int(lt.positions.shape[0]), lt.fps,
                                   round(lt.missing_pct, 3), "none", int(p.shape[0])))
+    # Enrolled performers: their own takes, as recorded (not warped: the classifier's windows
+    # see the motion as it was done), for the classifier only.
+    performer_pos: list[tuple[dict[str, FloatArray], FloatArray]] = []
+    for who, ptakes in spec.performers.items():
+        p_cycles: dict[str, FloatArray] = {}
+        p_rest: FloatArray | None = None
+        for t in ptakes:
+            lt = loaded[t.index]
+            p = _resampled(lt, fps)
+            if p.shape[0] < 2:
+                raise DesignError(f"{t.label()}: fewer than 2 frames")
+            if t.kind == "rest":
+                p_rest = p
+            else:
+                p_cycles[str(t.cycle)] = p
+            reports.append(TakeReport(str(t.file), f"{t.mimics} ({who})", int(lt.positions.shape[0]),
+                                      lt.fps, round(lt.missing_pct, 3), "enrolment", int(p.shape[0])))
+        assert p_rest is not None  # the spec loader requires one
+        performer_pos.append((p_cycles, p_rest))
     pg.end()
 
     # 3. features ---------------------------------------------------------------------------
@@ -664,7 +683,7 @@ def fit_profile(
     rng = np.random.default_rng(spec.seed)
     try:
         clf = train_classifier(cycle_pos, rest_pos, fps, spec.classifier, rng,
-                               none_takes=none_pos or None)
+                               none_takes=none_pos or None, performer_takes=performer_pos or None)
     except ValueError as exc:
         raise DesignError(f"classifier: {exc}") from None
     pg.end()
@@ -718,7 +737,8 @@ def fit_profile(
         designer=spec.designer,
         recipe=clf.recipe,
         mapping=mapping,
-        classifier_info={**clf.info, "none_take_frames": int(sum(p.shape[0] for p in none_pos))},
+        classifier_info={**clf.info, "none_take_frames": int(sum(p.shape[0] for p in none_pos)),
+                         "enrolled_performers": list(spec.performers)},
         classes=list(clf.classes),
         takes=reports,
         rom_values=rom_values,
@@ -750,6 +770,7 @@ def fit_profile(
     )
     pg.end()
     report.timings = dict(pg.timings)
-    profile.info = {"design": spec.creature_ref, "report": report.summary()}
+    profile.info = {"design": spec.creature_ref, "report": report.summary(),
+                    "performers": list(spec.performers)}
     profile.validate()
     return profile, report

@@ -33,6 +33,7 @@ actors), resampled to :data:`FPS`.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -275,6 +276,8 @@ class DesignerTakes:
     cycles: dict[str, FloatArray]
     rest: FloatArray
     none: list[FloatArray]
+    #: Enrolment (optional): per performer, their short take of each cycle and their rest take.
+    performers: list[tuple[dict[str, FloatArray], FloatArray]] = field(default_factory=list)
 
 
 def _in_fold(ds: Dataset, person: str, action: str, fold: int | None, keep: bool) -> list[Clip]:
@@ -367,7 +370,7 @@ def default_trainer(config: ClassifierConfig | None = None, seed: int = 0) -> Tr
 
     def train(t: DesignerTakes) -> MotionClassifier:
         return train_classifier(t.cycles, t.rest, FPS, config, np.random.default_rng(seed),
-                                none_takes=t.none or None)
+                                none_takes=t.none or None, performer_takes=t.performers or None)
 
     return train
 
@@ -446,10 +449,16 @@ def run_lopo(
     settle_s: float = SETTLE_S,
     rules: Sequence[str] = ("paper", "fast"),
     progress: Callable[[str], None] | None = None,
+    enrol: bool = False,
+    enrol_sessions: bool | None = None,
 ) -> LopoResult:
     """Every designer in turn, scored on every other user (module docstring).
 
     ``idle`` holds (positions, rest) pairs of idle standing people (false triggers on idle).
+    ``enrol``: performer enrolment (:func:`enrolment_takes`): for every user the classifier is
+    refitted with their first repetition of each cycle, which their session then leaves out.
+    ``enrol_sessions`` (default: ``enrol``) leaves those repetitions out without enrolling: the
+    zero-shot figures on the very sessions the enrolled ones are scored on.
     """
     import time
 
@@ -466,8 +475,9 @@ def run_lopo(
     train_s = []
     sessions: dict[str, UserSession] = {}
     for d in who:
+        takes = designer_takes(ds, cset, d)
         t0 = time.perf_counter()
-        clf = train(designer_takes(ds, cset, d))
+        clf = train(takes)
         train_s.append(time.perf_counter() - t0)
         merged: Evaluation | None = None
         fo = [0, 0]
@@ -476,8 +486,15 @@ def run_lopo(
             if u == d:
                 continue
             if u not in sessions:
-                sessions[u] = user_session(ds, cset, u)
+                if enrol if enrol_sessions is None else enrol_sessions:
+                    sessions[u] = user_session(ds, cset, u, clips=enrolment_rest(ds, cset, u))
+                else:
+                    sessions[u] = user_session(ds, cset, u)
             s = sessions[u]
+            if enrol:
+                t0 = time.perf_counter()
+                clf = train(dataclasses.replace(takes, performers=[(enrolment_takes(ds, cset, u), s.rest)]))
+                train_s.append(time.perf_counter() - t0)
             clf.calibrate(s.rest)
             dec = clf.predict(s.positions)
             ev = evaluate(clf, s.positions, s.segments, fps=FPS, rules=rules, settle_s=settle_s,
@@ -500,6 +517,27 @@ def run_lopo(
         if progress is not None:
             progress(f"{cset.name}: designer {d}: {merged.class_accuracy('raw'):.1f} %")
     return LopoResult(cset.name, per, f_other, f_idle, train_s, f_fast)
+
+
+def _first_reps(ds: Dataset, cset: CycleSet, person: str) -> list[Clip]:
+    return [cs[0] for a in cset.cycles if (cs := ds.of(person, a))]
+
+
+def enrolment_takes(ds: Dataset, cset: CycleSet, person: str) -> dict[str, FloatArray]:
+    """A performer's enrolment (optional issue item: each cycle done once): their first clip of
+    every cycle action, cropped to its core as the designer's takes are."""
+    out = {}
+    for c in _first_reps(ds, cset, person):
+        core = c.positions[slice(*core_span(c.positions, FPS, cset.margin_s))]
+        if core.shape[0] > 0:
+            out[cset.cycles[c.action]] = core
+    return out
+
+
+def enrolment_rest(ds: Dataset, cset: CycleSet, person: str) -> list[Clip]:
+    """The performer's clips less the ones :func:`enrolment_takes` used (their test session)."""
+    used = {id(c) for c in _first_reps(ds, cset, person)}
+    return [c for c in ds.of(person) if id(c) not in used]
 
 
 def run_designer_self(

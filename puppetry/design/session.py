@@ -282,7 +282,7 @@ def _entry_text(entry: dict[str, Any]) -> str:
 def supersedes(creature: Creature, plan: TakePlan, old: dict[str, Any]) -> bool:
     """Whether the new take ``plan`` replaces the existing entry ``old``."""
     m = old.get("mimics")
-    if plan.mimics == "none":
+    if plan.mimics == "none" or old.get("performer") is not None:  # a performer's enrolment stays
         return False
     if plan.mimics != "rom":
         return m == plan.mimics
@@ -352,6 +352,53 @@ def edit_design(text: str, creature: Creature, plan: TakePlan, entry: dict[str, 
         raise DesignFileError(f"{where}: editing the takes would change other content; "
                               "edit the file by hand")
     return result, [takes[i] for i in hit]
+
+
+def enrol_design(text: str, performer: str, entries: Sequence[dict[str, Any]],
+                 where: str = "DESIGN.toml") -> tuple[str, int]:
+    """``text`` with the performer's enrolment ``entries`` (``[[take]]`` tables with
+    ``performer = performer``) in place of the ones it had, and how many it replaced.
+
+    Raises :class:`DesignFileError` as :func:`edit_design` does.
+    """
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise DesignFileError(f"{where}: not valid TOML ({exc})") from None
+    takes = doc.get("take", [])
+    if not isinstance(takes, list) or not all(isinstance(t, dict) for t in takes):
+        raise DesignFileError(f"{where}: 'take' must be [[take]] tables")
+    lines = text.splitlines(keepends=True)
+    if lines and not lines[-1].endswith("\n"):
+        lines[-1] += "\n"
+    spans = _take_spans(lines)
+    if len(spans) != len(takes):
+        raise DesignFileError(
+            f"{where}: found {len(spans)} [[take]] headers but {len(takes)} takes; write every take "
+            "as its own [[take]] table so it can be edited")
+    hit = {i for i, t in enumerate(takes) if t.get("performer") == performer}
+    out: list[str] = []
+    cur = 0
+    for i, (a, b) in enumerate(spans):
+        if i in hit:
+            out.extend(lines[cur:a])
+            cur = b
+            while cur < len(lines) and not lines[cur].strip():  # its following blank lines too
+                cur += 1
+    out.extend(lines[cur:])
+    while out and not out[-1].strip():
+        out.pop()
+    new = [{**e, "performer": performer} for e in entries]
+    body = "".join(out) + "".join("\n" + _entry_text(e) for e in new)
+    expected = [t for i, t in enumerate(takes) if i not in hit] + [
+        {k: v for k, v in e.items() if not k.startswith("_")} for e in new]
+    check = tomllib.loads(body)
+    if check.get("take", []) != expected or {k: v for k, v in check.items() if k != "take"} != {
+        k: v for k, v in doc.items() if k != "take"
+    }:
+        raise DesignFileError(f"{where}: editing the takes would change other content; "
+                              "edit the file by hand")
+    return body, len(hit)
 
 
 # -- a recorded take ------------------------------------------------------------------------

@@ -15,6 +15,7 @@ The format is documented for users in ``docs/design-toml.md``. In short::
     # end_s = 20.0
     # peaks = [[0.4, 0.0], [2.1, 1.6]]   # manual warp: (take s, clip s) pairs
     # topic = "capture.skeleton"
+    # performer = "bob"            # enrolment: bob's own rest or cycle take (see below)
 
     [mapping]                      # MappingConfig fields
     epsilon = 0.2
@@ -32,6 +33,11 @@ Decisions (the paper only says the designer mimics the ROM clip and each cycle):
 - Any number of ``mimics = "none"`` takes: free motion that mimics no cycle, extra None-class
   data for the classifier (``train_classifier(none_takes=...)``); not time-warped, so
   ``peaks`` is refused on them (``start_s``/``end_s`` crop them as usual).
+- **Performer enrolment** (``puppet design enrol``): a take with ``performer = "<name>"`` is
+  not the designer's but a performer's, who did a cycle once (``mimics = "cycle:<name>"``, a
+  cycle the designer mimicked) and stood at rest (``mimics = "rest"``, exactly one per
+  performer). The classifier trains on them too, seen through that performer's own
+  calibration; the mapping never sees them. They are not time-warped (``peaks`` is refused).
 - Unknown keys anywhere are errors (a typo must not silently fall back to a default).
 
 All problems raise :class:`DesignSpecError` naming the file, the table and the key.
@@ -55,7 +61,7 @@ from puppetry.rig.rom import dof_groups
 
 DEFAULT_TOPIC = "capture.skeleton"
 TOP_KEYS = ("creature", "sidecar", "designer", "seed", "take", "mapping", "classifier")
-TAKE_KEYS = ("file", "mimics", "dofs", "start_s", "end_s", "peaks", "topic")
+TAKE_KEYS = ("file", "mimics", "dofs", "start_s", "end_s", "peaks", "topic", "performer")
 
 
 class DesignSpecError(ValueError):
@@ -74,6 +80,7 @@ class TakeSpec:
     peaks: tuple[tuple[float, float], ...] | None = None  # (take s, clip s)
     topic: str = DEFAULT_TOPIC
     index: int = 0  # position in the file's [[take]] list, for messages
+    performer: str | None = None  # an enrolled performer's take (None: the designer's)
 
     @property
     def kind(self) -> str:
@@ -86,7 +93,8 @@ class TakeSpec:
         return self.mimics.split(":", 1)[1] if self.kind == "cycle" else None
 
     def label(self) -> str:
-        return f"[[take]] #{self.index + 1} ({self.file.name}, mimics {self.mimics!r})"
+        who = f", performer {self.performer!r}" if self.performer is not None else ""
+        return f"[[take]] #{self.index + 1} ({self.file.name}, mimics {self.mimics!r}{who})"
 
 
 @dataclass
@@ -105,22 +113,36 @@ class DesignSpec:
     classifier_overrides: dict[str, Any] = field(default_factory=dict)
 
     @property
+    def designer_takes(self) -> list[TakeSpec]:
+        """The designer's own takes (every take but the enrolled performers')."""
+        return [t for t in self.takes if t.performer is None]
+
+    @property
     def rom_takes(self) -> list[TakeSpec]:
-        return [t for t in self.takes if t.kind == "rom"]
+        return [t for t in self.designer_takes if t.kind == "rom"]
 
     @property
     def cycle_takes(self) -> list[TakeSpec]:
         """Cycle takes in file order (the classifier's class order)."""
-        return [t for t in self.takes if t.kind == "cycle"]
+        return [t for t in self.designer_takes if t.kind == "cycle"]
 
     @property
     def none_takes(self) -> list[TakeSpec]:
         """Free-motion takes (``mimics = "none"``) in file order: extra None-class data."""
-        return [t for t in self.takes if t.kind == "none"]
+        return [t for t in self.designer_takes if t.kind == "none"]
 
     @property
     def rest_take(self) -> TakeSpec | None:
-        return next((t for t in self.takes if t.kind == "rest"), None)
+        return next((t for t in self.designer_takes if t.kind == "rest"), None)
+
+    @property
+    def performers(self) -> dict[str, list[TakeSpec]]:
+        """Enrolled performer -> their takes (a rest take and cycle takes), in file order."""
+        out: dict[str, list[TakeSpec]] = {}
+        for t in self.takes:
+            if t.performer is not None:
+                out.setdefault(t.performer, []).append(t)
+        return out
 
     def with_recipe(self, recipe: str) -> DesignSpec:
         """The same spec with the classifier recipe replaced.
@@ -323,10 +345,44 @@ def _parse_take(
     topic = t.get("topic", DEFAULT_TOPIC)
     if not isinstance(topic, str) or not topic:
         raise w.err(where, "topic must be a non-empty string")
-    return TakeSpec(file, mimics, dofs, start, end, peaks, topic, i)
+    performer = t.get("performer")
+    if performer is not None:
+        if not isinstance(performer, str) or not performer.strip():
+            raise w.err(where, "performer must be a non-empty string (the enrolled performer's name)")
+        if kind not in ("cycle", "rest"):
+            raise w.err(where, f"a performer's take mimics a cycle or \"rest\", not {mimics!r}")
+        if peaks is not None:
+            raise w.err(where, "peaks make no sense for a performer's enrolment take (it is not warped)")
+        performer = performer.strip()
+    return TakeSpec(file, mimics, dofs, start, end, peaks, topic, i, performer)
 
 
-def _check_coverage(w: _Where, creature: Creature, takes: list[TakeSpec]) -> None:
+def _check_performers(w: _Where, takes: list[TakeSpec]) -> None:
+    designed = {t.mimics for t in takes if t.performer is None and t.kind == "cycle"}
+    seen: dict[tuple[str, str], TakeSpec] = {}
+    for t in takes:
+        if t.performer is None:
+            continue
+        key = (t.performer, t.mimics)
+        if key in seen:
+            raise w.err(t.label(), f"performer {t.performer!r} already has a {t.mimics!r} take: "
+                                   f"{seen[key].label()}")
+        seen[key] = t
+        if t.kind == "cycle" and t.mimics not in designed:
+            raise w.err(t.label(), f"the designer has no {t.mimics!r} take, so the classifier has no "
+                                   "such class to enrol")
+    for name in {t.performer for t in takes if t.performer is not None}:
+        if (name, "rest") not in seen:
+            raise w.err("", f"performer {name!r} has no rest take ([[take]] with performer = "
+                            f"{name!r}, mimics = \"rest\"): their enrolment is seen through their "
+                            "own calibration")
+        if not any(p == name and m != "rest" for p, m in seen):
+            raise w.err("", f"performer {name!r} has no cycle take to enrol")
+
+
+def _check_coverage(w: _Where, creature: Creature, all_takes: list[TakeSpec]) -> None:
+    _check_performers(w, all_takes)
+    takes = [t for t in all_takes if t.performer is None]
     roms = [t for t in takes if t.kind == "rom"]
     if creature.rom is None:
         raise w.err("", f"creature {creature.name!r} has no ROM clip to mimic")

@@ -8,6 +8,9 @@
   frame accuracy (paper Table 5 style) and onset/offset latency per class; without ``--rest``
   the performer is calibrated as the live classify service does it (on their first still
   second, :mod:`puppetry.classify.calibration`), so the figures are the live stack's;
+- ``puppet design enrol DESIGN.toml --performer NAME --rest REST.mcap --take CYCLE=FILE ...
+  -o PROFILE [--save]``: performer enrolment: refit with a new performer's own takes (each
+  cycle done once) besides the designer's;
 - ``puppet design example CREATURE -o DIR [--seed N] [--free-s S]``: synthetic designer takes, a
   ready DESIGN.toml and a labelled naive-user test recording, to try the two commands above
   (``--free-s``: also S seconds of designer free motion as a ``mimics = "none"`` take).
@@ -19,6 +22,7 @@ The DESIGN.toml and labels formats are documented in ``docs/design-toml.md``. Er
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -29,6 +33,8 @@ from puppetry.design.example import EXAMPLE_FREE_S, write_example
 
 TOPIC = "capture.skeleton"
 EXIT_ERROR = 2
+#: ``FILE@START:END`` in ``puppet design enrol --take`` (seconds from the take's first frame).
+_CROP = re.compile(r"@(\d+(?:\.\d*)?):(\d+(?:\.\d*)?)$")
 
 
 class _CliError(Exception):
@@ -43,11 +49,40 @@ def _fail(msg: str) -> int:
 # -- fit ---------------------------------------------------------------------------------------
 
 
-def _cmd_fit(args: argparse.Namespace) -> int:
+def _fit_with_bar(spec: Any, quiet: bool, cv: bool) -> tuple[Any, Any]:
+    """:func:`fit_profile` under a progress bar (on stderr)."""
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn
 
-    from puppetry.design.fit import DesignError, fit_profile
+    from puppetry.design.fit import fit_profile
+
+    with Progress(
+        TextColumn("[bold]design fit[/bold] {task.description:<12}"),
+        BarColumn(),
+        TaskProgressColumn(),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+        transient=False,
+        disable=quiet,
+    ) as bar:
+        task = bar.add_task("load", total=1.0)
+
+        def progress(stage: str, fraction: float) -> None:
+            bar.update(task, completed=fraction, description=stage)
+
+        profile, report = fit_profile(spec, progress=progress, cv=cv)
+        bar.update(task, completed=1.0, description="done")
+    return profile, report
+
+
+def _wrote(profile: Any, report: Any, out: Path) -> None:
+    print(f"wrote profile {out} ({report.creature}, {len(profile.dof_names)} DOFs, "
+          f"{len(profile.feature_spec['names'])} features, classes "
+          f"{', '.join(report.classes)}, recipe {report.recipe}) in {report.total_s:.2f} s")
+
+
+def _cmd_fit(args: argparse.Namespace) -> int:
+    from puppetry.design.fit import DesignError
     from puppetry.design.spec import DesignSpecError, load_design
     from puppetry.profile import ProfileError
 
@@ -55,27 +90,9 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         spec = load_design(args.design)
         if args.recipe:
             spec = spec.with_recipe(args.recipe)
-        console = Console(stderr=True)
-        with Progress(
-            TextColumn("[bold]design fit[/bold] {task.description:<12}"),
-            BarColumn(),
-            TaskProgressColumn(),
-            TimeElapsedColumn(),
-            console=console,
-            transient=False,
-            disable=args.quiet,
-        ) as bar:
-            task = bar.add_task("load", total=1.0)
-
-            def progress(stage: str, fraction: float) -> None:
-                bar.update(task, completed=fraction, description=stage)
-
-            profile, report = fit_profile(spec, progress=progress, cv=not args.no_cv)
-            bar.update(task, completed=1.0, description="done")
+        profile, report = _fit_with_bar(spec, args.quiet, cv=not args.no_cv)
         out = profile.save(args.output)
-        print(f"wrote profile {out} ({report.creature}, {len(profile.dof_names)} DOFs, "
-              f"{len(profile.feature_spec['names'])} features, classes "
-              f"{', '.join(report.classes)}, recipe {report.recipe}) in {report.total_s:.2f} s")
+        _wrote(profile, report, out)
         print(f"ROM check: median per-DOF correlation {report.median_rom_correlation():.3f}")
         if args.report:
             from tools.viz.design_report import write_report
@@ -83,6 +100,85 @@ def _cmd_fit(args: argparse.Namespace) -> int:
             path = write_report(report, args.report, profile_path=out)
             print(f"wrote report {path}")
     except (DesignSpecError, DesignError, ProfileError, OSError) as exc:
+        return _fail(str(exc))
+    return 0
+
+
+# -- enrol -------------------------------------------------------------------------------------
+
+
+def _enrol_entries(design: Path, rest: str, takes: list[str], topic: str | None) -> list[dict[str, Any]]:
+    """The ``[[take]]`` tables of ``puppet design enrol``'s arguments (paths as the file will
+    hold them: relative to the DESIGN.toml's folder when inside it)."""
+
+    def rel(file: str) -> str:
+        p = Path(file).resolve()
+        try:
+            return str(p.relative_to(design.parent.resolve()))
+        except ValueError:
+            return str(p)
+
+    out: list[dict[str, Any]] = [{"file": rel(rest), "mimics": "rest"}]
+    for t in takes:
+        cycle, sep, file = t.partition("=")
+        if not sep or not cycle.strip() or not file.strip():
+            raise _CliError(f"--take {t!r}: expected CYCLE=FILE[@START:END] (for example "
+                            "walk=bob_walk.mcap or walk=bob_session.mcap@3:8)")
+        entry: dict[str, Any] = {"mimics": f"cycle:{cycle.strip()}"}
+        crop = _CROP.search(file)
+        if crop:
+            file = file[: crop.start()]
+            entry["start_s"], entry["end_s"] = float(crop.group(1)), float(crop.group(2))
+            if entry["end_s"] <= entry["start_s"]:
+                raise _CliError(f"--take {t!r}: the crop's end ({crop.group(2)} s) must come after "
+                                f"its start ({crop.group(1)} s)")
+        out.append({"file": rel(file.strip()), **entry})
+    if topic is not None:
+        for e in out:
+            e["topic"] = topic
+    return out
+
+
+def _cmd_enrol(args: argparse.Namespace) -> int:
+    import tomllib
+
+    from puppetry.design.fit import DesignError
+    from puppetry.design.session import DesignFileError, enrol_design
+    from puppetry.design.spec import DesignSpecError, design_from_dict
+    from puppetry.profile import ProfileError
+
+    design = Path(args.design)
+    who = args.performer.strip()
+    try:
+        if not who:
+            raise _CliError("--performer must be a non-empty name")
+        if not args.take:
+            raise _CliError("give at least one --take CYCLE=FILE (the performer doing that cycle once)")
+        text = design.read_text(encoding="utf-8")
+        try:
+            doc = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise DesignSpecError(f"{design}: not valid TOML ({exc})") from None
+        entries = _enrol_entries(design, args.rest, args.take, args.topic)
+        old = doc.get("take", [])
+        kept = [t for t in old if not (isinstance(t, dict) and t.get("performer") == who)]
+        doc["take"] = [*kept, *({**e, "performer": who} for e in entries)]
+        spec = design_from_dict(doc, design.parent, str(design))
+        spec.path = design.resolve()
+        profile, report = _fit_with_bar(spec, args.quiet, cv=False)
+        out = profile.save(args.output)
+        _wrote(profile, report, out)
+        others = [p for p in spec.performers if p != who]
+        print(f"enrolled {who!r}: {len(entries) - 1} cycle take(s) and a rest take"
+              + (f" (also enrolled: {', '.join(others)})" if others else ""))
+        if args.save:
+            new_text, replaced = enrol_design(text, who, entries, str(design))
+            tmp = design.with_name(design.name + ".tmp")
+            tmp.write_text(new_text, encoding="utf-8")
+            tmp.replace(design)
+            print(f"saved the enrolment in {design}"
+                  + (f" (replacing {replaced} earlier take(s) of {who!r})" if replaced else ""))
+    except (DesignSpecError, DesignError, DesignFileError, ProfileError, _CliError, OSError) as exc:
         return _fail(str(exc))
     return 0
 
@@ -198,7 +294,7 @@ def _cmd_example(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: Any) -> None:
-    """Add ``puppet design {fit,evaluate,example}``."""
+    """Add ``puppet design {fit,enrol,evaluate,example,record}``."""
     p = subparsers.add_parser("design", help="design phase: fit and evaluate puppet profiles",
                               description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -214,6 +310,27 @@ def register(subparsers: Any) -> None:
                    help="skip the cross-validated confusion matrix (faster)")
     f.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     f.set_defaults(func=_cmd_fit)
+
+    n = sub.add_parser(
+        "enrol", help="refit a profile with a new performer's own takes (each cycle once)",
+        description="Performer enrolment: the performer stands still for a rest take and does "
+        "each cycle once (about 5 s each, recorded with `puppet record` or `puppet design "
+        "record`); the profile is refitted with the designer's takes plus these, which the "
+        "classifier sees through the performer's own calibration. Live, give the performer's "
+        "rest (`puppet rest capture`) as usual. --save keeps the takes in the DESIGN.toml "
+        "([[take]] tables with performer = NAME) so later fits include them.")
+    n.add_argument("design", help="DESIGN.toml (docs/design-toml.md)")
+    n.add_argument("--performer", required=True, help="the performer's name")
+    n.add_argument("--rest", required=True, help="recording of the performer standing at rest")
+    n.add_argument("--take", action="append", default=[], metavar="CYCLE=FILE[@START:END]",
+                   help="the performer doing CYCLE once (repeat per cycle; @START:END crops, in "
+                        "seconds from the recording's first frame)")
+    n.add_argument("--topic", default=None, help="skeleton topic of the recordings")
+    n.add_argument("-o", "--output", required=True, help="profile file to write")
+    n.add_argument("--save", action="store_true",
+                   help="also add the takes to the DESIGN.toml (replacing this performer's earlier ones)")
+    n.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    n.set_defaults(func=_cmd_enrol)
 
     e = sub.add_parser(
         "evaluate", help="score a profile's classifier on a labelled recording",
