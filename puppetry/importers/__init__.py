@@ -6,6 +6,11 @@
 :mod:`~puppetry.importers.joint_maps` (BVH joint names -> the 15 stack joints). Every defect of
 an input file raises :class:`PerformanceImportError` (a ``ValueError``) naming the file, the line
 and what was expected.
+
+What the format modules share: :mod:`~puppetry.importers.placement` (a skeleton's nodes onto the
+15 joints and the figure in front of the sensor; BVH and ASF/AMC),
+:mod:`~puppetry.importers.text_lines` (line-by-line reading with a bounded line length) and
+:mod:`~puppetry.importers.limits` (the final plausibility check).
 """
 
 from __future__ import annotations
