@@ -527,6 +527,7 @@ class Coupler:
         else:
             x = self.classifier.features.step(positions)
             decision = int(self.classifier.svm.predict(x))
+        decision = self.classifier.gate_one(x, decision)
         state = self.queues.update(decision)
         if state.active < 0:
             return CouplingResult(decision, state, -1, None, None)

@@ -148,6 +148,42 @@ def test_old_arrays_without_new_keys_still_load() -> None:
     take = naive_user_take(cr, "run", preset("child"), np.random.default_rng(16), seconds=2.0)
     np.testing.assert_array_equal(back.predict(take.positions), clf.predict(take.positions))
 
+def test_motion_gate_only_removes_cycles_where_their_joints_stand_still() -> None:
+    cr, trained = _trained("dinosaur", "robust")
+    d = trained.to_arrays()
+    clf = MotionClassifier.from_arrays(d)  # a copy: the cached one stays uncalibrated
+    assert clf.gate_joints is not None and clf.gate_min is not None
+    assert clf.gate_joints.shape == (clf.num_classes, 15) and clf.gate_joints.any(axis=1).all()
+    assert np.all(clf.gate_min > 0)
+    ungated = MotionClassifier.from_arrays({k: v for k, v in d.items() if not k.startswith("gate_")})
+    assert ungated.gate_joints is None  # profiles made before the gate load without one
+    rng = np.random.default_rng(21)
+    user = preset("tall")
+    rest = rest_take(user, 1.0, rng, fps=FPS).positions
+    # Standing, with sensor noise and a slow sway: whatever the SVM reads, no cycle.
+    still = rest_take(user, 6.0, rng, fps=FPS, noise=NoiseConfig.light()).positions
+    still = still + 0.02 * np.sin(np.linspace(0, 6 * np.pi, still.shape[0]))[:, None, None]
+    runs = naive_user_take(cr, "run", user, rng, seconds=4.0).positions
+    for c in (clf, ungated):
+        c.calibrate(rest)
+    for take in (still, runs):
+        feats = clf.features.transform(take)
+        g, u = clf.decide(feats), ungated.decide(feats)
+        kept = g >= 0
+        np.testing.assert_array_equal(g[kept], u[kept])  # the gate never adds or swaps a class
+        amp = clf.motion_amplitude(feats)
+        for t in np.flatnonzero(u != g):  # and removes only where the cycle's joints are still
+            assert g[t] == -1 and amp[t, clf.gate_joints[u[t]]].sum() < clf.gate_min[u[t]]
+        # the live path's per-frame gate is the batch gate
+        assert [clf.gate_one(f, int(x)) for f, x in zip(feats, u)] == g.tolist()
+    assert np.all(clf.predict(still)[clf.features.warmup:] == -1)
+    run = clf.classes.index("run")
+    assert np.mean(clf.predict(runs) == run) >= np.mean(ungated.predict(runs) == run) - 0.05
+    bad = dict(d, gate_min=-np.asarray(d["gate_min"]))
+    with pytest.raises(ValueError, match="gate_min"):
+        MotionClassifier.from_arrays(bad)
+
+
 # -- SVM from arrays -----------------------------------------------------------------------------
 
 

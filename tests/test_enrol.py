@@ -115,9 +115,10 @@ def test_cli_enrol_errors_exit_2(example: Path, tmp_path: Path, take: str, messa
         ('[[take]]\nfile = "test-user.mcap"\nmimics = "cycle:walk"\nperformer = ""\n', "performer must be a non-empty"),
         ('[[take]]\nfile = "test-user.mcap"\nmimics = "cycle:walk"\nperformer = "bob"\npeaks = [[0, 0]]\n',
          "not warped"),
-        ('[[take]]\nfile = "test-user-rest.mcap"\nmimics = "rest"\nperformer = "bob"\n'
-         '[[take]]\nfile = "test-user.mcap"\nmimics = "cycle:walk"\nperformer = "bob"\n'
-         '[[take]]\nfile = "test-user.mcap"\nmimics = "cycle:walk"\nperformer = "bob"\n', "already has a 'cycle:walk'"),
+        (('[[take]]\nfile = "test-user-rest.mcap"\nmimics = "rest"\nperformer = "bob"\n'
+          '[[take]]\nfile = "test-user.mcap"\nmimics = "cycle:walk"\nperformer = "bob"\n'
+          '[[take]]\nfile = "test-user.mcap"\nmimics = "cycle:walk"\nperformer = "bob"\n'),
+         "already has a 'cycle:walk'"),
     ],
 )
 def test_performer_takes_in_design_toml_are_checked(example: Path, tmp_path: Path, extra: str, message: str) -> None:

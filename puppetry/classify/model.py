@@ -17,13 +17,22 @@ from numpy.typing import NDArray
 
 from puppetry.classify.features import NONE, NONE_LABEL, FeatureExtractor, FeatureSettings
 from puppetry.classify.svm import SvmDecision
-from puppetry.human import NUM_JOINTS
+from puppetry.human import JOINTS, NUM_JOINTS
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 ARRAYS_FORMAT = "creature-puppetry/motion-classifier"
 ARRAYS_VERSION = 1
+
+
+def std_block_index(settings: FeatureSettings) -> NDArray[np.int64] | None:
+    """Indices (15, 3) of the window position-std features, or None without that block."""
+    names = {n: i for i, n in enumerate(settings.names())}
+    try:
+        return np.array([[names[f"std:{j}:{a}"] for a in "xyz"] for j in JOINTS], dtype=np.int64)
+    except KeyError:
+        return None
 
 
 @dataclass
@@ -45,9 +54,22 @@ class MotionClassifier:
     #: The fitted scikit-learn SVC when trained in this process (not stored by to_arrays; the
     #: runtime uses :attr:`svm`). Input to it is standardized with ``svm.mean``/``svm.scale``.
     sklearn_model: Any = field(default=None, repr=False, compare=False)
+    #: Motion gate (:meth:`gate`): per class, the joints whose motion makes the cycle (K, 15)
+    #: and the least summed motion amplitude (metres, designer size) a frame needs to be given
+    #: that class (K,). None: no gate (the paper recipe, and profiles made before it).
+    gate_joints: NDArray[np.bool_] | None = None
+    gate_min: FloatArray | None = None
 
     def __post_init__(self) -> None:
         self.features = FeatureExtractor(self.settings, self.reference_scale, self.reference_rest)
+        self._std_idx = std_block_index(self.settings)
+        if self.gate_joints is not None or self.gate_min is not None:
+            if self.gate_joints is None or self.gate_min is None or self._std_idx is None:
+                raise ValueError("a motion gate needs gate_joints, gate_min and the window std features")
+            self.gate_joints = np.asarray(self.gate_joints, dtype=bool).reshape(self.num_classes, NUM_JOINTS)
+            self.gate_min = np.asarray(self.gate_min, dtype=np.float64).reshape(self.num_classes)
+            if not np.all(np.isfinite(self.gate_min)) or np.any(self.gate_min < 0):
+                raise ValueError("gate_min must be finite and >= 0")
 
     @property
     def num_classes(self) -> int:
@@ -67,11 +89,44 @@ class MotionClassifier:
 
     def step(self, positions: FloatArray) -> int:
         """Decision for one new frame (15, 3)."""
-        return int(self.svm.predict(self.features.step(positions)))
+        x = self.features.step(positions)
+        return self.gate_one(x, int(self.svm.predict(x)))
 
     def decide(self, features: FloatArray) -> IntArray:
         """Decisions (T,) for feature rows (T, D)."""
-        return np.asarray(self.svm.predict(np.atleast_2d(features)), dtype=np.int64)
+        x = np.atleast_2d(features)
+        return self.gate(x, np.asarray(self.svm.predict(x), dtype=np.int64))
+
+    def motion_amplitude(self, features: FloatArray) -> FloatArray:
+        """Per joint, the window's motion amplitude (T, 15) (or (15,) for one row): the norm of
+        its position std over the summary window, in metres at the designer's size."""
+        assert self._std_idx is not None, "no window std features"
+        s = np.asarray(features)[..., self._std_idx]
+        return np.sqrt(np.einsum("...jk,...jk->...j", s, s))
+
+    def gate(self, features: FloatArray, decisions: IntArray) -> IntArray:
+        """The motion gate on decisions (T,) of feature rows (T, D): a cycle decision becomes
+        None where the cycle's own joints barely move (summed amplitude under ``gate_min``):
+        someone standing and fidgeting is not waving, however the SVM's pose features read."""
+        if self.gate_joints is None or self.gate_min is None:
+            return decisions
+        dec = np.asarray(decisions, dtype=np.int64).copy()
+        cyc = dec >= 0
+        if not cyc.any():
+            return dec
+        amp = self.motion_amplitude(np.asarray(features)[cyc])
+        c = dec[cyc]
+        moved = np.einsum("tj,tj->t", amp, self.gate_joints[c].astype(np.float64))
+        dec[np.flatnonzero(cyc)[moved < self.gate_min[c]]] = NONE
+        return dec
+
+    def gate_one(self, x: FloatArray, decision: int) -> int:
+        """:meth:`gate` for one feature vector (D,) and its decision (the live path)."""
+        if decision < 0 or self.gate_joints is None or self.gate_min is None:
+            return decision
+        amp = self.motion_amplitude(x)
+        moved = float(np.sum(amp[self.gate_joints[decision]]))
+        return NONE if moved < float(self.gate_min[decision]) else decision
 
     def predict(self, positions: FloatArray) -> IntArray:
         """Decisions (T,) for a whole take (T, 15, 3), as online from a reset."""
@@ -108,6 +163,10 @@ class MotionClassifier:
             "gamma": float(svm.gamma),
             "svm_classes": np.asarray(svm.classes, dtype=np.int64),
             "info_json": json.dumps(self.info, sort_keys=True),
+            **({} if self.gate_joints is None or self.gate_min is None else {
+                "gate_joints": np.asarray(self.gate_joints, dtype=np.int64),
+                "gate_min": np.asarray(self.gate_min, dtype=np.float64),
+            }),
         }
 
     @classmethod
@@ -151,4 +210,8 @@ class MotionClassifier:
             reference_rest=np.asarray(d["reference_rest"], dtype=np.float64).reshape(NUM_JOINTS, 3),
             svm=svm,
             info=json.loads(str(np.asarray(d.get("info_json", "{}")))),
+            # Added after version 1 shipped (optional): older arrays have no gate.
+            gate_joints=(None if "gate_joints" not in d
+                         else np.asarray(d["gate_joints"], dtype=np.int64).astype(bool)),
+            gate_min=None if "gate_min" not in d else np.asarray(d["gate_min"], dtype=np.float64),
         )

@@ -91,7 +91,7 @@ from puppetry.classify.features import (
     fill_missing,
     hold_last,
 )
-from puppetry.classify.model import ARRAYS_FORMAT, ARRAYS_VERSION, MotionClassifier
+from puppetry.classify.model import ARRAYS_FORMAT, ARRAYS_VERSION, MotionClassifier, std_block_index
 from puppetry.classify.svm import SvmDecision, arrays_from_sklearn
 from puppetry.human import INDEX, NUM_JOINTS
 
@@ -138,6 +138,7 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         "balanced": False,
         "augment_joint_gain": 0.0,
         "max_frames_per_take": 240,
+        "motion_gate": 0.0,
     },
     "robust": {
         "derivative_window": 15,
@@ -176,6 +177,11 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         "balanced": False,
         "augment_joint_gain": 0.0,
         "max_frames_per_take": 90,
+        # Measured (2026-12-20) on UTD-MHAD s1-s4 (arms set) with ReActIdle persons 000/002 as
+        # the idle standing (all development data; the reported idle people are 003/007/008):
+        # 0 / 0.15 / 0.25 / 0.35 / 0.5 took idle false triggers 22.4 / 4.2 / 1.9 / 1.0 / 0.3 %
+        # and the mean per-class 70.4 / 70.4 / 70.1 / 65.8 / 58.2 %.
+        "motion_gate": 0.25,
     },
 }
 
@@ -228,6 +234,10 @@ class ClassifierConfig:
     #: naive users they take more cycle frames into None than they keep free motion out).
     scrambled_none: bool = False
     balanced: bool | None = None
+    #: Motion gate (:meth:`MotionClassifier.gate`): a cycle decision needs the cycle's own
+    #: joints (those moving at least half as much as its most moving joint in the designer's
+    #: take) to move at least this fraction of the designer's median summed amplitude; 0 = off.
+    motion_gate: float | None = None
     augment_tempo: tuple[float, float] = (0.6, 1.6)
     augment_amplitude: tuple[float, float] = (0.6, 1.5)
     augment_jitter_m: float = 0.05
@@ -726,6 +736,7 @@ def train_classifier(
         mean=mean,
         scale=scale,
     )
+    gate_joints, gate_min = _motion_gate(ext, bodies, names, float(cfg.motion_gate or 0.0))
     info = {
         "C": best[0],
         "gamma_per_dim": best[1],
@@ -748,4 +759,23 @@ def train_classifier(
         svm=svm,
         info=info,
         sklearn_model=svc,
+        gate_joints=gate_joints,
+        gate_min=gate_min,
     )
+
+
+def _motion_gate(ext: FeatureExtractor, bodies: Mapping[int, FloatArray], names: Sequence[str],
+                 ratio: float) -> tuple[NDArray[np.bool_] | None, FloatArray | None]:
+    """The motion gate's arrays from the designer's cycle takes (body coordinates), or None."""
+    idx = std_block_index(ext.settings)
+    if ratio <= 0.0 or idx is None:
+        return None, None
+    joints = np.zeros((len(names), NUM_JOINTS), dtype=bool)
+    least = np.zeros(len(names))
+    for c in range(len(names)):
+        s = ext.features_of_body(bodies[c])[ext.warmup:, idx]
+        amp = np.sqrt(np.einsum("tjk,tjk->tj", s, s))
+        med = np.median(amp, axis=0)
+        joints[c] = med >= 0.5 * float(med.max())
+        least[c] = ratio * float(np.median(amp[:, joints[c]].sum(axis=1)))
+    return joints, least

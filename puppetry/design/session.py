@@ -258,6 +258,38 @@ def _take_spans(lines: list[str]) -> list[tuple[int, int]]:
     return spans
 
 
+def _parsed_takes(text: str, where: str) -> tuple[dict[str, Any], list[dict[str, Any]], list[str],
+                                                 list[tuple[int, int]]]:
+    """The document, its takes, its lines and each take's line span; :class:`DesignFileError`
+    when the takes are not plain ``[[take]]`` tables (the edit could not be placed)."""
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise DesignFileError(f"{where}: not valid TOML ({exc})") from None
+    takes = doc.get("take", [])
+    if not isinstance(takes, list) or not all(isinstance(t, dict) for t in takes):
+        raise DesignFileError(f"{where}: 'take' must be [[take]] tables")
+    lines = text.splitlines(keepends=True)
+    if lines and not lines[-1].endswith("\n"):
+        lines[-1] += "\n"
+    spans = _take_spans(lines)
+    if len(spans) != len(takes):
+        raise DesignFileError(
+            f"{where}: found {len(spans)} [[take]] headers but {len(takes)} takes; write every take "
+            "as its own [[take]] table so the file can be edited")
+    return doc, takes, lines, spans
+
+
+def _check_edit(result: str, doc: dict[str, Any], expected: list[dict[str, Any]], where: str) -> None:
+    """Refuse an edit that changed anything but the takes (read back, compared)."""
+    check = tomllib.loads(result)
+    if check.get("take", []) != expected or {k: v for k, v in check.items() if k != "take"} != {
+        k: v for k, v in doc.items() if k != "take"
+    }:
+        raise DesignFileError(f"{where}: editing the takes would change other content; "
+                              "edit the file by hand")
+
+
 def take_entry(plan: TakePlan, file: str, topic: str | None, note: str) -> dict[str, Any]:
     """The ``[[take]]`` table for a recorded take (as TOML values)."""
     entry: dict[str, Any] = {"file": file, "mimics": plan.mimics}
@@ -304,21 +336,7 @@ def edit_design(text: str, creature: Creature, plan: TakePlan, entry: dict[str, 
     Raises :class:`DesignFileError` when the file's takes are not plain ``[[take]]`` tables or
     the edit would change anything but the takes.
     """
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise DesignFileError(f"{where}: not valid TOML ({exc})") from None
-    takes = doc.get("take", [])
-    if not isinstance(takes, list) or not all(isinstance(t, dict) for t in takes):
-        raise DesignFileError(f"{where}: 'take' must be [[take]] tables")
-    lines = text.splitlines(keepends=True)
-    if lines and not lines[-1].endswith("\n"):
-        lines[-1] += "\n"
-    spans = _take_spans(lines)
-    if len(spans) != len(takes):
-        raise DesignFileError(
-            f"{where}: found {len(spans)} [[take]] headers but {len(takes)} takes; write every take "
-            "as its own [[take]] table so the session can edit the file")
+    doc, takes, lines, spans = _parsed_takes(text, where)
     hit = [i for i, t in enumerate(takes) if supersedes(creature, plan, t)]
     new_text = _entry_text(entry)
     clean = {k: v for k, v in entry.items() if not k.startswith("_")}
@@ -345,12 +363,7 @@ def edit_design(text: str, creature: Creature, plan: TakePlan, entry: dict[str, 
         after = lines[at:]
         out = [*before, *sep, new_text, *(["\n"] if after and after[0].strip() else []), *after]
     result = "".join(out)
-    check = tomllib.loads(result)
-    if check.get("take", []) != expected or {k: v for k, v in check.items() if k != "take"} != {
-        k: v for k, v in doc.items() if k != "take"
-    }:
-        raise DesignFileError(f"{where}: editing the takes would change other content; "
-                              "edit the file by hand")
+    _check_edit(result, doc, expected, where)
     return result, [takes[i] for i in hit]
 
 
@@ -361,21 +374,7 @@ def enrol_design(text: str, performer: str, entries: Sequence[dict[str, Any]],
 
     Raises :class:`DesignFileError` as :func:`edit_design` does.
     """
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise DesignFileError(f"{where}: not valid TOML ({exc})") from None
-    takes = doc.get("take", [])
-    if not isinstance(takes, list) or not all(isinstance(t, dict) for t in takes):
-        raise DesignFileError(f"{where}: 'take' must be [[take]] tables")
-    lines = text.splitlines(keepends=True)
-    if lines and not lines[-1].endswith("\n"):
-        lines[-1] += "\n"
-    spans = _take_spans(lines)
-    if len(spans) != len(takes):
-        raise DesignFileError(
-            f"{where}: found {len(spans)} [[take]] headers but {len(takes)} takes; write every take "
-            "as its own [[take]] table so it can be edited")
+    doc, takes, lines, spans = _parsed_takes(text, where)
     hit = {i for i, t in enumerate(takes) if t.get("performer") == performer}
     out: list[str] = []
     cur = 0
@@ -392,12 +391,7 @@ def enrol_design(text: str, performer: str, entries: Sequence[dict[str, Any]],
     body = "".join(out) + "".join("\n" + _entry_text(e) for e in new)
     expected = [t for i, t in enumerate(takes) if i not in hit] + [
         {k: v for k, v in e.items() if not k.startswith("_")} for e in new]
-    check = tomllib.loads(body)
-    if check.get("take", []) != expected or {k: v for k, v in check.items() if k != "take"} != {
-        k: v for k, v in doc.items() if k != "take"
-    }:
-        raise DesignFileError(f"{where}: editing the takes would change other content; "
-                              "edit the file by hand")
+    _check_edit(body, doc, expected, where)
     return body, len(hit)
 
 
