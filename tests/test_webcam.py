@@ -8,6 +8,7 @@ keypoints). The tests fail, never skip, when the footage or MediaPipe is missing
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -16,6 +17,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -525,3 +527,106 @@ def test_rest_capture_from_the_webcam(base: Path) -> None:
     assert (base / "squatter.json").is_file()
     m = re.search(r"head-to-foot ([0-9.]+) m", r.stdout)
     assert m and 1.0 < float(m.group(1)) < 2.0, r.stdout
+
+
+# -- the stage's camera view (preview) -----------------------------------------------------------------
+
+
+def test_preview_record_is_a_small_jpeg_with_the_landmarks(squats: list[W.LandmarkFrame]) -> None:
+    import base64
+
+    import cv2
+
+    frame = next(iter(W.iter_video(str(SQUATS))))
+    lf = squats[0]
+    rec = json.loads(W.preview_record(frame, lf, size=240, quality=70))
+    # Portrait 720x1280: the longer side becomes 240.
+    assert (rec["width"], rec["height"], rec["thumb_width"], rec["thumb_height"]) == (720, 1280, 135, 240)
+    img = cv2.imdecode(np.frombuffer(base64.b64decode(rec["jpeg"]), np.uint8), cv2.IMREAD_COLOR)
+    assert img.shape == (240, 135, 3)
+    # The thumbnail is the frame, smaller (JPEG at quality 70: a few grey levels off on average).
+    ref = cv2.resize(frame, (135, 240), interpolation=cv2.INTER_AREA)
+    assert np.abs(img.astype(float) - ref).mean() < 6.0
+    lms = np.array(rec["landmarks"])
+    assert lms.shape == (33, 3) and rec["found"] and rec["index"] == 0 and rec["grab_ns"] == lf.grab_ns
+    np.testing.assert_allclose(lms[:, :2], lf.image[:, :2], atol=1e-4)
+    np.testing.assert_allclose(lms[:, 2], lf.vis, atol=1e-3)
+    assert len(W.preview_record(frame, lf, size=640, quality=95)) < W.PREVIEW_MAX_BYTES
+    nobody = json.loads(W.preview_record(frame, W.LandmarkFrame(3, 1, 2, 720, 1280, False)))
+    assert nobody["landmarks"] == [] and not nobody["found"]
+    with pytest.raises(ValueError, match="preview_size"):
+        W.WebcamOptions(preview_size=4000)
+
+
+def test_worker_writes_previews_only_while_asked_at_a_bounded_rate(tmp_path: Path) -> None:
+    need(SQUATS)
+    opts = W.WebcamOptions(video=str(SQUATS), loop=True, preview_hz=4.0)
+    src = W.WebcamSource(opts)
+    src.open()
+    record, want = W.preview_paths(tmp_path, "p1")
+    assert (record.name, want.name) == ("camera-p1.json", "camera-p1.want")
+
+    def run(seconds: float, touch: bool) -> tuple[int, set[int]]:
+        """Poll the source for ``seconds`` (asking for previews or not): results, distinct previews."""
+        results, seen = 0, set()
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            if touch:
+                want.touch()
+            results += len(src.poll(time.monotonic_ns()))
+            with contextlib.suppress(OSError, ValueError):
+                seen.add(json.loads(record.read_bytes())["grab_ns"])
+            time.sleep(0.02)
+        return results, seen
+
+    try:
+        src.set_run_dir(tmp_path, "p1")
+        quiet, seen = run(2.0, touch=False)
+        assert quiet > 0 and not seen and not record.exists()  # nobody asks: nothing is written
+        asked, seen = run(3.0, touch=True)
+        # Asked: thumbnails at most preview_hz (4/s over 3 s, the first within 0.25 s of asking),
+        # fewer only if the model (on a loaded machine) delivers fewer frames; skeletons keep coming.
+        assert 3 <= len(seen) <= 13, (len(seen), asked)
+        assert asked > 0
+        assert record.stat().st_mode & 0o777 == 0o600
+        rec = json.loads(record.read_bytes())
+        assert rec["found"] and len(rec["landmarks"]) == 33 and rec["thumb_height"] == 240
+        # The request lapses after PREVIEW_LEASE_S: the thumbnails stop.
+        time.sleep(W.PREVIEW_LEASE_S + 0.5)
+        _, after = run(1.5, touch=False)
+        assert after <= {json.loads(record.read_bytes())["grab_ns"]}, after
+    finally:
+        src.close()
+    assert not record.exists()  # the worker removes its preview when it stops
+
+
+def test_previews_take_no_frame_from_the_skeletons(tmp_path: Path) -> None:
+    """With previews asked for all along, every frame of a clip is still tracked and handed
+    over in order (pace every_frame), and thumbnails were made meanwhile."""
+    need(SQUATS)
+    frames = [fr for _, fr in zip(range(24), W.iter_video(str(SQUATS)), strict=False)]
+    clip = tmp_path / "squats24.avi"
+    write_video(clip, frames, 30.0)
+    record, want = W.preview_paths(tmp_path)
+    want.touch()
+    src = W.WebcamSource(W.WebcamOptions(video=str(clip), pace="every_frame", preview_hz=30.0))
+    src.set_run_dir(tmp_path)  # before open: sent once the worker is ready
+    src.open()
+    seen: set[int] = set()
+    try:
+        recs: list[Any] = []
+
+        def step() -> bool:
+            want.touch()
+            recs.extend(src.poll(time.monotonic_ns()))
+            with contextlib.suppress(OSError, ValueError):
+                seen.add(json.loads(record.read_bytes())["index"])
+            time.sleep(0.005)
+            return src.finished
+
+        wait_for(step, 60.0, "the worker to track the clip")
+        assert src.info["eof"] == {"frames": 24, "results": 24, "dropped": 0}
+        assert len(recs) == 24 and all(r.tracked for r in recs)
+        assert seen, "no thumbnail was written"
+    finally:
+        src.close()

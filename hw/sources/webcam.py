@@ -50,6 +50,17 @@ smoothing is off by default (``mp_smoothing``).
 ``tracked=False`` record (the capture service then publishes SKEL_LOST frames); the filters
 restart on re-acquisition.
 
+**Preview** (the stage's camera view, issue 14). While a stage page shows the camera, the
+stage keeps a request file ``<run_dir>/camera[-<namespace>].want`` fresh (its mtime; a request
+lasts :data:`PREVIEW_LEASE_S`), and the worker, told its run directory by the capture service
+(:meth:`WebcamSource.set_run_dir`), writes ``camera[-<namespace>].json`` (mode 0600, replaced
+atomically): a small JPEG thumbnail (its longer side ``preview_size`` pixels, base64) of the frame the
+model saw and its 33 normalised image landmarks with visibility (:func:`preview_record`), at
+most ``preview_hz`` a second. The pose loop only looks at the request file's mtime (every
+0.25 s) and hands the frame to a thread of its own, newest wins; the resize, the JPEG and the
+file are that thread's work, so the preview never holds up a skeleton. Nobody asking: nothing
+is encoded or written.
+
 **Missing pieces.** :meth:`WebcamSource.open` raises
 :class:`~hw.sources.base.SourceUnavailable` (the capture service exits 4) naming what is
 missing and how to fix it: ``cv2`` or ``mediapipe`` not installed, the model file not in the
@@ -135,6 +146,14 @@ TO_STACK = np.array([-1.0, -1.0, 1.0])
 
 # -- options ---------------------------------------------------------------------------------------
 
+#: The largest preview thumbnail's longer side (pixels); with JPEG quality <= 95 a record stays
+#: well under :data:`PREVIEW_MAX_BYTES`.
+PREVIEW_MAX_SIZE = 640
+#: The largest preview record (JSON with the base64 JPEG) a reader accepts.
+PREVIEW_MAX_BYTES = 512 << 10
+#: A preview request (the ``.want`` file's mtime) keeps the thumbnails coming this long.
+PREVIEW_LEASE_S = 3.0
+
 
 class WebcamOptions(msgspec.Struct, forbid_unknown_fields=True):
     """Settings of :class:`WebcamSource` (``[services.<name>.config.webcam]``)."""
@@ -165,6 +184,12 @@ class WebcamOptions(msgspec.Struct, forbid_unknown_fields=True):
     performer: int = 1  # the source user id of the (single) person
     open_timeout_s: float = 60.0  # camera opened and model loaded within this long
     rate_hz: float = 30.0  # nominal rate (the capture service's heartbeat figures)
+    model_threads: int = 1  # XNNPACK threads of the pose model (0 = this machine's cores, at most 2; see PoseModel)
+    worker_nice: int = 0  # the worker runs this much nicer than the capture service (< 0 needs CAP_SYS_NICE)
+    # The stage's camera view (only while a stage page asks for it; see "Preview" in the module doc).
+    preview_hz: float = 5.0  # at most this many thumbnails a second (0: never)
+    preview_size: int = 240  # the thumbnail's longer side in pixels (the aspect is kept), 32..640
+    preview_quality: int = 70  # JPEG quality 10..95
 
     def __post_init__(self) -> None:
         if self.pace not in ("realtime", "every_frame"):
@@ -175,6 +200,16 @@ class WebcamOptions(msgspec.Struct, forbid_unknown_fields=True):
             raise ValueError(f"webcam model_complexity must be 0, 1 or 2, got {self.model_complexity}")
         if not 1.0 <= self.hfov_deg <= 170.0:
             raise ValueError(f"webcam hfov_deg must lie in 1..170, got {self.hfov_deg}")
+        if not 0.0 <= self.preview_hz <= 30.0:
+            raise ValueError(f"webcam preview_hz must lie in 0..30, got {self.preview_hz}")
+        if not 32 <= self.preview_size <= PREVIEW_MAX_SIZE:
+            raise ValueError(f"webcam preview_size must lie in 32..{PREVIEW_MAX_SIZE}, got {self.preview_size}")
+        if not 10 <= self.preview_quality <= 95:
+            raise ValueError(f"webcam preview_quality must lie in 10..95, got {self.preview_quality}")
+        if not -20 <= self.worker_nice <= 19:
+            raise ValueError(f"webcam worker_nice must lie in -20..19, got {self.worker_nice}")
+        if not 0 <= self.model_threads <= 16:
+            raise ValueError(f"webcam model_threads must lie in 0..16 (0 = automatic), got {self.model_threads}")
         if self.width <= 0 or self.height <= 0 or self.fps < 0 or self.speed <= 0:
             raise ValueError("webcam width and height must be positive, fps >= 0 and speed > 0")
         joint_recipe(self.hand)
@@ -362,6 +397,17 @@ class LandmarkFrame:
     world: FloatArray = field(default_factory=lambda: np.full((NUM_LANDMARKS, 3), np.nan))  # metres
     vis: FloatArray = field(default_factory=lambda: np.zeros(NUM_LANDMARKS))
     cpu_ms: float = 0.0  # process CPU time while this frame was tracked (model + colour conversion)
+    picked_ns: int = 0  # monotonic time the pose loop took the frame (0: = grab_ns); wait = picked - grab
+    taken_ns: int = 0  # monotonic time the parent took the result from the slot (0: not handed over)
+
+    def stages_ms(self) -> dict[str, float]:
+        """Where the time went, ms: ``wait`` (grabbed -> the pose loop took it), ``model``
+        (colour conversion + MediaPipe), ``handoff`` (model done -> the parent took it)."""
+        picked = self.picked_ns or self.grab_ns
+        out = {"wait_ms": (picked - self.grab_ns) / 1e6, "model_ms": (self.done_ns - picked) / 1e6}
+        if self.taken_ns:
+            out["handoff_ms"] = (self.taken_ns - self.done_ns) / 1e6
+        return out
 
 
 class Converter:
@@ -398,15 +444,82 @@ class Converter:
         self.tracking = True
         self.distance_m = float(t[2])
         pos = rel + t * TO_STACK
-        extra = {"distance_m": float(t[2]), "cpu_ms": float(lf.cpu_ms), "model_ms": (lf.done_ns - lf.grab_ns) / 1e6}
+        extra: dict[str, float] = {"distance_m": float(t[2]), "cpu_ms": float(lf.cpu_ms), **lf.stages_ms()}
         return [RawSkeleton(o.performer, lf.grab_ns, pos, conf, True, self.source, extra)]
 
 
 # -- the pose model (used in the worker, and in-process by tests and the benchmark) ---------------
 
 
+def model_threads(opts: WebcamOptions) -> int:
+    """The XNNPACK threads of the pose model: ``model_threads``, or (0) this machine's cores, at most 2."""
+    if opts.model_threads > 0:
+        return int(opts.model_threads)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(2, cores))
+
+
+def _pose_graph(opts: WebcamOptions, threads: int) -> Any:
+    """``mediapipe.solutions.pose.Pose(static_image_mode=False, ...)`` with ``threads`` XNNPACK threads."""
+    from mediapipe.calculators.tensor import inference_calculator_pb2
+    from mediapipe.framework import calculator_pb2
+    from mediapipe.python._framework_bindings import validated_graph_config
+    from mediapipe.python.solution_base import SolutionBase
+    from mediapipe.python.solutions import pose as mp_pose
+
+    root = mediapipe_dir()
+    assert root is not None
+    vg = validated_graph_config.ValidatedGraphConfig()
+    vg.initialize(binary_graph_path=str(root.parent / mp_pose._BINARYPB_FILE_PATH))
+    cfg = calculator_pb2.CalculatorGraphConfig()
+    cfg.ParseFromString(vg.binary_config)  # subgraphs expanded: the inference nodes are visible
+    ext = inference_calculator_pb2.InferenceCalculatorOptions.ext
+    changed = 0
+    for node in cfg.node:
+        if node.calculator.startswith("InferenceCalculator"):
+            node.options.Extensions[ext].delegate.xnnpack.num_threads = threads
+            changed += 1
+    if changed != 2:
+        raise RuntimeError(f"expected 2 inference nodes in the pose graph, found {changed}")
+
+    class _Pose(SolutionBase):  # type: ignore[misc]
+        def process(self, image: Any) -> Any:
+            return super().process(input_data={"image": image})
+
+    return _Pose(
+        graph_config=cfg,
+        side_inputs={
+            "model_complexity": opts.model_complexity,
+            "smooth_landmarks": opts.mp_smoothing,
+            "enable_segmentation": False,
+            "smooth_segmentation": False,
+            "use_prev_landmarks": True,  # tracking mode: the detector runs only when the ROI is lost
+        },
+        calculator_params={
+            "posedetectioncpu__TensorsToDetectionsCalculator.min_score_thresh": opts.min_detection_confidence,
+            "poselandmarkbyroicpu__tensorstoposelandmarksandsegmentation__ThresholdingCalculator.threshold":
+                opts.min_tracking_confidence,
+        },
+        outputs=["pose_landmarks", "pose_world_landmarks"],
+    )
+
+
 class PoseModel:
-    """MediaPipe's legacy pose solution on BGR frames (imports mediapipe when constructed)."""
+    """MediaPipe's legacy pose solution on BGR frames (imports mediapipe when constructed).
+
+    With ``model_threads = 1`` (the default) this is ``mediapipe.solutions.pose.Pose`` in
+    tracking mode (``static_image_mode=False``: the person detector runs only when the
+    landmark model's region of interest is lost). Otherwise the graph is the wheel's own
+    ``pose_landmark_cpu.binarypb`` with the same side inputs and thresholds, except that its
+    two TFLite inference nodes get ``threads`` XNNPACK threads (MediaPipe's default on desktop
+    Linux is 1). The landmark model is most of what a frame costs (about 24 ms of one core
+    here, whatever the input size: it warps its 256x256 region of interest out of the frame).
+    Measured (bench/bench_webcam.py): with a core free, two threads nearly halve its wall
+    time for the same CPU; with both cores busy (a shared machine, a browser rendering the
+    stage), XNNPACK's threads wait for each other and a frame takes several times longer. So
+    more threads only pay on a machine kept for the show. If the graph cannot be built (another
+    MediaPipe), the stock solution is used (``threads`` is then 1).
+    """
 
     def __init__(self, opts: WebcamOptions) -> None:
         os.environ.setdefault("GLOG_minloglevel", "2")
@@ -415,22 +528,34 @@ class PoseModel:
         if problems:
             raise SourceUnavailable("webcam source cannot start:\n" + "\n".join(problems), missing)
         import cv2
-        from mediapipe.python.solutions import pose as mp_pose
 
         self._cv2 = cv2
         self.opts = opts
-        self._pose = mp_pose.Pose(
-            static_image_mode=False,
-            model_complexity=opts.model_complexity,
-            smooth_landmarks=opts.mp_smoothing,
-            enable_segmentation=False,
-            min_detection_confidence=opts.min_detection_confidence,
-            min_tracking_confidence=opts.min_tracking_confidence,
-        )
+        self.threads = model_threads(opts)
+        self._pose: Any = None
+        if self.threads != 1:
+            try:
+                self._pose = _pose_graph(opts, self.threads)
+            except Exception as exc:  # noqa: BLE001 - a MediaPipe whose graph API differs: the stock solution
+                log.warning("webcam: cannot set the pose model's threads (%s: %s); using MediaPipe's default",
+                            type(exc).__name__, exc)
+        if self._pose is None:
+            from mediapipe.python.solutions import pose as mp_pose
+
+            self.threads = 1
+            self._pose = mp_pose.Pose(
+                static_image_mode=False,
+                model_complexity=opts.model_complexity,
+                smooth_landmarks=opts.mp_smoothing,
+                enable_segmentation=False,
+                min_detection_confidence=opts.min_detection_confidence,
+                min_tracking_confidence=opts.min_tracking_confidence,
+            )
 
     def process(self, bgr: Any, index: int = 0, grab_ns: int | None = None) -> LandmarkFrame:
         """Track one BGR frame (already mirrored if wanted)."""
-        grab = time.monotonic_ns() if grab_ns is None else grab_ns
+        picked = time.monotonic_ns()
+        grab = picked if grab_ns is None else grab_ns
         c0 = time.process_time()  # MediaPipe runs its graph on threads of its own
         h, w = bgr.shape[:2]
         rgb = self._cv2.cvtColor(bgr, self._cv2.COLOR_BGR2RGB)
@@ -439,11 +564,11 @@ class PoseModel:
         cpu = (time.process_time() - c0) * 1e3
         done = time.monotonic_ns()
         if r.pose_landmarks is None or r.pose_world_landmarks is None:
-            return LandmarkFrame(index, grab, done, w, h, False, cpu_ms=cpu)
+            return LandmarkFrame(index, grab, done, w, h, False, cpu_ms=cpu, picked_ns=picked)
         img = np.array([[p.x, p.y, p.z] for p in r.pose_landmarks.landmark], dtype=np.float64)
         vis = np.array([p.visibility for p in r.pose_landmarks.landmark], dtype=np.float64)
         wld = np.array([[p.x, p.y, p.z] for p in r.pose_world_landmarks.landmark], dtype=np.float64)
-        return LandmarkFrame(index, grab, done, w, h, True, img, wld, vis, cpu)
+        return LandmarkFrame(index, grab, done, w, h, True, img, wld, vis, cpu, picked_ns=picked)
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
@@ -516,7 +641,7 @@ def track_video(path: str, opts: WebcamOptions | None = None) -> list[LandmarkFr
 # pipe. The worker stops when its stdin closes (the parent closed it or died), on SIGTERM, and
 # on its parent's death (PR_SET_PDEATHSIG).
 
-_NINT = 8  # int64: version (seqlock), seq, index, grab_ns, done_ns, ack, spare, spare
+_NINT = 8  # int64: version (seqlock), seq, index, grab_ns, done_ns, ack, picked_ns, spare
 _NDBL = 5 + NUM_LANDMARKS * 7  # found, width, height, cpu_ms, spare; image x,y,z; world x,y,z; vis
 SLOT_BYTES = 8 * (_NINT + _NDBL)
 
@@ -567,6 +692,7 @@ class Slot:
         d[5:k] = lf.image.reshape(-1)
         d[k : k + NUM_LANDMARKS * 3] = lf.world.reshape(-1)
         d[k + NUM_LANDMARKS * 3 :] = lf.vis
+        self.ints[6] = lf.picked_ns
         self.ints[1:5] = (seq, lf.index, lf.grab_ns, lf.done_ns)
         self.ints[0] = v + 2
 
@@ -584,16 +710,16 @@ class Slot:
             if v1 & 1:
                 time.sleep(0)
                 continue
-            hdr = self.ints[1:5].copy()
+            hdr = self.ints[1:7].copy()
             d = self.dbls.copy()
             if int(self.ints[0]) != v1:
                 continue
-            seq, index, grab, done = (int(x) for x in hdr)
+            seq, index, grab, done, _, picked = (int(x) for x in hdr)
             k = 5 + NUM_LANDMARKS * 3
             lf = LandmarkFrame(
                 index, grab, done, int(d[1]), int(d[2]), bool(d[0] > 0.5),
                 d[5:k].reshape(NUM_LANDMARKS, 3), d[k : k + NUM_LANDMARKS * 3].reshape(NUM_LANDMARKS, 3),
-                d[k + NUM_LANDMARKS * 3 :].copy(), float(d[3]),
+                d[k + NUM_LANDMARKS * 3 :].copy(), float(d[3]), picked, time.monotonic_ns(),
             )
             self.ints[5] = seq
             return seq, lf
@@ -693,14 +819,146 @@ def _reader(opts: WebcamOptions, cap: Any, slot: NewestFrame, stop: threading.Ev
         slot.close()
 
 
+def preview_paths(run_dir: Path, namespace: str = "") -> tuple[Path, Path]:
+    """(the preview record, the request file) of the capture in ``namespace`` of the stack in ``run_dir``."""
+    stem = "camera" + (f"-{namespace.replace('/', '_')}" if namespace else "")
+    return run_dir / f"{stem}.json", run_dir / f"{stem}.want"
+
+
+def preview_record(bgr: Any, lf: LandmarkFrame, size: int = 240, quality: int = 70) -> bytes:
+    """The preview record (JSON bytes) of one tracked frame: thumbnail and 2-D landmarks.
+
+    ``{"v": 1, "index", "grab_ns", "width", "height" (the camera frame), "thumb_width",
+    "thumb_height", "found", "landmarks": [[x, y, visibility] * 33] (x, y normalised to the
+    frame, 0..1 inside it; empty when nobody was found), "jpeg": base64}``.
+    """
+    import base64
+
+    import cv2
+
+    h, w = bgr.shape[:2]
+    scale = min(1.0, min(int(size), PREVIEW_MAX_SIZE) / max(w, h))
+    tw, th = max(1, round(w * scale)), max(1, round(h * scale))
+    small = cv2.resize(bgr, (tw, th), interpolation=cv2.INTER_AREA)
+    ok, jpeg = cv2.imencode(".jpg", small, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise RuntimeError("OpenCV could not encode the preview JPEG")
+    lms: list[list[float]] = []
+    if lf.found:
+        lms = [[round(float(x), 4), round(float(y), 4), round(float(v), 3)]
+               for (x, y), v in zip(lf.image[:, :2], np.clip(np.nan_to_num(lf.vis), 0.0, 1.0), strict=True)]
+    return msgspec.json.encode({
+        "v": 1, "index": lf.index, "grab_ns": lf.grab_ns, "width": w, "height": h, "thumb_width": tw,
+        "thumb_height": th, "found": bool(lf.found), "landmarks": lms, "jpeg": base64.b64encode(jpeg.tobytes()).decode(),
+    })
+
+
+class Preview:
+    """The worker's side of the stage's camera view (see "Preview" in the module docstring)."""
+
+    CHECK_S = 0.25  # how often the request file's mtime is looked at
+
+    def __init__(self, opts: WebcamOptions) -> None:
+        self.opts = opts
+        self.paths: tuple[Path, Path] | None = None  # set by the parent (stdin) once it knows the run dir
+        self.written = 0
+        self.failed = 0
+        self._checked = -1e9
+        self._wanted = False
+        self._last = -1e9
+        self._cond = threading.Condition()
+        self._item: tuple[Any, LandmarkFrame] | None = None
+        self._stop = False
+        self._thread: threading.Thread | None = None
+
+    def set_target(self, run_dir: str, namespace: str) -> None:
+        self.paths = preview_paths(Path(run_dir), namespace)
+
+    def wanted(self, now: float) -> bool:
+        """Whether a page asks (the request file touched within the lease); a stat every CHECK_S."""
+        if self.paths is None or self.opts.preview_hz <= 0:
+            return False
+        if now - self._checked >= self.CHECK_S:
+            self._checked = now
+            try:
+                self._wanted = time.time() - self.paths[1].stat().st_mtime <= PREVIEW_LEASE_S
+            except OSError:
+                self._wanted = False
+        return self._wanted
+
+    def offer(self, frame: Any, lf: LandmarkFrame) -> bool:
+        """From the pose loop: hand the frame over if a page asks and a thumbnail is due (never waits)."""
+        now = time.monotonic()
+        if not self.wanted(now) or now - self._last < 1.0 / self.opts.preview_hz:
+            return False
+        self._last = now
+        with self._cond:
+            self._item = (frame, lf)  # newest wins: an older frame not encoded yet is dropped
+            self._cond.notify()
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="webcam-preview", daemon=True)
+            self._thread.start()
+        return True
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: self._stop or self._item is not None)
+                if self._stop:
+                    return
+                assert self._item is not None
+                frame, lf = self._item
+                self._item = None
+            try:
+                self._write(preview_record(frame, lf, self.opts.preview_size, self.opts.preview_quality))
+            except Exception as exc:  # noqa: BLE001 - a preview problem never stops the tracking
+                self.failed += 1
+                if self.failed in (1, 100):
+                    print(f"webcam preview failed: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
+
+    def _write(self, data: bytes) -> None:
+        assert self.paths is not None
+        path = self.paths[0]
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+        self.written += 1
+
+    def close(self) -> None:
+        with self._cond:
+            self._stop = True
+            self._cond.notify()
+        if self._thread is not None:
+            self._thread.join(2.0)
+        if self.paths is not None:
+            with contextlib.suppress(OSError):
+                self.paths[0].unlink()
+
+
 def _send(ctrl: int, kind: str, payload: Any, missing: list[str] | None = None) -> None:
     line = msgspec.json.encode({"kind": kind, "payload": payload, "missing": missing or []}) + b"\n"
     with contextlib.suppress(OSError):
         os.write(ctrl, line)
 
 
-def worker_main(opts: WebcamOptions, slot: Slot, ctrl: int, stop: threading.Event) -> int:
+def apply_worker_nice(increment: int) -> str:
+    """Make the worker ``increment`` nicer than it started (its threads are made after this);
+    returns what went wrong ("" if nothing). A negative increment needs root or CAP_SYS_NICE."""
+    if increment == 0:
+        return ""
+    try:
+        os.nice(increment)
+    except PermissionError:
+        return (f"cannot raise the webcam worker's priority by {-increment} (needs root or CAP_SYS_NICE); "
+                f"it runs at nice {os.getpriority(os.PRIO_PROCESS, 0)}")
+    return ""
+
+
+def worker_main(opts: WebcamOptions, slot: Slot, ctrl: int, stop: threading.Event, preview: Preview | None = None) -> int:
     """The worker: open the camera, load the model, track the newest frame, hand it over."""
+    nice_note = apply_worker_nice(opts.worker_nice)
     try:
         import cv2
 
@@ -728,7 +986,8 @@ def worker_main(opts: WebcamOptions, slot: Slot, ctrl: int, stop: threading.Even
         return 1
     h, w = first.shape[:2]
     _send(ctrl, "ready", {"width": int(w), "height": int(h), "pid": os.getpid(),
-                          "fps": float(cap.get(cv2.CAP_PROP_FPS) or 0.0)})
+                          "fps": float(cap.get(cv2.CAP_PROP_FPS) or 0.0), "threads": model.threads,
+                          "nice": os.getpriority(os.PRIO_PROCESS, 0), "nice_note": nice_note})
     frames = NewestFrame(lossless=opts.pace == "every_frame")
     status: dict[str, Any] = {}
     reader = threading.Thread(target=_reader, args=(opts, cap, frames, stop, status), name="webcam-reader", daemon=True)
@@ -748,6 +1007,8 @@ def worker_main(opts: WebcamOptions, slot: Slot, ctrl: int, stop: threading.Even
                 time.sleep(0.001)  # lossless: the parent takes every result
             slot.put(seq, lf)
             seq += 1
+            if preview is not None:
+                preview.offer(frame, lf)  # after the handoff: the skeleton never waits for it
         while lossless and slot.ack < seq - 1 and not stop.is_set():
             time.sleep(0.001)
         if "error" in status:
@@ -762,6 +1023,8 @@ def worker_main(opts: WebcamOptions, slot: Slot, ctrl: int, stop: threading.Even
         reader.join(2.0)
         cap.release()
         model.close()
+        if preview is not None:
+            preview.close()
     return 0
 
 
@@ -774,16 +1037,25 @@ def _worker_entry(argv: list[str]) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the group; the parent stops us
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
 
-    def watch_stdin() -> None:  # the parent closes our stdin (or dies): stop
+    preview = Preview(opts)
+
+    def watch_stdin() -> None:  # JSON lines from the parent; it closes our stdin (or dies): stop
+        buf = b""
         with contextlib.suppress(Exception):
-            while os.read(0, 4096):  # the raw fd: no buffered-reader lock held at exit
-                pass
+            while chunk := os.read(0, 4096):  # the raw fd: no buffered-reader lock held at exit
+                buf += chunk
+                while b"\n" in buf:
+                    line, buf = buf.split(b"\n", 1)
+                    with contextlib.suppress(msgspec.DecodeError, KeyError, TypeError, AttributeError):
+                        msg = msgspec.json.decode(line)
+                        if "preview" in msg:
+                            preview.set_target(str(msg["preview"]["dir"]), str(msg["preview"]["namespace"]))
         stop.set()
 
     threading.Thread(target=watch_stdin, name="webcam-stdin", daemon=True).start()
     slot = Slot.attach(slot_fd)
     try:
-        return worker_main(opts, slot, ctrl_fd, stop)
+        return worker_main(opts, slot, ctrl_fd, stop, preview)
     finally:
         slot.close()
 
@@ -810,6 +1082,8 @@ class WebcamSource:
         self.results = 0  # results taken from the worker
         self.skipped = 0  # results replaced in the slot before we took them
         self.last_frame: LandmarkFrame | None = None
+        self.preview_paths: tuple[Path, Path] | None = None
+        self._preview_target: tuple[str, str] | None = None
 
     @property
     def worker_pid(self) -> int | None:
@@ -856,12 +1130,33 @@ class WebcamSource:
                     "(another program may hold it), or raise webcam.open_timeout_s")}
         if msg["kind"] == "ready":
             self.info = dict(msg["payload"])
-            log.info("webcam worker pid %s: %sx%s frames", self.info.get("pid"), self.info.get("width"), self.info.get("height"))
+            log.info("webcam worker pid %s: %sx%s frames, %s model thread(s), nice %s", self.info.get("pid"),
+                     self.info.get("width"), self.info.get("height"), self.info.get("threads"), self.info.get("nice"))
+            if self.info.get("nice_note"):
+                log.warning("%s", self.info["nice_note"])
+            self._send_preview_target()
             return
         self.close()
         if msg["kind"] == "unavailable":
             raise SourceUnavailable(str(msg["payload"]), list(msg.get("missing") or []))
         raise RuntimeError(str(msg["payload"]))
+
+    def set_run_dir(self, run_dir: str | Path, namespace: str = "") -> None:
+        """Where the stage's camera view is asked for and written (the capture service's run
+        directory and topic namespace; see "Preview" in the module docstring)."""
+        self.preview_paths = preview_paths(Path(run_dir), namespace)
+        self._preview_target = (str(run_dir), namespace)
+        self._send_preview_target()
+
+    def _send_preview_target(self) -> None:
+        p = self._proc
+        if p is None or p.stdin is None or self._preview_target is None:
+            return
+        run_dir, namespace = self._preview_target
+        line = msgspec.json.encode({"preview": {"dir": run_dir, "namespace": namespace}}) + b"\n"
+        with contextlib.suppress(OSError, ValueError):
+            p.stdin.write(line)
+            p.stdin.flush()
 
     def _read_ctrl(self, timeout_s: float = 0.0) -> list[dict[str, Any]]:
         if self._ctrl < 0:

@@ -408,6 +408,9 @@ class CaptureNode(Node):
             self.exit_code = EXIT_SOURCE_UNAVAILABLE
             return
         log.info("capturing from %s onto %s", self.source.name, ", ".join(self.core.topics))
+        set_run_dir = getattr(self.source, "set_run_dir", None)
+        if set_run_dir is not None and self.run_dir:
+            set_run_dir(self.run_dir, self.config.namespace)  # the webcam's camera view for the stage
 
     def due_ns(self) -> int | None:
         if self.exit_code is not None or self.unavailable is not None:
