@@ -11,6 +11,7 @@ from __future__ import annotations
 import io
 import itertools
 import json
+import os
 import signal
 import socket
 import subprocess
@@ -553,3 +554,64 @@ def test_the_page_switches_to_the_other_creatures_stage(browser: Any, two_stages
     assert page.evaluate("stageStats.creature") == "mammoth"
     assert not page.errors  # type: ignore[attr-defined]
     page.close()
+
+
+# -- the camera view (a webcam capture; issue 14) -----------------------------------------------------
+
+SQUATS = (Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "video" / "pose_squats.mp4").resolve()
+LM_COLOR = np.array([0x33, 0xFF, 0x66])  # stage.js LM_COLOR
+SHOTS = Path(os.environ["STAGE_SHOTS"]) if os.environ.get("STAGE_SHOTS") else None  # keep screenshots here
+
+
+def test_the_camera_view_shows_the_webcam_image_and_its_landmarks(browser: Any, stage: Stage) -> None:
+    """Real footage through the real webcam worker, which writes its thumbnails into the stage's
+    run directory only while the page asks; the page draws the image and the landmarks."""
+    from hw.sources import webcam as wc
+
+    if not SQUATS.is_file():
+        pytest.fail(f"webcam footage missing: {SQUATS} (../shared/data/video, see its SOURCE.md)", pytrace=False)
+    record, want = wc.preview_paths(stage.run_dir)
+    plain = open_page(browser, stage, "?hud=0")
+    src = wc.WebcamSource(wc.WebcamOptions(video=str(SQUATS), loop=True, preview_hz=5.0))
+    src.open()
+    try:
+        src.set_run_dir(stage.run_dir)
+        time.sleep(1.0)
+        # A page without the view asks for nothing, so the worker encodes nothing.
+        assert plain.evaluate("stageStats.camera.polls") == 0 and not want.exists() and not record.exists()
+        plain.close()
+        page = open_page(browser, stage, "?hud=0&camera=1")
+        page.wait_for_function("stageStats.camera.drawn >= 3", timeout=20000)
+        st = page.evaluate("stageStats.camera")
+        assert st["shown"] and st["why"] is None and st["landmarks"] >= 25, st
+        assert 0 <= st["ageMs"] < 1000, st  # the thumbnail is of a frame grabbed moments ago
+        view = page.evaluate("stage.cameraView()")
+        assert (view["width"], view["height"], view["thumb_width"], view["thumb_height"]) == (720, 1280, 135, 240)
+        lm = np.array(view["landmarks"])
+        # She faces the camera: her left shoulder (11) on the image's right, nose above hips, feet lowest.
+        assert lm[11, 0] > lm[12, 0] and lm[0, 1] < lm[23, 1] < lm[27, 1], lm[[0, 11, 12, 23, 27]]
+        # On screen: the thumbnail (not blank) in the lower right, at most 40 % of the window's
+        # height (144 px here), the landmark lines over it.
+        box = page.locator("#camera-canvas").bounding_box()
+        assert box["x"] > W // 2 and box["x"] + box["width"] > W - 30 and box["y"] + box["height"] > H - 50, box
+        assert abs(box["height"] - 0.4 * H) < 2 and abs(box["width"] / box["height"] - 135 / 240) < 0.02, box
+        if SHOTS:
+            page.screenshot(path=str(SHOTS / "stage-camera-view.png"))
+        img = shot(page, clip=box)[..., :3].astype(int)
+        green = (np.abs(img - LM_COLOR).max(axis=2) < 40).sum()
+        assert green > 150, green  # 30-odd lines and dots
+        assert img.std() > 20  # an image, not a flat panel
+        # Key v hides it: the polls stop, the request lapses and the worker stops writing.
+        page.keyboard.press("v")
+        polls = page.evaluate("stageStats.camera.polls")
+        time.sleep(wc.PREVIEW_LEASE_S + 1.0)
+        assert page.evaluate("stageStats.camera.polls") <= polls + 1
+        assert page.locator("#camera").is_hidden()
+        last = json.loads(record.read_bytes())["grab_ns"]
+        time.sleep(1.0)
+        assert json.loads(record.read_bytes())["grab_ns"] == last
+        assert not page.errors, page.errors  # type: ignore[attr-defined]
+        page.close()
+    finally:
+        src.close()
+    assert not record.exists()

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import urllib.error
 import urllib.request
 from collections.abc import Iterator
@@ -223,3 +224,91 @@ def test_stage_list_follows_the_access_rules() -> None:
     finally:
         for s in (open_stage, guarded):
             s.stop()
+
+
+# -- the camera view (POST /api/camera) ------------------------------------------------------------
+
+
+def _preview(grab_ns: int, jpeg: str = "/9j/4AAQSkZJRg==", **kw: Any) -> bytes:
+    rec = {"v": 1, "index": 7, "grab_ns": grab_ns, "width": 640, "height": 480, "thumb_width": 240,
+           "thumb_height": 180, "found": True, "landmarks": [[0.5, 0.5, 0.9]] * 33, "jpeg": jpeg, **kw}
+    return json.dumps(rec).encode()
+
+
+def test_camera_view_obeys_the_access_rules(tmp_path: Path) -> None:
+    """The camera image is the performer's: same Origin, JSON POST and token rules as the control
+    API, so a page from elsewhere can neither read it nor switch the thumbnails on."""
+    import time
+
+    from hw.sources.webcam import preview_paths
+    from services.stage.camera import CameraView
+
+    record, want = preview_paths(tmp_path)
+    record.write_bytes(_preview(time.monotonic_ns()))
+    open_stage = StageServer(_assets(), port=0, camera=CameraView(tmp_path))
+    guarded = StageServer(_assets(), port=0, token="mine", camera=CameraView(tmp_path))
+    for s in (open_stage, guarded):
+        s.start()
+    try:
+        url = _base(open_stage) + "api/camera"
+        port = open_stage.url.rsplit(":", 1)[1].strip("/")
+        js = {"Content-Type": "application/json"}
+        assert http(url, b"{}", {**js, "Origin": "http://evil.example"})[0] == 403
+        assert not want.exists()  # refused before it could ask the worker for anything
+        assert http(url, b"{}", {"Content-Type": "text/plain"})[0] == 415  # a no-cors form or beacon
+        assert http(url)[0] == 405  # GET: an <img> or <script> of another site gets nothing
+        assert http(url, b"{}", {**js, "Host": f"evil.example:{port}"})[0] == 403  # DNS rebinding
+        assert http(url, b"x" * (srv.MAX_REQUEST_BYTES + 1), js)[0] == 413
+        code, body = http(url, b"{}", {**js, "Origin": f"http://127.0.0.1:{port}"})
+        assert code == 200
+        got = json.loads(body)
+        assert got["ok"] and got["index"] == 7 and len(got["landmarks"]) == 33 and 0 <= got["age_ms"] < 5000
+        assert want.exists() and want.stat().st_mode & 0o777 == 0o600  # the request for the worker
+        assert http(_base(guarded) + "api/camera", b"{}", js)[0] == 403  # no token
+        assert http(_base(guarded) + "api/camera", b"{}", {**js, "Authorization": "token mine"})[0] == 200
+        stats = json.loads(http(_base(open_stage) + "api/stats")[1])
+        assert stats["camera"]["served"] == 1 and stats["camera"]["requests"] == 1
+    finally:
+        for s in (open_stage, guarded):
+            s.stop()
+    nocam = StageServer(_assets(), port=0)
+    nocam.start()
+    try:
+        code, body = http(_base(nocam) + "api/camera", b"{}", {"Content-Type": "application/json"})
+        assert code == 200 and json.loads(body)["ok"] is False
+    finally:
+        nocam.stop()
+
+
+def test_camera_records_are_validated_and_bounded(tmp_path: Path) -> None:
+    """A damaged, foreign, oversized or stale record is not passed on (the run directory is
+    private, but the stage hands nothing to a browser it has not checked)."""
+    import time
+
+    from hw.sources.webcam import PREVIEW_MAX_BYTES, preview_paths
+    from services.stage.camera import CameraView
+
+    now = time.monotonic_ns()
+    view = CameraView(tmp_path, namespace="p1")
+    assert not view.latest()["ok"] and "no camera image yet" in view.latest()["why"]
+    record, _ = preview_paths(tmp_path, "p1")
+    plain, _ = preview_paths(tmp_path, "")
+    plain.write_bytes(_preview(now))  # a capture with one stream per performer writes it unprefixed
+    assert view.latest()["ok"]
+    for bad, why in [
+        (b"{not json", "unreadable"),
+        (_preview(now, jpeg="PHN2Zz4="), "not a JPEG"),  # an SVG, say
+        (_preview(now, thumb_width=5000), "unreadable"),  # beyond PREVIEW_MAX_SIZE
+        (_preview(now, extra="x"), "unreadable"),
+        (_preview(now, landmarks=[[0.1, 0.2, 0.3]] * 34), "unreadable"),
+        (_preview(now, jpeg="/9j/" + "A" * PREVIEW_MAX_BYTES), "larger than"),
+    ]:
+        record.write_bytes(bad)
+        os.utime(record, (time.time() + 5, time.time() + 5))  # the newest of the two
+        got = view.latest()
+        assert not got["ok"] and why in got["why"], (bad[:60], got)
+    record.write_bytes(_preview(now - 5 * 10**9))
+    os.utime(record, (time.time() + 5, time.time() + 5))
+    got = view.latest()
+    assert not got["ok"] and "old" in got["why"]
+    assert view.refused == 6

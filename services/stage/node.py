@@ -14,7 +14,9 @@ Serves (``http://host:port/``):
   ``stage.playClip`` (design sessions);
 - ``/ws``: the relay (below); ``/api/stats``: relay counters; ``POST /api/control``: a control
   message ``{"op": ...}`` forwarded to every page (``play_clip``, ``stop_clip``, ``countdown``,
-  ``prompt``, ``live``); ``/api/events?since=N``: events the pages reported (clip started ...).
+  ``prompt``, ``live``); ``/api/events?since=N``: events the pages reported (clip started ...);
+  ``POST /api/camera``: the webcam's thumbnail and 2-D landmarks while a page shows them
+  (``?camera=1``, key ``v``; :mod:`services.stage.camera`).
 
 Relay: ``creature.pose``, ``capture.skeleton`` and ``classify.state`` (in ``namespace``) go to
 every WebSocket client newest-only: per client only the latest frame per topic waits, so a slow
@@ -67,6 +69,7 @@ from protocol.topics import with_namespace
 from puppetry.rig.dofs import dof_set_id
 from puppetry.rig.model import Creature
 from services.runtime.node import Declaration, Node, Outputs
+from services.stage.camera import CameraView
 from services.stage.server import StageAssets, StageServer
 
 log = logging.getLogger("services.stage")
@@ -371,6 +374,7 @@ class StageNode(Node):
             allowed_origins=self.config.allowed_origins,
             allow_remote=self.config.allow_remote,
             token=self.config.token,
+            camera=CameraView(run_dir, self.config.namespace) if run_dir is not None else None,
         )
         self.url = self.server.start()
         self._write_url_files(str(assets.hello["creature"]))

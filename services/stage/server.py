@@ -175,6 +175,7 @@ class StageServer:
         token: str = "",
         name: str = "",
         peers: Callable[[], list[dict[str, Any]]] | None = None,
+        camera: Any = None,
     ) -> None:
         if not is_loopback(host) and not allow_remote:
             raise ValueError(
@@ -188,6 +189,8 @@ class StageServer:
         #: records with ``name``, ``creature``, ``url``, ``host``; see services.stage.node.list_stages).
         self.name = name
         self._peers = peers
+        #: The webcam's camera view (``POST /api/camera``; services.stage.camera.CameraView), or None.
+        self.camera = camera
         self.allowed_origins = frozenset(o.rstrip("/").lower() for o in allowed_origins)
         #: Access token every request must carry (``?token=``, the cookie or an
         #: ``Authorization: token ...`` header); empty on a loopback-only stage without one.
@@ -297,6 +300,7 @@ class StageServer:
         app.router.add_get("/api/events", self._events_get)
         app.router.add_get("/api/stages", self._stages)
         app.router.add_post("/api/control", self._control_post)
+        app.router.add_post("/api/camera", self._camera_post)
         app.router.add_static("/app/", self.assets.web_dir, show_index=False)
         if self.assets.three_dir is not None:
             app.router.add_static("/vendor/three/", self.assets.three_dir, show_index=False)
@@ -579,6 +583,7 @@ class StageServer:
             "dropped_clients": self.dropped_clients,
             "refused": self.refused,
             "events_dropped": self.events_dropped,
+            "camera": self.camera.stats() if self.camera is not None else None,
             "clients": [c.stats(now) for c in self._clients.values()],
         }
 
@@ -613,6 +618,24 @@ class StageServer:
 
     async def _stages(self, request: web.Request) -> web.StreamResponse:
         return web.json_response(self.stages(request.headers.get("Host", "")))
+
+    async def _camera_post(self, request: web.Request) -> web.StreamResponse:
+        """The camera view (a page showing it polls this): renews the request, answers the newest
+        thumbnail and landmarks. POST with a JSON body, so the guard's Origin and Content-Type
+        rules apply (a page from elsewhere cannot even switch the thumbnails on), and JSON, not an
+        image, so no ``<img>`` of another site can show the camera."""
+        await request.read()  # bounded by MAX_REQUEST_BYTES (413 beyond); the body says nothing yet
+        if self.camera is None:
+            return web.json_response({"ok": False, "why": "this stage has no run directory to find a camera in"})
+        cam = self.camera
+        loop = asyncio.get_running_loop()
+
+        def look() -> dict[str, Any]:
+            cam.request()
+            out: dict[str, Any] = cam.latest()
+            return out
+
+        return web.json_response(await loop.run_in_executor(None, look), headers={"Cache-Control": "no-store"})
 
     async def _control_post(self, request: web.Request) -> web.StreamResponse:
         try:

@@ -10,8 +10,15 @@
 //   ?aa=0           no antialiasing (faster in software rendering)
 //   ?ws=URL         another relay (default: this server's /ws)
 //   ?log=N          keep the last N applied poses' timings in stageStats.poseLog (default 5000)
-// Keys: h HUD, f fullscreen, s skeleton, c next creature (several stages). Mouse: orbit camera
-// (OrbitControls).
+//   ?camera=1       show the camera view from the start (key v toggles it)
+// Keys: h HUD, f fullscreen, s skeleton, v camera view, c next creature (several stages). Mouse:
+// orbit camera (OrbitControls).
+//
+// The camera view (a webcam capture only): a small thumbnail of what the camera sees with the
+// 2-D landmarks MediaPipe found drawn over it, so a performer sees that they are tracked. While
+// it is shown the page polls POST /api/camera (one request at a time, every CAMERA_POLL_MS); the
+// webcam worker makes thumbnails only while asked (a few per second, services/stage/camera.py),
+// so a page without the view costs the pose path nothing. stageStats.camera counts what arrived.
 //
 // The performer's skeleton stands beside the creature (on its +x side, clear of its bounding
 // box), scaled to about 0.85 of the creature's height (a 1.75 m person; never below life size),
@@ -65,6 +72,7 @@ const opt = {
   aa: params.has('aa') ? params.get('aa') !== '0' : !softwareRenderer(),
   ws: params.get('ws') || `${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}/ws`,
   logSize: parseInt(params.get('log') || '5000', 10),
+  camera: params.get('camera') === '1',
 };
 
 // The 15 performer joints (puppetry/human.py order) and their parents.
@@ -82,6 +90,9 @@ const stats = {
   latencyMs: null, stageLatencyMs: null, clockOffsetMs: null, rttMs: null,
   clip: null, live: true, grid: false, calibrating: null, calibratedAs: null,
   stages: [],  // the stack's stage services (GET /api/stages): {name, creature, url, current}
+  // The camera view: polls made, thumbnails drawn, the last one's frame index, landmarks drawn
+  // (visibility >= 0.5), its age when it arrived (ms), and why there is none (or null).
+  camera: { shown: false, polls: 0, drawn: 0, lastIndex: -1, landmarks: 0, ageMs: null, why: null },
   poseLog: [],  // {seq, src, rx, relay, arrive, apply, drawn}: stage-clock ms
 };
 window.stageStats = stats;
@@ -145,6 +156,7 @@ window.addEventListener('keydown', (e) => {
     if (document.fullscreenElement) document.exitFullscreen();
     else document.documentElement.requestFullscreen().catch(() => {});
   } else if (e.key === 's') skelGroup.visible = !skelGroup.visible;
+  else if (e.key === 'v') setCamera(!stats.camera.shown);
   else if (e.key === 'c' && stats.stages.length > 1) {
     const i = stats.stages.findIndex((st) => st.current);
     switchStage(stats.stages[(i + 1) % stats.stages.length].name);
@@ -236,6 +248,94 @@ function updateQueues(state) {
   } else {
     cal.textContent = "not calibrated (designer's rest pose)";
     cal.className = 'row small dim';
+  }
+}
+
+// -- the camera view -----------------------------------------------------------------------------------
+
+const CAMERA_POLL_MS = 200;
+// BlazePose's 33 landmarks: the lines between them (face, arms and hands, trunk, legs and feet).
+const LM_EDGES = [[0, 1], [1, 2], [2, 3], [3, 7], [0, 4], [4, 5], [5, 6], [6, 8], [9, 10],
+  [11, 12], [11, 13], [13, 15], [15, 17], [15, 19], [15, 21], [17, 19], [12, 14], [14, 16], [16, 18],
+  [16, 20], [16, 22], [18, 20], [11, 23], [12, 24], [23, 24], [23, 25], [25, 27], [27, 29], [29, 31],
+  [27, 31], [24, 26], [26, 28], [28, 30], [30, 32], [28, 32]];
+const LM_COLOR = '#33ff66';  // visible landmarks and the lines between them
+const LM_DIM = 'rgba(255, 120, 100, 0.8)';  // landmarks MediaPipe thinks hidden (visibility < 0.5)
+let cameraTimer = null;
+let cameraBusy = false;
+let cameraLast = null;  // the last record drawn (without its JPEG)
+
+function setCamera(on) {
+  stats.camera.shown = !!on;
+  $('camera').hidden = !on;
+  clearTimeout(cameraTimer);
+  if (on && !cameraBusy) pollCamera();
+}
+
+function drawCamera(rec, img) {
+  const cv = $('camera-canvas');
+  const k = 2;  // canvas pixels per thumbnail pixel: crisp lines on the small view
+  cv.width = rec.thumb_width * k;
+  cv.height = rec.thumb_height * k;
+  const g = cv.getContext('2d');
+  g.drawImage(img, 0, 0, cv.width, cv.height);
+  const lm = rec.landmarks;
+  const pt = (i) => [lm[i][0] * cv.width, lm[i][1] * cv.height];
+  const vis = (i) => lm[i][2] >= 0.5;
+  g.lineWidth = 3;
+  g.strokeStyle = LM_COLOR;
+  for (const [a, b] of LM_EDGES) {
+    if (!lm.length || !vis(a) || !vis(b)) continue;
+    const [ax, ay] = pt(a);
+    const [bx, by] = pt(b);
+    g.beginPath();
+    g.moveTo(ax, ay);
+    g.lineTo(bx, by);
+    g.stroke();
+  }
+  let shown = 0;
+  for (let i = 0; i < lm.length; i++) {
+    const [x, y] = pt(i);
+    g.fillStyle = vis(i) ? LM_COLOR : LM_DIM;
+    g.beginPath();
+    g.arc(x, y, 4, 0, 2 * Math.PI);
+    g.fill();
+    if (vis(i)) shown++;
+  }
+  stats.camera.landmarks = shown;
+}
+
+async function pollCamera() {
+  if (!stats.camera.shown) return;
+  cameraBusy = true;
+  try {
+    const r = await fetch('/api/camera', {
+      method: 'POST', headers: { 'Content-Type': 'application/json' }, body: '{}', cache: 'no-store',
+    });
+    stats.camera.polls++;
+    const rec = r.ok ? await r.json() : { ok: false, why: `stage answered ${r.status}` };
+    if (!rec.ok) {
+      stats.camera.why = rec.why || 'no camera image';
+      $('camera-note').textContent = stats.camera.why;
+    } else if (rec.index !== stats.camera.lastIndex || rec.grab_ns !== cameraLast?.grab_ns) {
+      const img = new Image();
+      img.src = `data:image/jpeg;base64,${rec.jpeg}`;
+      await img.decode();
+      drawCamera(rec, img);
+      const { jpeg, ...meta } = rec;
+      cameraLast = meta;
+      stats.camera.drawn++;
+      stats.camera.lastIndex = rec.index;
+      stats.camera.ageMs = rec.age_ms;
+      stats.camera.why = rec.found ? null : 'nobody found in the camera image';
+      $('camera-note').textContent = rec.found
+        ? `tracked: ${stats.camera.landmarks} of 33 landmarks visible` : 'nobody found';
+    }
+  } catch (e) {
+    stats.camera.why = `camera view: ${e.message || e}`;
+  } finally {
+    cameraBusy = false;
+    if (stats.camera.shown) cameraTimer = setTimeout(pollCamera, CAMERA_POLL_MS);
   }
 }
 
@@ -528,6 +628,7 @@ function onControl(msg) {
   else if (op === 'prompt') prompt(msg.text || null);
   else if (op === 'live') setLive(msg.on !== false);
   else if (op === 'hud') setHud(msg.on !== false);
+  else if (op === 'camera') setCamera(msg.on !== false);
   else if (op === 'reload') location.reload();
 }
 
@@ -668,6 +769,7 @@ async function init() {
   setInterval(refreshStages, 3000);  // a stage that starts later (or stops) shows up
   connect();
   requestAnimationFrame(frame);
+  if (opt.camera) setCamera(true);
   stats.ready = true;
 }
 
@@ -687,6 +789,8 @@ window.stage = {
   prompt,                    // (text | null)
   setLive,                   // (on): apply live poses or not (the skeleton stays live)
   setHud,
+  setCamera,                 // (on): show the camera view (thumbnail + landmarks) or not
+  cameraView: () => cameraLast,  // the last camera record drawn (landmarks, sizes; no JPEG)
   switchStage,               // (name): open that stage of the stack (false: unknown or this one)
   refreshStages,             // ask GET /api/stages again now (-> stageStats.stages)
   description: () => desc,
