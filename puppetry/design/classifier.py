@@ -6,13 +6,7 @@ they mean) and the trained model (:mod:`puppetry.classify.model`). This module h
 recipes (:class:`ClassifierConfig`), the None data, the augmentation and the hyper-parameter
 search, and re-exports the runtime names for older imports.
 
-**Standardization.** ``StandardScaler`` statistics of the training samples (stored). The
-robust recipe floors each dimension's scale (``scale^2 + floor^2``): by the std that dimension
-shows for a still pose under ``noise_floor_m`` (5 cm) of AR(1) jitter, run through the same
-feature pipeline, and, for position-like blocks (pos, mean, std), by ``pose_floor_m`` (8 cm),
-how far a performer's joints sit or move differently from the designer's. Without the floors a
-dimension nearly constant in the designer's data (a still joint's window std) becomes a hair
-trigger: any real performer lies "many standard deviations" away and falls into None.
+**Standardization**: see :mod:`puppetry.classify.features` (the scale floors).
 
 
 **None data** (decisions; the paper gives no numbers). Both recipes: the designer's rest take,

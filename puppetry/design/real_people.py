@@ -166,6 +166,15 @@ def _wanted(value: Any, want: set[Any] | None) -> bool:
     return want is None or value in want
 
 
+def _matching(folder: Path, pattern: str, name: str) -> Iterable[tuple[Path, tuple[str, ...]]]:
+    """Files of ``folder`` matching the glob ``pattern`` whose stem matches the regex ``name``,
+    with the regex's groups, in sorted order."""
+    for path in sorted(folder.glob(pattern)):
+        m = re.fullmatch(name, path.stem)
+        if m is not None:
+            yield path, m.groups()
+
+
 def load_utd_mhad(root: str | Path, people: Iterable[int] | None = None,
                   actions: Iterable[int] | None = None) -> Dataset:
     """UTD-MHAD skeleton CSVs (``a<A>_s<S>_t<T>.csv``, Kinect SDK space) through the CSV importer."""
@@ -177,11 +186,8 @@ def load_utd_mhad(root: str | Path, people: Iterable[int] | None = None,
     want_p = set(people) if people is not None else None
     want_a = set(actions) if actions is not None else None
     clips = []
-    for path in sorted(base.glob("a*_s*_t*.csv")):
-        m = re.fullmatch(r"a(\d+)_s(\d+)_t(\d+)", path.stem)
-        if m is None:
-            continue
-        a, s, t = (int(g) for g in m.groups())
+    for path, groups in _matching(base, "a*_s*_t*.csv", r"a(\d+)_s(\d+)_t(\d+)"):
+        a, s, t = (int(g) for g in groups)
         if not (_wanted(s, want_p) and _wanted(a, want_a)):
             continue
         perf = read_skeleton_csv(path, mirror_x=True)
@@ -210,11 +216,8 @@ def load_hdm05(root: str | Path, people: Iterable[str] | None = None,
     want_p = set(people) if people is not None else None
     want_a = set(actions) if actions is not None else None
     clips = []
-    for path in sorted(amc_dir.glob("HDM_*_*_*_120.amc")):
-        m = re.fullmatch(r"HDM_([a-z]+)_(.+)_(\d+)_120", path.stem)
-        if m is None:
-            continue
-        who, act, num = m.group(1), m.group(2), int(m.group(3))
+    for path, (who, act, nnn) in _matching(amc_dir, "HDM_*_*_*_120.amc", r"HDM_([a-z]+)_(.+)_(\d+)_120"):
+        num = int(nnn)
         if not (_wanted(who, want_p) and _wanted(act, want_a)):
             continue
         perf = load_amc(path, base / "asf" / f"HDM_{who}.asf", 120.0).resample(FPS)

@@ -293,6 +293,14 @@ def _cmd_example(args: argparse.Namespace) -> int:
 # -- registration ------------------------------------------------------------------------------
 
 
+def _fitting(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The arguments every fitting verb takes: the DESIGN.toml, the profile out, -q."""
+    parser.add_argument("design", help="DESIGN.toml (docs/design-toml.md)")
+    parser.add_argument("-o", "--output", required=True, help="profile file to write")
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    return parser
+
+
 def register(subparsers: Any) -> None:
     """Add ``puppet design {fit,enrol,evaluate,example,record}``."""
     p = subparsers.add_parser("design", help="design phase: fit and evaluate puppet profiles",
@@ -300,36 +308,30 @@ def register(subparsers: Any) -> None:
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="design_command", metavar="ACTION", required=True)
 
-    f = sub.add_parser("fit", help="fit a puppet profile from a DESIGN.toml")
-    f.add_argument("design", help="DESIGN.toml (docs/design-toml.md)")
-    f.add_argument("-o", "--output", required=True, help="profile file to write")
+    f = _fitting(sub.add_parser("fit", help="fit a puppet profile from a DESIGN.toml"))
     f.add_argument("--report", default=None, metavar="DIR", help="write report.md and plots here")
     f.add_argument("--recipe", choices=("paper", "robust"), default=None,
                    help="classifier recipe (default: the file's, else robust)")
     f.add_argument("--no-cv", action="store_true",
                    help="skip the cross-validated confusion matrix (faster)")
-    f.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     f.set_defaults(func=_cmd_fit)
 
-    n = sub.add_parser(
+    n = _fitting(sub.add_parser(
         "enrol", help="refit a profile with a new performer's own takes (each cycle once)",
         description="Performer enrolment: the performer stands still for a rest take and does "
         "each cycle once (about 5 s each, recorded with `puppet record` or `puppet design "
         "record`); the profile is refitted with the designer's takes plus these, which the "
         "classifier sees through the performer's own calibration. Live, give the performer's "
         "rest (`puppet rest capture`) as usual. --save keeps the takes in the DESIGN.toml "
-        "([[take]] tables with performer = NAME) so later fits include them.")
-    n.add_argument("design", help="DESIGN.toml (docs/design-toml.md)")
+        "([[take]] tables with performer = NAME) so later fits include them."))
     n.add_argument("--performer", required=True, help="the performer's name")
     n.add_argument("--rest", required=True, help="recording of the performer standing at rest")
     n.add_argument("--take", action="append", default=[], metavar="CYCLE=FILE[@START:END]",
                    help="the performer doing CYCLE once (repeat per cycle; @START:END crops, in "
                         "seconds from the recording's first frame)")
     n.add_argument("--topic", default=None, help="skeleton topic of the recordings")
-    n.add_argument("-o", "--output", required=True, help="profile file to write")
     n.add_argument("--save", action="store_true",
                    help="also add the takes to the DESIGN.toml (replacing this performer's earlier ones)")
-    n.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     n.set_defaults(func=_cmd_enrol)
 
     e = sub.add_parser(
