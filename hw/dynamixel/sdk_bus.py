@@ -5,6 +5,9 @@ What this adapter adds to the SDK, and why:
 
 - **Exclusive port**: the SDK opens with plain ``serial.Serial``; we pass ``exclusive=True``
   (pyserial's ``flock``) and set ``TIOCEXCL``, and a second process fails naming the holder.
+- **Waiting replies sleep**: the SDK polls a non-blocking port in a loop until a reply is
+  complete or times out, a spinning core per read; here a read with nothing waiting sleeps on
+  the port until a byte arrives or the packet timeout is up.
 - **Monotonic packet timeouts**: the SDK times packets on ``time.time()``, which jumps when the
   wall clock is set; we use ``time.monotonic``. The latency term (the SDK's global
   ``LATENCY_TIMER``) is per port here (``latency_timer_ms``).
@@ -24,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import select
 import termios
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
@@ -129,6 +133,25 @@ def _port_class() -> type:
             self.ser.reset_input_buffer()
             self.tx_time_per_byte = (1000.0 / self.baudrate) * 10.0
             return True
+
+        def readPort(self, length: int) -> bytes:
+            # The SDK calls this in a loop until a reply is complete or its packet timeout has
+            # passed, and the port reads without blocking: with nothing waiting, that loop
+            # spins a core for the whole wait. Sleep on the port instead until a byte arrives
+            # or the packet's time is up (the SDK's timeout logic is unchanged). A process that
+            # sleeps while it waits for its servos is also one the scheduler wakes on time.
+            data: bytes = self.ser.read(length)
+            if data or length <= 0:
+                return data
+            started: float = getattr(self, "packet_start_time", 0.0)
+            left_ms = float(getattr(self, "packet_timeout", 0.0)) - (self.getCurrentTime() - started)
+            if left_ms > 0:
+                try:
+                    select.select([self.ser.fd], [], [], left_ms / 1000.0 + 0.0002)
+                except (OSError, ValueError, TypeError):
+                    return data  # no pollable descriptor: the SDK's own polling
+                data = self.ser.read(length)
+            return data
 
         def setPacketTimeout(self, packet_length: int) -> None:
             self.packet_start_time = self.getCurrentTime()
