@@ -53,6 +53,8 @@ log = logging.getLogger("services.bus")
 
 #: Longest ipc:// path ZeroMQ accepts (sun_path is 108 bytes with the terminator).
 _MAX_IPC_PATH = 100
+#: zmq.NOBLOCK as a plain int (the enum costs a conversion per call in the receive loop).
+_NOBLOCK = int(zmq.NOBLOCK)
 
 
 #: Environment variable naming a secret certificate for processes started without a launch
@@ -695,19 +697,35 @@ class Bus:
     # -- receiving ------------------------------------------------------------------------------
 
     def recv_all(self, max_messages: int = 10000) -> list[tuple[str, bytes]]:
-        """Every message waiting on the SUB socket (exact-topic filtered), oldest first."""
+        """Every message waiting on the SUB socket (exact-topic filtered), oldest first, at
+        most ``max_messages``.
+
+        Parts are taken as frames (``copy=False``, their ``more`` flag) rather than with
+        ``recv_multipart``, whose RCVMORE query per part cost about as much as the read itself:
+        under a flood a reader's cost is this loop, about half of it this way.
+        """
         out: list[tuple[str, bytes]] = []
+        recv = self.sub.recv
+        inputs = self.inputs
         while len(out) < max_messages:
             try:
-                parts = self.sub.recv_multipart(flags=zmq.NOBLOCK)
+                part = recv(_NOBLOCK, copy=False)
             except zmq.Again:
                 break
-            if len(parts) != 2:
-                out.append(("", b""))  # malformed envelope: the caller counts it
+            if not part.more:
+                out.append(("", b""))  # malformed envelope (one part): the caller counts it
                 continue
-            topic = parts[0].decode(errors="replace")
-            if topic in self.inputs:
-                out.append((topic, parts[1]))
+            topic_part = part
+            # The rest of a multipart message arrives with its first part: no waiting here.
+            part = recv(_NOBLOCK, copy=False)
+            if part.more:
+                while part.more:
+                    part = recv(_NOBLOCK, copy=False)
+                out.append(("", b""))  # more than [topic, payload]
+                continue
+            topic = topic_part.bytes.decode(errors="replace")
+            if topic in inputs:
+                out.append((topic, part.bytes))
         return out
 
     def close(self, linger_ms: int = 500) -> None:
