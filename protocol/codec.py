@@ -23,6 +23,13 @@ from protocol.topics import UnknownTopic, spec
 #: Frames larger than this are rejected before decoding (the largest real frame is a few KiB).
 MAX_FRAME_BYTES = 256 * 1024
 
+#: First bytes of a msgpack map (fixmap, map 16, map 32). Every frame is a map, so a payload
+#: starting with anything else is refused on this byte alone, without decoding (a flood of
+#: garbage costs a byte compare a message, not a decode and an exception).
+_MAP_FIRST_BYTES = frozenset([*range(0x80, 0x90), 0xDE, 0xDF])
+#: The one byte msgpack never uses.
+_NEVER_USED = 0xC1
+
 AnyFrame: TypeAlias = (
     f.Skeleton
     | f.DirectPose
@@ -79,6 +86,9 @@ class FrameDecoder:
         self.reasons: Counter[str] = Counter()
         self.rejected = 0
         self.accepted = 0
+        #: Of ``rejected``, how many were refused by :meth:`screen` (size or first byte) without
+        #: reaching the msgpack decoder.
+        self.screened = 0
 
     def _decoder_for(self, frame_type: type[f.Frame]) -> msgspec.msgpack.Decoder:
         dec = self._decoders.get(frame_type)
@@ -108,10 +118,28 @@ class FrameDecoder:
         )
         self._last_log[reason] = now
 
+    def screen(self, topic: str, data: bytes) -> bool:
+        """The cheap checks of :meth:`decode`, on the bytes alone: False (rejected and counted,
+        never decoded) for an oversized payload or one that is not a msgpack map, whose first
+        byte shows it cannot be a frame: ``malformed`` when empty or ``0xc1``, ``invalid`` (not
+        a map) otherwise. True means only that the payload is worth decoding."""
+        n = len(data)
+        if n > MAX_FRAME_BYTES:
+            self.screened += 1
+            self.reject("oversized", topic, f"{n} bytes > {MAX_FRAME_BYTES}")
+            return False
+        if not n or data[0] not in _MAP_FIRST_BYTES:
+            self.screened += 1
+            if not n or data[0] == _NEVER_USED:
+                self.reject("malformed", topic, "empty payload" if not n else "invalid opcode 0xc1 (byte 0)")
+            else:
+                self.reject("invalid", topic, f"not a msgpack map (first byte 0x{data[0]:02x}): a frame is a map")
+            return False
+        return True
+
     def decode(self, topic: str, data: bytes) -> AnyFrame | None:
         """The validated frame for ``topic``, or ``None`` (rejected and counted)."""
-        if len(data) > MAX_FRAME_BYTES:
-            self.reject("oversized", topic, f"{len(data)} bytes > {MAX_FRAME_BYTES}")
+        if not self.screen(topic, data):
             return None
         try:
             frame_type = spec(topic).frame
