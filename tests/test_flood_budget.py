@@ -211,13 +211,13 @@ def test_servo_goal_writes_keep_their_schedule_under_a_flood(monkeypatch: pytest
     decode = runner.decoder.decode
 
     def costly_decode(topic: str, data: bytes) -> Any:
-        clock.advance(20_000)  # 20 us a frame: 200 a turn would be 4 ms
+        clock.advance(20_000)  # 20 us a frame (were they all decoded: 32 a turn, 0.64 ms)
         return decode(topic, data)
 
     runner.decoder.decode = costly_decode  # type: ignore[method-assign]
     drive(runner, clock, 2.0)
     decl = runner.decl
-    assert decl.pace_input and decl.drain_max == 200
+    assert decl.pace_input and decl.drain_max == 32
     assert max(bus.reads) <= decl.drain_max
     period = 10 * MS  # mammoth.toml: 100 Hz
     # A write is late by at most one input budget (drain_ms) plus one frame and its own tick.
@@ -226,7 +226,8 @@ def test_servo_goal_writes_keep_their_schedule_under_a_flood(monkeypatch: pytest
     assert max(gaps(hw.writes)) <= period + bound
     assert max(gaps(bus.times("sys.heartbeat"))) <= 1000 * MS + bound
     assert runner.decoder.rejected > 1000  # the undecodable e-stops, counted
-    assert node.refusals["wrong_rig"] >= 50  # the rogue's poses: still decoded, one a turn, and refused
+    # The rogue's poses: refused from their bytes (no DOF-set id of this rig), never decoded.
+    assert node.refusals["wrong_rig"] == node.core.counters.wrong_rig > 1000
 
 
 # -- the recorder -----------------------------------------------------------------------------

@@ -49,6 +49,16 @@ def _child_setup() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG
     except OSError:
         pass
+    # The emulator stands in for the servos, so it runs at its service's priority: the niceness
+    # it inherits, given to its new session too (with Linux autogroup the CPU is shared between
+    # sessions first, and a new session starts at nice 0 whatever its processes' niceness).
+    nice = os.getpriority(os.PRIO_PROCESS, 0)
+    if nice:
+        try:
+            with open("/proc/self/autogroup", "w") as fh:
+                fh.write(f"{nice}\n")
+        except OSError:
+            pass  # no autogroup, or not permitted: the process niceness is all there is
 
 
 def _start(servos: int, startup_timeout: float = 10.0, **opts: Any) -> Any:

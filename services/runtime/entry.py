@@ -11,6 +11,7 @@ exit codes are the contract's (:data:`services.runtime.node.PERMANENT_EXIT_CODES
 from __future__ import annotations
 
 import ctypes
+import errno
 import logging
 import os
 import signal
@@ -72,20 +73,108 @@ def build_node(spec: NodeSpec) -> Node:
     return node
 
 
+#: Linux's autogroup (CONFIG_SCHED_AUTOGROUP, on by default in most distributions): the CPU is
+#: shared between sessions first, and a process's niceness only ranks it within its session.
+AUTOGROUP_ENABLED = Path("/proc/sys/kernel/sched_autogroup_enabled")
+AUTOGROUP_SELF = Path("/proc/self/autogroup")
+#: How long to retry an autogroup change the kernel refuses for now (it takes one unprivileged
+#: change per 100 ms, machine-wide, and a stack starts several nice services at once).
+AUTOGROUP_RETRY_S = 2.0
+
+
 def apply_nice(name: str, increment: int) -> int:
     """Make this process ``increment`` nicer than it started (launch file ``nice``; 0 keeps
     the supervisor's), before the bus creates its I/O threads (threads inherit it); returns the
     niceness in effect. A negative increment (a higher priority) needs root or CAP_SYS_NICE:
-    without it, a warning says so and the process keeps its niceness."""
+    without it, a warning says so and the process keeps its niceness.
+
+    With autogroup on, the niceness is given to the process's session as well
+    (:func:`set_autogroup_nice`): the supervisor starts every service in a session of its own,
+    where its niceness alone would change nothing against the other services."""
     if increment == 0:
         return os.getpriority(os.PRIO_PROCESS, 0)
     try:
-        return os.nice(increment)
+        now = os.nice(increment)
     except PermissionError:
         now = os.getpriority(os.PRIO_PROCESS, 0)
         log.warning("%s: cannot raise its priority by %d (needs root or CAP_SYS_NICE); running at "
                     "nice %d", name, -increment, now)
         return now
+    set_autogroup_nice(name, now)
+    return now
+
+
+def set_autogroup_nice(name: str, nice: int) -> bool:
+    """Give this process's autogroup (its session's CPU share) the niceness ``nice``; returns
+    whether it was set. Only for a process that leads its own session (a service started by the
+    supervisor), so it never changes the share of a shell or a test run it was started from;
+    False without autogroup. With autogroup on, the scheduler first divides the CPU between
+    sessions, each at its autogroup's niceness (0 for a new session), and only then between the
+    processes of a session by their own niceness: a service at ``nice = 10`` in its own session
+    got the same share as one at 0, and the servo's ``nice = -5`` was no higher a priority."""
+    try:
+        if AUTOGROUP_ENABLED.read_text().strip() != "1":
+            return False
+    except OSError:
+        return False
+    if os.getsid(0) != os.getpid():
+        return False
+    deadline = time.monotonic() + AUTOGROUP_RETRY_S
+    while True:
+        try:
+            AUTOGROUP_SELF.write_text(f"{nice}\n")
+            return True
+        except PermissionError:
+            log.warning("%s: cannot give its session nice %d (needs root or CAP_SYS_NICE); its niceness "
+                        "only ranks it within its own session", name, nice)
+            return False
+        except OSError as exc:
+            if exc.errno == errno.EAGAIN and time.monotonic() < deadline:
+                time.sleep(0.05)
+                continue
+            log.warning("%s: cannot give its session nice %d (%s); its niceness only ranks it within its "
+                        "own session", name, nice, exc)
+            return False
+
+
+#: sched_setattr(2) by machine (Python has no wrapper).
+_SYS_SCHED_SETATTR = {"x86_64": 314, "aarch64": 274, "armv7l": 380, "riscv64": 274}
+#: The slice a task may ask for, in microseconds (the kernel's bounds).
+_SLICE_US = (100, 100_000)
+
+
+def request_cpu_slice(name: str, slice_us: float) -> bool:
+    """Ask the scheduler to run the calling thread in slices of ``slice_us`` (Linux 6.12+
+    EEVDF: ``sched_attr.sched_runtime`` of a normal task, no privilege needed); returns whether
+    the kernel took it. A task that asks for a shorter slice than the default (about 3 ms) gets
+    an earlier deadline, so it runs sooner when it wakes, and is preempted sooner when it
+    overstays: what a control loop that wakes every few milliseconds for a little work wants
+    on a busy machine. Its CPU share (niceness) is unchanged. Older kernels and other systems
+    ignore or refuse it (False, logged at debug level)."""
+    import platform
+    import struct
+
+    nr = _SYS_SCHED_SETATTR.get(platform.machine())
+    if nr is None or not sys.platform.startswith("linux"):
+        return False
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            return False  # a real-time or batch policy someone chose: not ours to change
+        nice = os.getpriority(os.PRIO_PROCESS, 0)
+        runtime_ns = int(min(max(slice_us, _SLICE_US[0]), _SLICE_US[1]) * 1000)
+        # struct sched_attr (SCHED_ATTR_SIZE_VER1, 56 bytes): size, policy, flags, nice,
+        # priority, runtime, deadline, period, util_min, util_max.
+        attr = ctypes.create_string_buffer(struct.pack("IIQiIQQQII", 56, os.SCHED_OTHER, 0, nice, 0,
+                                                       runtime_ns, 0, 0, 0, 0))
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.syscall(nr, 0, attr, 0) != 0:
+            log.debug("%s: sched_setattr (a %g us slice) refused: %s", name, slice_us,
+                      os.strerror(ctypes.get_errno()))
+            return False
+    except (OSError, AttributeError) as exc:
+        log.debug("%s: no CPU slice request: %s", name, exc)
+        return False
+    return True
 
 
 def run_node(spec: NodeSpec) -> int:
@@ -105,6 +194,8 @@ def run_node(spec: NodeSpec) -> int:
     signal.signal(signal.SIGUSR1, runner.request_hurried_stop)
     if spec.supervisor_pid:
         _orphan_guard(runner, spec.supervisor_pid, grace_s=10.0)
+    if runner.decl.cpu_slice_us > 0:
+        request_cpu_slice(spec.name, runner.decl.cpu_slice_us)  # this (the loop's) thread
     return runner.run()
 
 

@@ -81,6 +81,11 @@ class Declaration:
     #: and the process stays a sleeper that the scheduler wakes on time instead of a busy
     #: reader it makes wait its turn. Input then waits up to one tick period.
     pace_input: bool = False
+    #: > 0: the loop's thread asks the scheduler for CPU slices this short, in microseconds
+    #: (Linux 6.12+, no privilege needed; :func:`services.runtime.entry.request_cpu_slice`): it
+    #: then runs sooner when it wakes on a busy machine, at the same CPU share. For a control
+    #: loop that wakes often for a little work (the servo).
+    cpu_slice_us: float = 0.0
 
 
 class Node:
@@ -125,6 +130,17 @@ class Node:
 
     def start(self, now_ns: int) -> Outputs:
         """Called once, after the subscribers the launch file expects have joined."""
+        return None
+
+    def screen(self, topic: str, payload: bytes) -> str | None:
+        """A cheap look at an input's bytes before anything decodes it: a refusal reason (the
+        frame is dropped and counted as :meth:`refuse` does) or None (decode it).
+
+        The runner calls it on every message it takes off the socket, after the decoder's own
+        byte checks and before latest-value selection, so a flood of frames this node would
+        refuse anyway is neither decoded nor able to displace the newest good frame of a
+        latest-value topic. It must only refuse what decoding would refuse too: overriding it
+        is optional (the servo refuses poses that cannot be for its rig)."""
         return None
 
     def on_frame(self, topic: str, frame: f.Frame, now_ns: int) -> Outputs:

@@ -91,6 +91,8 @@ class Runner:
         self._queue_warned_ns: int | None = None
         self._queue_drops_warned = 0
         self._latest = frozenset(t for t, p in self.decl.inputs.items() if p == "latest")
+        #: The node's byte-level screen, when it has one (most nodes do not: no call per message).
+        self._node_screen = node.screen if type(node).screen is not Node.screen else None
         self._hb: RateKeeper | None = None
         self._peers: RateKeeper | None = None
         self._tick: RateKeeper | None = None
@@ -191,7 +193,11 @@ class Runner:
         if fresh:
             self.stats.frames_in += len(fresh)
             self.stats.in_window += len(fresh)
-            if self._latest:
+            if not queued:
+                # (A read-ahead queue takes bytes as they come: what it drops when full costs
+                # nothing more, and what it keeps is screened when it is decoded.)
+                fresh = self._screen(fresh)
+            if self._latest and fresh:
                 fresh = self._keep_latest(fresh)
             if queued:
                 fresh = self._admit(fresh, now_ns)
@@ -208,6 +214,27 @@ class Runner:
             if now >= deadline_ns:
                 break
         return done
+
+    def _screen(self, msgs: list[tuple[str, bytes]]) -> list[tuple[str, bytes]]:
+        """Drop what the bytes alone show to be refused, counted with its reason and never
+        decoded: the decoder's checks (size, not a msgpack map), then the node's own
+        (:meth:`Node.screen`). Runs before latest-value selection, so garbage arriving after a
+        good frame of a latest-value topic cannot displace it."""
+        decoder = self.decoder
+        node_screen = self._node_screen
+        kept: list[tuple[str, bytes]] = []
+        for m in msgs:
+            topic, payload = m
+            if not topic:
+                kept.append(m)  # a malformed envelope: _dispatch counts it
+            elif decoder.screen(topic, payload):
+                if node_screen is not None:
+                    reason = node_screen(topic, payload)
+                    if reason is not None:
+                        self.node.refuse(reason, topic, "refused from its bytes, not decoded")
+                        continue
+                kept.append(m)
+        return kept
 
     def _keep_latest(self, msgs: list[tuple[str, bytes]]) -> list[tuple[str, bytes]]:
         """Latest-value semantics: of several frames of one topic waiting, keep the newest."""

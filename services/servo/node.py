@@ -28,9 +28,11 @@ from __future__ import annotations
 import collections
 import contextlib
 import logging
+import os
+import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Annotated, Any
 
 import msgspec
 import numpy as np
@@ -120,6 +122,14 @@ class ServoServiceConfig(msgspec.Struct, forbid_unknown_fields=True):
     #: process and use its pty instead of ``port``.
     fakebus: int = 0
     fakebus_options: dict[str, Any] = {}
+    #: 1..99: run the control loop's thread under SCHED_FIFO at this real-time priority, where
+    #: permitted (root, CAP_SYS_NICE, or an ``rtprio`` limit in /etc/security/limits.conf;
+    #: otherwise a warning, and the loop runs as before). On a loaded machine the normal
+    #: scheduler, even at a high priority (``nice``), let the loop sleep 50-130 ms past a 10 ms
+    #: deadline; a real-time thread wakes on time. The loop sleeps between ticks and while it
+    #: waits for the servos (it never spins), and the kernel keeps 5 % of every second for the
+    #: rest of the machine anyway. The fake bus, started after, runs at the same priority.
+    realtime_priority: Annotated[int, msgspec.Meta(ge=0, le=99)] = 0
 
 
 @dataclass
@@ -184,6 +194,9 @@ class ServoNode(Node):
         self.t_pose = with_namespace(ns, "creature.pose")
         self.t_cmd = with_namespace(ns, "servo.command")
         self.t_state = with_namespace(ns, "servo.state")
+        #: The rig's DOF-set id as it appears in any msgpack encoding of a pose for it (a
+        #: string's UTF-8 bytes follow its header): a payload without them is not for this rig.
+        self._dof_set_bytes = dof_set.encode()
         self.servos = [_Servo(s, i) for i, s in enumerate(self.puppet.servos)]
         self.bus: ServoBus | None = None
         self.port = config.port or self.puppet.bus.port
@@ -222,13 +235,22 @@ class ServoNode(Node):
             outputs=[with_namespace(ns, "servo.command"), with_namespace(ns, "servo.state")],
             tick_hz=rate,
             recv_hwm=100,
-            # Input is read right before each tick, at most 200 messages and 2 ms of it (poses
-            # are latest-value: one is decoded), so a flood neither delays a goal write nor
-            # makes the loop a busy reader the scheduler stops waking on time (issue 17 item
-            # 10). A pose or an e-stop waits at most one loop period.
-            drain_max=200,
+            # Input is read right before each tick, at most 32 messages and 2 ms of it, so a
+            # flood neither delays a goal write nor makes the loop a busy reader the scheduler
+            # stops waking on time (issue 17 item 10). Reading was the loop's main cost under a
+            # flood (200 a tick: most of its CPU), and a tick needs only the newest pose and
+            # any e-stop: ZeroMQ takes messages from each publisher's queue in turn, so 32
+            # reach every publisher's newest few while the rogue's excess waits in its own
+            # queue (bounded by recv_hwm; what overflows is dropped there, never read). What
+            # is read is screened from its bytes (screen()), counted, and only what passes is
+            # decoded. A pose or an e-stop waits at most one loop period.
+            drain_max=32,
             drain_ms=2.0,
             pace_input=True,
+            # Woken every loop period for well under a millisecond of work: ask for short CPU
+            # slices, so a busy machine runs the loop when it wakes instead of after the
+            # slice of whatever runs (issue 17 item 10).
+            cpu_slice_us=300.0,
         )
 
     # -- bring-up ---------------------------------------------------------------------------------
@@ -283,8 +305,33 @@ class ServoNode(Node):
         s.position = pos
         return True
 
+    def _realtime(self, priority: int) -> None:
+        """Every thread of this process to SCHED_FIFO at ``priority`` (the loop's first), or a
+        warning why not. All of them, not the loop's alone: another Python thread (the orphan
+        guard) preempted at normal priority while it holds the GIL would hold the loop up as
+        long as the machine keeps it waiting (priority inversion), and ZeroMQ's I/O thread
+        delivers the loop's input."""
+        param = os.sched_param(priority)
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, param)
+        except (PermissionError, OSError) as exc:
+            log.warning("realtime_priority = %d: not permitted (%s); the loop runs with normal scheduling. "
+                        "Allow it with CAP_SYS_NICE or an rtprio limit (/etc/security/limits.conf: "
+                        "<user> - rtprio %d)", priority, exc.strerror or exc, priority)
+            return
+        others = 0
+        with contextlib.suppress(OSError):
+            for tid in os.listdir("/proc/self/task"):
+                if int(tid) != threading.get_native_id():
+                    with contextlib.suppress(OSError):
+                        os.sched_setscheduler(int(tid), os.SCHED_FIFO, param)
+                        others += 1
+        log.info("control loop at real-time priority %d (SCHED_FIFO; %d other threads too)", priority, others)
+
     def start(self, now_ns: int) -> list[Output]:
         cfg = self.config
+        if cfg.realtime_priority:
+            self._realtime(cfg.realtime_priority)
         if cfg.fakebus:
             from hw.dynamixel.fake import fakebus_for
 
@@ -324,6 +371,15 @@ class ServoNode(Node):
         return []
 
     # -- inputs -----------------------------------------------------------------------------------
+
+    def screen(self, topic: str, payload: bytes) -> str | None:
+        """A pose whose bytes do not hold this rig's DOF-set id is refused (``wrong_rig``)
+        before decoding: under a flood of poses for another rig it is a byte search per
+        message, and none of them can displace the newest pose for this rig."""
+        if topic == self.t_pose and self._dof_set_bytes not in payload:
+            self.core.counters.wrong_rig += 1
+            return "wrong_rig"
+        return None
 
     def on_frame(self, topic: str, frame: f.Frame, now_ns: int) -> list[Output]:
         if topic == self.t_pose and isinstance(frame, f.CreaturePose):
