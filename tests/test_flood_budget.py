@@ -265,7 +265,12 @@ def test_recorder_queue_is_bounded_and_counts_its_drops(tmp_path: Path, caplog: 
         assert len(runner.backlog) <= 200  # the byte limit is the tighter one here
         assert runner.backlog_bytes <= max_bytes
     received = runner.stats.frames_in
-    assert received == 50 * runner.decl.drain_max
+    # Read in chunks, each turn's reading stopping at its deadline (1 ms: two chunks of 500 us
+    # of fake read time), not the whole drain_max (5000: 5 ms) at once.
+    from services.runtime.runner import QUEUE_READ_CHUNK
+
+    assert received == sum(bus.reads) == 50 * 2 * QUEUE_READ_CHUNK < 50 * runner.decl.drain_max
+    assert max(bus.reads) == QUEUE_READ_CHUNK
     assert runner.queue_drops == received - handled - len(runner.backlog) > 0
     assert runner.stats.dropped == runner.queue_drops
     full = [r for r in caplog.records if "input queue full" in r.getMessage()]

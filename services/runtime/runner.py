@@ -35,6 +35,8 @@ log = logging.getLogger("services.node")
 QUEUE_WARN_S = 5.0
 #: Input still handled after a stop request (frames that arrived before it), at most this long.
 FINAL_DRAIN_S = 1.0
+#: A read-ahead queue's input is read in chunks of this many messages, the clock checked between.
+QUEUE_READ_CHUNK = 500
 
 
 class _Stats:
@@ -177,7 +179,8 @@ class Runner:
     def handle_inputs(self, now_ns: int, deadline_ns: int | None = None) -> int:
         """Take input off the socket and hand it to the node, within this turn's budget.
 
-        At most ``drain_max`` messages are read; handling stops once the clock reaches
+        At most ``drain_max`` messages are read (with a read-ahead queue, in chunks of
+        :data:`QUEUE_READ_CHUNK` until the deadline); handling stops once the clock reaches
         ``deadline_ns`` (default: ``drain_ms`` from now), after at least one message. What is
         left waits in :attr:`backlog` for the next turn. Latest-value topics keep only their
         newest frame, also over what the backlog still holds. Returns the messages handled.
@@ -189,7 +192,19 @@ class Runner:
             deadline_ns = now_ns + int(decl.drain_ms * 1e6)
         queued = decl.queue_max > 0
         room = decl.drain_max if queued else decl.drain_max - len(self.backlog)
-        fresh = self.bus.recv_all(room) if room > 0 else []
+        if queued:
+            # A read-ahead queue reads a large budget (the recorder's is 5000 messages): in
+            # chunks, stopping at the deadline, so a process starved of CPU (a nice recorder on
+            # a busy machine) still gets round to its heartbeat.
+            fresh = []
+            while room > 0:
+                batch = self.bus.recv_all(min(room, QUEUE_READ_CHUNK))
+                fresh.extend(batch)
+                room -= len(batch)
+                if len(batch) < QUEUE_READ_CHUNK or now_ns + (clock() - t0) >= deadline_ns:
+                    break
+        else:
+            fresh = self.bus.recv_all(room) if room > 0 else []
         if fresh:
             self.stats.frames_in += len(fresh)
             self.stats.in_window += len(fresh)
