@@ -104,8 +104,8 @@ def test_real_people_regression(lopo: rp.LopoResult) -> None:
 
 #: Bounds of :func:`test_real_people_regression`, measured on this subset (robust recipe,
 #: 2026-12-20): mean per-class 77.8 % (wave 99.5, clap 57.4, curl 77.1, none 77.3), fast rule
-#: 77.0 %, false triggers on the other actions 18.7 %; with the motion gate 78.1 % (wave 99.2,
-#: none 78.5), fast 77.2 %, false triggers 17.8 % (the subset holds draw-circle and knock,
+#: 77.0 %, false triggers on the other actions 18.7 %; with the motion gate (0.2) 78.0 % (none
+#: 77.8), fast 77.0 %, false triggers 18.4 % (the subset holds draw-circle and knock,
 #: the right-arm actions most often taken for a wave). Deterministic (fixed seeds, one BLAS
 #: thread), so the margin is for BLAS builds, not for chance. With the perturbed None motions
 #: (the former default) the same subset measured 75.5 % and 17.8 %.
@@ -119,7 +119,7 @@ def test_performer_enrolment_gains_on_the_same_sessions(utd: rp.Dataset) -> None
     classifier recognises their other repetitions better than zero-shot on the same sessions.
 
     Measured on this subset (designers s1, s2; 2026-12-20, with the motion gate): zero-shot
-    79.6 %, enrolled 84.4 % (clap 53.4 -> 67.1, curl 87.3 -> 95.8).
+    79.4 %, enrolled 84.5 % (clap 53.4 -> 68.5, curl 87.3 -> 95.8).
     """
     cset = rp.CYCLE_SETS["utd-arms"]
     enrol = rp.enrolment_takes(utd, cset, "s2")
@@ -131,8 +131,8 @@ def test_performer_enrolment_gains_on_the_same_sessions(utd: rp.Dataset) -> None
     assert e >= ENROLLED_MIN and e >= z + ENROL_GAIN_MIN, f"enrolled {e:.1f} % vs zero-shot {z:.1f} %"
 
 
-#: Bounds of :func:`test_performer_enrolment_gains_on_the_same_sessions` (measured 84.4 % and
-#: +4.8 points).
+#: Bounds of :func:`test_performer_enrolment_gains_on_the_same_sessions` (measured 84.5 % and
+#: +5.1 points).
 ENROLLED_MIN = 81.0
 ENROL_GAIN_MIN = 3.0
 

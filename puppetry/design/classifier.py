@@ -173,9 +173,11 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         "max_frames_per_take": 90,
         # Measured (2026-12-20) on UTD-MHAD s1-s4 (arms set) with ReActIdle persons 000/002 as
         # the idle standing (all development data; the reported idle people are 003/007/008):
-        # 0 / 0.15 / 0.25 / 0.35 / 0.5 took idle false triggers 22.4 / 4.2 / 1.9 / 1.0 / 0.3 %
-        # and the mean per-class 70.4 / 70.4 / 70.1 / 65.8 / 58.2 %.
-        "motion_gate": 0.25,
+        # 0 / 0.15 / 0.2 / 0.25 / 0.35 / 0.5 took idle false triggers 22.4 / 4.2 / 2.8 / 1.9 /
+        # 1.0 / 0.3 %, the mean per-class 70.4 / 70.4 / 70.4 / 70.1 / 65.8 / 58.2 % and the
+        # designer's own held-out repetitions (0 / 0.15 / 0.2 / 0.25) 92.6 / 92.6 / 92.3 /
+        # 91.4 %. The rule: the largest gate costing at most half a point on either accuracy.
+        "motion_gate": 0.2,
     },
 }
 
