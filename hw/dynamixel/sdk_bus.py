@@ -184,8 +184,17 @@ class DynamixelBus(ServoBus):
         latency_timer_ms: float = 16.0,
         retries: int = 1,
         fast_read: bool = True,
+        telemetry_defers_fallback: bool = False,
     ) -> None:
         self.port = port
+        #: A telemetry read whose fast sync read fails for the first time in a row returns no
+        #: readings instead of falling back to a sync read (and its retries) at once: in a
+        #: control loop, a reply that was merely late (a loaded machine) then costs one loop
+        #: period, not the three packet timeouts (about 100 ms) of the fallback, which the bus
+        #: watchdog would not survive. From the second failure in a row (a servo gone) the
+        #: fallback runs every time, as without it. Position reads never defer.
+        self.telemetry_defers_fallback = telemetry_defers_fallback
+        self.deferred_fallbacks = 0
         self.baud = baud
         self.latency_timer_ms = latency_timer_ms
         self.retries = retries
@@ -480,7 +489,8 @@ class DynamixelBus(ServoBus):
             self._recover()
         return out
 
-    def _group_read(self, ids: list[int], start: int, length: int) -> tuple[dict[int, tuple[int, bytes]], str]:
+    def _group_read(self, ids: list[int], start: int, length: int,
+                    defer_fallback: bool = False) -> tuple[dict[int, tuple[int, bytes]], str]:
         if self.fast_read:
             got = self._fast_group_read(ids, start, length)
             if got is not None:
@@ -491,6 +501,10 @@ class DynamixelBus(ServoBus):
             if self._fast_failures_in_row == 50:
                 log.warning("%s: fast sync read failed 50 times in a row (%s); still trying it first",
                             self.port, self.stats.last_error)
+            if defer_fallback and self._fast_failures_in_row == 1:
+                self.deferred_fallbacks += 1
+                self.stats.errors += 1
+                return {}, "fast_sync_read"
         got = self._sync_group_read(ids, start, length)
         for _ in range(self.retries):
             missing = [i for i in ids if i not in got]
@@ -514,7 +528,8 @@ class DynamixelBus(ServoBus):
         tel = Telemetry()
         if not ids:
             return tel
-        got, tel.method = self._group_read(ids, TELEMETRY_START, TELEMETRY_LEN)
+        got, tel.method = self._group_read(ids, TELEMETRY_START, TELEMETRY_LEN,
+                                           defer_fallback=self.telemetry_defers_fallback)
         o = TELEMETRY_START
         for sid in ids:
             if sid not in got:

@@ -259,7 +259,10 @@ class ServoNode(Node):
         from hw.dynamixel.sdk_bus import DynamixelBus
 
         b = self.puppet.bus
-        return DynamixelBus(self.port, b.baud, latency_timer_ms=b.latency_timer_ms, retries=b.retries)
+        # A late telemetry reply costs one loop period, not the sync-read fallback's three packet
+        # timeouts (a gap the bus watchdog would not survive); a servo gone still gets it.
+        return DynamixelBus(self.port, b.baud, latency_timer_ms=b.latency_timer_ms, retries=b.retries,
+                            telemetry_defers_fallback=True)
 
     def _ok_ids(self) -> list[int]:
         return [s.spec.id for s in self.servos if s.status == "ok"]
