@@ -630,3 +630,55 @@ def test_previews_take_no_frame_from_the_skeletons(tmp_path: Path) -> None:
         assert seen, "no thumbnail was written"
     finally:
         src.close()
+
+
+@pytest.mark.slow
+def test_design_record_from_the_webcam(base: Path) -> None:
+    """``puppet design record`` with the webcam as the designer's sensor (issue 14 item 5): the
+    capture runs on real footage (looped, as a camera), the session records a rest take and a
+    free-motion take and writes them into a new DESIGN.toml."""
+    need(SQUATS)
+    env = {**os.environ, "PYTHONPATH": str(REPO), "PUPPET_RUN_BASE": str(base / "run")}
+    puppet = [sys.executable, "-m", "services.cli.main"]
+    cap = subprocess.Popen([*puppet, "capture", "--source", "webcam", "--video", str(SQUATS), "--loop", "--run", "wcdes"],
+                           cwd=base, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    script = base / "answers.txt"
+    script.write_text("k  # keep the rest take\nk  # keep the free take\n")
+    design = base / "design" / "DESIGN.toml"
+    design.parent.mkdir()
+    try:
+        wait_for(lambda: any((base / "run" / "wcdes" / "peers").glob("*.json")), 60.0, "the webcam capture to announce itself")
+        # `puppet capture --run` tells the webcam its run directory: a stage there gets the camera view.
+        record, want = W.preview_paths(base / "run" / "wcdes")
+
+        def asked() -> bool:
+            want.touch()
+            return record.exists()
+
+        wait_for(asked, 20.0, "the webcam's camera view in the run directory")
+        r = subprocess.run([*puppet, "design", "record", str(design), "--creature", "mammoth", "--run", "wcdes",
+                            "--takes", "rest:1,none:2", "--countdown", "0", "--subscribers", "0", "--script", str(script),
+                            "--timeout", "30"], cwd=base, env=env, capture_output=True, text=True, timeout=120, check=False)
+    finally:
+        cap.send_signal(signal.SIGINT)
+        try:
+            _, err = cap.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            cap.kill()
+            _, err = cap.communicate()
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:] + err[-2000:]
+    import tomllib
+
+    spec = tomllib.loads(design.read_text())
+    assert spec["creature"] == "mammoth" and [t["mimics"] for t in spec["take"]] == ["rest", "none"], spec
+    for take, frames in zip(spec["take"], (30, 60), strict=True):
+        got: dict[str, list[Any]] = {"capture.skeleton": [], "raw/capture.skeleton": []}
+        with RecordingReader(design.parent / take["file"]) as reader:
+            for topic, _, fr in reader.frames(list(got)):
+                got[topic].append(fr)
+        # Resampled onto the clip's frames (30 fps); the raw stream is what the webcam sent (the
+        # only capture of the stack; at 7-25 frames/s on a loaded 2-core machine).
+        assert len(got["capture.skeleton"]) == frames, (take, len(got["capture.skeleton"]))
+        assert len(got["raw/capture.skeleton"]) >= 5, len(got["raw/capture.skeleton"])
+        pos = np.array([s.pos for s in got["capture.skeleton"]]).reshape(-1, 15, 3)
+        assert np.all(pos[:, J["head"], 1] > pos[:, J["left_foot"], 1] + 0.6)  # head up, even at the bottom of a squat

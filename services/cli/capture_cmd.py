@@ -167,6 +167,7 @@ def cmd_capture(args: argparse.Namespace) -> int:
             print(f"puppet capture: error: {exc}", file=sys.stderr)
             return 2
     spec = NodeSpec(name=node.name, type="capture", run_dir=str(d), config=table)
+    node.run_name, node.run_dir = d.name, str(d)  # as build_node does (the webcam's camera view is found there)
     bridge = setup_logging(spec.name, spec.log_level)
     runner = Runner(node, spec)
     runner.bridge = bridge
