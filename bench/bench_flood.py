@@ -32,15 +32,33 @@ gaps up to 226 ms; after, no heartbeat missed and no restart, the recorder peaks
 gaps up to about 240 ms: its loop no longer waits for input (tests/test_flood_budget.py shows
 that on a fake clock), it waits for a CPU, which a dozen busy processes on two cores share.
 
-Writes ``bench/results/flood.json`` and a copy of its figures under ``load`` in
-``bench/results/hardening.json`` (other keys kept).
+Where the servo's time went under the flood (2026-12-20, a CPU-time profile and per-call timers
+in the servo process, schedstat and /proc states from outside): reading input was 82 % of the
+loop's CPU (200 messages a tick), the SDK spun while waiting for telemetry replies, the loop
+thread was runnable 60 % of the time and got about 13 % of a CPU; even at nice -10 its 10 ms
+sleeps ended up to 136 ms late (a nice -10 probe: 95 ms; a SCHED_FIFO probe: 7 ms), and a late
+telemetry reply cost the sync-read fallback's three packet timeouts (up to 115 ms without a
+write). What changed: garbage screened from its bytes before decoding or latest-value selection
+(counted, never decoded), 32 messages a tick, reads as frames, reply waits that sleep, the first
+failed fast read of a run deferred, launch-file nice effective under autogroup, short CPU slices,
+and the opt-in ``realtime_priority``. Servo writes during the flood on the shared machine (load
+average 6-14 from other work, the rogue at 30-59k messages/s), mean / min 1 s window / longest
+gap / gaps over the 100 ms watchdog: before (4 runs) 60-75 Hz / 32-43 Hz / 203-270 ms / 11-23;
+after, default (8 runs) 85-96 Hz / 50-74 Hz / 70-196 ms / 0-7; after, ``realtime_priority = 50``
+(``--servo-realtime 50``, 4 runs) 97-99 Hz / 81-92 Hz / 39-99 ms / 0. No heartbeat missed, no
+restart. The variants are in ``flood.json`` under ``variants``.
 
-Usage: ``.venv/bin/python bench/bench_flood.py [--seconds 25] [--rate 62000] [--label after]``
+Writes ``bench/results/flood.json`` (with every earlier label's runs under ``variants``) and a
+copy of its figures under ``load`` in ``bench/results/hardening.json`` (other keys kept).
+
+Usage: ``.venv/bin/python bench/bench_flood.py [--seconds 25] [--rate 62000] [--repeat 2]
+[--servo-realtime 50] [--label after]``
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import itertools
 import json
 import os
@@ -151,6 +169,7 @@ def _servo_figures(stamps: list[int], t_from: int, t_to: int) -> dict[str, float
         w += 1_000_000_000
     return {
         "writes": float(len(ts)),
+        "rate_mean_hz": round(len(ts) / ((t_to - t_from) / 1e9), 1),
         "rate_min_hz": min(windows) if windows else float("nan"),
         "rate_p1_hz": round(percentile(windows, 1), 1) if windows else float("nan"),
         "rate_p50_hz": round(percentile(windows, 50), 1) if windows else float("nan"),
@@ -193,7 +212,7 @@ def _counts(hbs: list[Any], t_from: int, t_to: int) -> dict[str, float]:
 
 
 def run(seconds: float, rate: float, settle_s: float, recorder_nice: int = 10,
-        servo_nice: int = 0) -> dict[str, Any]:
+        servo_nice: int = 0, servo_realtime: int = 0) -> dict[str, Any]:
     sys.path.insert(0, str(REPO_DIR))
     from protocol import frames as f
     from tests.faultstack import Watcher, pipeline_launch
@@ -213,6 +232,11 @@ def run(seconds: float, rate: float, settle_s: float, recorder_nice: int = 10,
         text = text.replace('[services.servo]\ntype = "servo"\n',
                             f'[services.servo]\ntype = "servo"\nnice = {servo_nice}\n', 1)
         assert f"nice = {servo_nice}" in text, "the servo's table was not found"
+    if servo_realtime:
+        # A show machine that lets the servo's loop run real-time (CAP_SYS_NICE or an rtprio limit).
+        text = text.replace("[services.servo.config]\n",
+                            f"[services.servo.config]\nrealtime_priority = {servo_realtime}\n", 1)
+        assert f"realtime_priority = {servo_realtime}" in text, "the servo's config table was not found"
     stack = Stack(base, "flood", text)
     watch = Watcher(stack.run_dir, ["servo.command", "sys.heartbeat"], keep=["servo.command", "sys.heartbeat"])
     rogue: subprocess.Popen[bytes] | None = None
@@ -286,6 +310,30 @@ def run(seconds: float, rate: float, settle_s: float, recorder_nice: int = 10,
         shutil.rmtree(base, ignore_errors=True)
 
 
+def summary_of(res: dict[str, Any]) -> dict[str, Any]:
+    """One run's figures that matter for the spread: the servo during the flood, heartbeats
+    missed and restarts over all services, the rogue's rate."""
+    figs = res["figures"]
+    hb = [v for k, v in figs.items() if k.startswith("heartbeats ")]
+    return {"servo during flood": figs["servo during flood"],
+            "heartbeats missed": sum(v.get("missed", 0.0) for v in hb),
+            "restarts": sum(v.get("restarts", 0.0) for v in hb),
+            "rogue rate_sent": res["rogue"].get("rate_sent")}
+
+
+def spread_of(runs: list[dict[str, Any]]) -> dict[str, list[float]]:
+    """[min, max] over runs of each servo-during-flood figure, heartbeats missed and restarts."""
+    rows = [summary_of(r) for r in runs]
+    out: dict[str, list[float]] = {}
+    for key in rows[0]["servo during flood"]:
+        vals = [r["servo during flood"][key] for r in rows]
+        out[f"servo {key}"] = [min(vals), max(vals)]
+    for key in ("heartbeats missed", "restarts", "rogue rate_sent"):
+        vals = [float(r[key] or 0) for r in rows]
+        out[key] = [min(vals), max(vals)]
+    return out
+
+
 def merge_into_hardening(doc: dict[str, Any]) -> Path:
     """Put ``doc`` under ``load`` in hardening.json (and its rows as ``load: ...`` figures);
     every other key, the machine of the other benchmarks included, is kept as it is."""
@@ -321,14 +369,38 @@ def main() -> int:
                     help="the recorder's launch-file nice (default 10, as launch/demo.toml; 0 = as the servo)")
     ap.add_argument("--servo-nice", type=int, default=0,
                     help="the servo's launch-file nice (negative needs root or CAP_SYS_NICE; default 0)")
+    ap.add_argument("--servo-realtime", type=int, default=0,
+                    help="the servo's realtime_priority (SCHED_FIFO 1..99; needs CAP_SYS_NICE or an rtprio limit; "
+                         "default 0: normal scheduling)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="run the whole measurement this many times (a busy machine is noisy): the figures "
+                         "of the last run, every run's servo and heartbeat figures under runs, their spread")
     args = ap.parse_args()
-    res = run(args.seconds, args.rate, args.settle, args.recorder_nice, args.servo_nice)
-    print(json.dumps(res["rogue"]))
-    print_table(res["figures"], f"garbage flood: {args.rate:g} msg/s for {args.seconds:g} s")
+    runs: list[dict[str, Any]] = []
+    for i in range(max(1, args.repeat)):
+        res = run(args.seconds, args.rate, args.settle, args.recorder_nice, args.servo_nice, args.servo_realtime)
+        print(json.dumps(res["rogue"]))
+        print_table(res["figures"], f"garbage flood: {args.rate:g} msg/s for {args.seconds:g} s "
+                                    f"(run {i + 1} of {max(1, args.repeat)})")
+        runs.append(res)
+    extra: dict[str, Any] = {}
+    if len(runs) > 1:
+        extra = {"runs": [summary_of(r) for r in runs], "spread": spread_of(runs)}
+        print(json.dumps({"spread": extra["spread"]}))
     if args.no_write:
         return 0
     doc = {"title": "issue 17 item 10: a show stack under a garbage flood from a rogue local publisher",
-           "label": args.label, **res}
+           "label": args.label, **res, **extra,
+           "settings": {"recorder_nice": args.recorder_nice, "servo_nice": args.servo_nice,
+                        "servo_realtime": args.servo_realtime}}
+    # Other settings measured before (other labels) are kept under variants, this one added.
+    variants: dict[str, Any] = {}
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        variants = dict(json.loads((RESULTS_DIR / "flood.json").read_text()).get("variants") or {})
+    variants[args.label or "unlabelled"] = {
+        "settings": doc["settings"], "machine": machine_info(),
+        "runs": [summary_of(r) for r in runs], **({"spread": extra["spread"]} if extra else {})}
+    doc["variants"] = variants
     write_result("flood", doc)
     merge_into_hardening({**doc, "machine": machine_info()})
     return 0
