@@ -682,3 +682,26 @@ def test_design_record_from_the_webcam(base: Path) -> None:
         assert len(got["raw/capture.skeleton"]) >= 5, len(got["raw/capture.skeleton"])
         pos = np.array([s.pos for s in got["capture.skeleton"]]).reshape(-1, 15, 3)
         assert np.all(pos[:, J["head"], 1] > pos[:, J["left_foot"], 1] + 0.6)  # head up, even at the bottom of a squat
+
+
+def test_realtime_priority_is_applied_or_warned(tmp_path: Path) -> None:
+    """``realtime_priority``: the worker under SCHED_FIFO where permitted, else a warning naming the fix."""
+    need(SQUATS)
+    with pytest.raises(ValueError, match="realtime_priority"):
+        W.WebcamOptions(realtime_priority=100)
+    frames = [fr for _, fr in zip(range(3), W.iter_video(str(SQUATS)), strict=False)]
+    clip = tmp_path / "three.avi"
+    write_video(clip, frames, 30.0)
+    src = W.WebcamSource(W.WebcamOptions(video=str(clip), pace="every_frame", realtime_priority=5))
+    src.open()
+    try:
+        pid = src.worker_pid
+        assert pid is not None
+        if src.info["realtime"]:
+            assert os.sched_getscheduler(pid) == os.SCHED_FIFO and os.sched_getparam(pid).sched_priority == 5
+            assert not src.info["nice_note"]
+        else:
+            assert "not permitted" in src.info["nice_note"] and "CAP_SYS_NICE" in src.info["nice_note"]
+        wait_for(lambda: bool(src.poll(time.monotonic_ns())) or src.finished, 60.0, "a tracked frame")
+    finally:
+        src.close()

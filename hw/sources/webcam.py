@@ -185,7 +185,14 @@ class WebcamOptions(msgspec.Struct, forbid_unknown_fields=True):
     open_timeout_s: float = 60.0  # camera opened and model loaded within this long
     rate_hz: float = 30.0  # nominal rate (the capture service's heartbeat figures)
     model_threads: int = 1  # XNNPACK threads of the pose model (0 = this machine's cores, at most 2; see PoseModel)
-    worker_nice: int = 0  # the worker runs this much nicer than the capture service (< 0 needs CAP_SYS_NICE)
+    # The worker runs this much nicer than the capture service (< 0 needs CAP_SYS_NICE). With
+    # autogroup (most distributions) that only ranks it within the capture service's session, not
+    # against other programs: use the capture's launch-file `nice` or realtime_priority for that.
+    worker_nice: int = 0
+    # 1..99: the worker under SCHED_FIFO at this priority (root, CAP_SYS_NICE or an rtprio limit;
+    # otherwise a warning and normal scheduling). Measured on the shared 2-core machine: grab ->
+    # published p50 41 -> 28 ms, p99 89 -> 63 ms (bench/results/webcam-rt.json).
+    realtime_priority: int = 0
     # The stage's camera view (only while a stage page asks for it; see "Preview" in the module doc).
     preview_hz: float = 5.0  # at most this many thumbnails a second (0: never)
     preview_size: int = 240  # the thumbnail's longer side in pixels (the aspect is kept), 32..640
@@ -206,6 +213,8 @@ class WebcamOptions(msgspec.Struct, forbid_unknown_fields=True):
             raise ValueError(f"webcam preview_size must lie in 32..{PREVIEW_MAX_SIZE}, got {self.preview_size}")
         if not 10 <= self.preview_quality <= 95:
             raise ValueError(f"webcam preview_quality must lie in 10..95, got {self.preview_quality}")
+        if not 0 <= self.realtime_priority <= 99:
+            raise ValueError(f"webcam realtime_priority must lie in 0..99 (0 = normal scheduling), got {self.realtime_priority}")
         if not -20 <= self.worker_nice <= 19:
             raise ValueError(f"webcam worker_nice must lie in -20..19, got {self.worker_nice}")
         if not 0 <= self.model_threads <= 16:
@@ -943,6 +952,21 @@ def _send(ctrl: int, kind: str, payload: Any, missing: list[str] | None = None) 
         os.write(ctrl, line)
 
 
+def apply_realtime(priority: int) -> str:
+    """Put the worker under SCHED_FIFO at ``priority`` before it starts any thread (they inherit
+    it); returns what went wrong ("" if nothing). The worker never spins: between frames its
+    threads wait for the next one, and the kernel keeps 5 % of every second for the rest."""
+    if priority <= 0:
+        return ""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError) as exc:
+        return (f"webcam realtime_priority = {priority}: not permitted ({exc.strerror or exc}); the worker runs "
+                f"with normal scheduling. Allow it with CAP_SYS_NICE or an rtprio limit "
+                f"(/etc/security/limits.conf: <user> - rtprio {priority})")
+    return ""
+
+
 def apply_worker_nice(increment: int) -> str:
     """Make the worker ``increment`` nicer than it started (its threads are made after this);
     returns what went wrong ("" if nothing). A negative increment needs root or CAP_SYS_NICE."""
@@ -958,7 +982,7 @@ def apply_worker_nice(increment: int) -> str:
 
 def worker_main(opts: WebcamOptions, slot: Slot, ctrl: int, stop: threading.Event, preview: Preview | None = None) -> int:
     """The worker: open the camera, load the model, track the newest frame, hand it over."""
-    nice_note = apply_worker_nice(opts.worker_nice)
+    nice_note = "; ".join(n for n in (apply_worker_nice(opts.worker_nice), apply_realtime(opts.realtime_priority)) if n)
     try:
         import cv2
 
@@ -987,7 +1011,8 @@ def worker_main(opts: WebcamOptions, slot: Slot, ctrl: int, stop: threading.Even
     h, w = first.shape[:2]
     _send(ctrl, "ready", {"width": int(w), "height": int(h), "pid": os.getpid(),
                           "fps": float(cap.get(cv2.CAP_PROP_FPS) or 0.0), "threads": model.threads,
-                          "nice": os.getpriority(os.PRIO_PROCESS, 0), "nice_note": nice_note})
+                          "nice": os.getpriority(os.PRIO_PROCESS, 0), "nice_note": nice_note,
+                          "realtime": os.sched_getscheduler(0) == os.SCHED_FIFO})
     frames = NewestFrame(lossless=opts.pace == "every_frame")
     status: dict[str, Any] = {}
     reader = threading.Thread(target=_reader, args=(opts, cap, frames, stop, status), name="webcam-reader", daemon=True)
@@ -1130,8 +1155,9 @@ class WebcamSource:
                     "(another program may hold it), or raise webcam.open_timeout_s")}
         if msg["kind"] == "ready":
             self.info = dict(msg["payload"])
-            log.info("webcam worker pid %s: %sx%s frames, %s model thread(s), nice %s", self.info.get("pid"),
-                     self.info.get("width"), self.info.get("height"), self.info.get("threads"), self.info.get("nice"))
+            log.info("webcam worker pid %s: %sx%s frames, %s model thread(s), nice %s%s", self.info.get("pid"),
+                     self.info.get("width"), self.info.get("height"), self.info.get("threads"), self.info.get("nice"),
+                     f", SCHED_FIFO {self.options.realtime_priority}" if self.info.get("realtime") else "")
             if self.info.get("nice_note"):
                 log.warning("%s", self.info["nice_note"])
             self._send_preview_target()
