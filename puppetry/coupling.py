@@ -143,6 +143,11 @@ class FastFeatureStep:
         self._factor, self._offset = fe.body_affine()
         self._rot[1, 1] = self._factor
 
+    @property
+    def frames_seen(self) -> int:
+        """Frames stepped since the last reset."""
+        return self._n
+
     def step(self, positions: FloatArray) -> FloatArray:
         """Features (D,) of the newest frame (15, 3) (NaN = joint missing), a new array."""
         return self.step_into(positions).copy()
@@ -524,10 +529,12 @@ class Coupler:
             x = self._fast_features.step_into(positions)
             z = fast_svm.standardize(x)
             decision = fast_svm.predict_standardized(z)
+            seen = self._fast_features.frames_seen
         else:
             x = self.classifier.features.step(positions)
             decision = int(self.classifier.svm.predict(x))
-        decision = self.classifier.gate_one(x, decision)
+            seen = self.classifier.features.frames_seen
+        decision = self.classifier.gate_one(x, decision, seen)
         state = self.queues.update(decision)
         if state.active < 0:
             return CouplingResult(decision, state, -1, None, None)

@@ -177,6 +177,12 @@ def test_motion_gate_only_removes_cycles_where_their_joints_stand_still() -> Non
         # the live path's per-frame gate is the batch gate
         assert [clf.gate_one(f, int(x)) for f, x in zip(feats, u)] == g.tolist()
     assert np.all(clf.predict(still)[clf.features.warmup:] == -1)
+    # Until the summary window is full (a take from its first frame) the SVM decides alone,
+    # and the live path agrees frame by frame.
+    w = clf.settings.summary_frames
+    np.testing.assert_array_equal(clf.predict(runs)[: w - 1], ungated.predict(runs)[: w - 1])
+    clf.reset()
+    assert [clf.step(p) for p in runs] == clf.predict(runs).tolist()
     run = clf.classes.index("run")
     assert np.mean(clf.predict(runs) == run) >= np.mean(ungated.predict(runs) == run) - 0.05
     bad = dict(d, gate_min=-np.asarray(d["gate_min"]))

@@ -371,6 +371,11 @@ class FeatureExtractor:
         return np.concatenate(parts, axis=1)
 
     @property
+    def frames_seen(self) -> int:
+        """Frames stepped since the last reset."""
+        return self._n
+
+    @property
     def warmup(self) -> int:
         """Frames after a reset before every feature sees only real history."""
         return self._hist - 1

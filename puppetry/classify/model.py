@@ -90,12 +90,12 @@ class MotionClassifier:
     def step(self, positions: FloatArray) -> int:
         """Decision for one new frame (15, 3)."""
         x = self.features.step(positions)
-        return self.gate_one(x, int(self.svm.predict(x)))
+        return self.gate_one(x, int(self.svm.predict(x)), self.features.frames_seen)
 
-    def decide(self, features: FloatArray) -> IntArray:
-        """Decisions (T,) for feature rows (T, D)."""
+    def decide(self, features: FloatArray, seen: int | None = None) -> IntArray:
+        """Decisions (T,) for feature rows (T, D); ``seen``: as :meth:`gate`."""
         x = np.atleast_2d(features)
-        return self.gate(x, np.asarray(self.svm.predict(x), dtype=np.int64))
+        return self.gate(x, np.asarray(self.svm.predict(x), dtype=np.int64), seen)
 
     def motion_amplitude(self, features: FloatArray) -> FloatArray:
         """Per joint, the window's motion amplitude (T, 15) (or (15,) for one row): the norm of
@@ -104,14 +104,21 @@ class MotionClassifier:
         s = np.asarray(features)[..., self._std_idx]
         return np.sqrt(np.einsum("...jk,...jk->...j", s, s))
 
-    def gate(self, features: FloatArray, decisions: IntArray) -> IntArray:
+    def gate(self, features: FloatArray, decisions: IntArray, seen: int | None = None) -> IntArray:
         """The motion gate on decisions (T,) of feature rows (T, D): a cycle decision becomes
         None where the cycle's own joints barely move (summed amplitude under ``gate_min``):
-        someone standing and fidgeting is not waving, however the SVM's pose features read."""
+        someone standing and fidgeting is not waving, however the SVM's pose features read.
+
+        ``seen``: frames the extractor had seen since its reset before row 0 (None: every row
+        has a full window). Rows whose summary window is not yet full are not gated: the padded
+        window understates the motion (a take scored from its first frame would lose its onset).
+        """
         if self.gate_joints is None or self.gate_min is None:
             return decisions
         dec = np.asarray(decisions, dtype=np.int64).copy()
         cyc = dec >= 0
+        if seen is not None:
+            cyc[: max(0, self.settings.summary_frames - 1 - seen)] = False
         if not cyc.any():
             return dec
         amp = self.motion_amplitude(np.asarray(features)[cyc])
@@ -120,9 +127,12 @@ class MotionClassifier:
         dec[np.flatnonzero(cyc)[moved < self.gate_min[c]]] = NONE
         return dec
 
-    def gate_one(self, x: FloatArray, decision: int) -> int:
-        """:meth:`gate` for one feature vector (D,) and its decision (the live path)."""
+    def gate_one(self, x: FloatArray, decision: int, frames: int | None = None) -> int:
+        """:meth:`gate` for one feature vector (D,) and its decision (the live path);
+        ``frames``: frames seen since the reset, this one included (None: a full window)."""
         if decision < 0 or self.gate_joints is None or self.gate_min is None:
+            return decision
+        if frames is not None and frames < self.settings.summary_frames:
             return decision
         amp = self.motion_amplitude(x)
         moved = float(np.sum(amp[self.gate_joints[decision]]))
@@ -130,7 +140,7 @@ class MotionClassifier:
 
     def predict(self, positions: FloatArray) -> IntArray:
         """Decisions (T,) for a whole take (T, 15, 3), as online from a reset."""
-        return self.decide(self.features.transform(positions))
+        return self.decide(self.features.transform(positions), seen=0)
 
     # -- explicit arrays --------------------------------------------------------------------------
 
