@@ -689,6 +689,8 @@ def test_realtime_priority_is_applied_or_warned(tmp_path: Path) -> None:
     need(SQUATS)
     with pytest.raises(ValueError, match="realtime_priority"):
         W.WebcamOptions(realtime_priority=100)
+    with pytest.raises(ValueError, match="model_threads = 1"):
+        W.WebcamOptions(realtime_priority=10, model_threads=2)
     frames = [fr for _, fr in zip(range(3), W.iter_video(str(SQUATS)), strict=False)]
     clip = tmp_path / "three.avi"
     write_video(clip, frames, 30.0)

@@ -215,6 +215,9 @@ class WebcamOptions(msgspec.Struct, forbid_unknown_fields=True):
             raise ValueError(f"webcam preview_quality must lie in 10..95, got {self.preview_quality}")
         if not 0 <= self.realtime_priority <= 99:
             raise ValueError(f"webcam realtime_priority must lie in 0..99 (0 = normal scheduling), got {self.realtime_priority}")
+        if self.realtime_priority and self.model_threads != 1:
+            raise ValueError("webcam realtime_priority needs model_threads = 1: XNNPACK's threads spin while they "
+                             "wait for each other, and under SCHED_FIFO they could take both cores")
         if not -20 <= self.worker_nice <= 19:
             raise ValueError(f"webcam worker_nice must lie in -20..19, got {self.worker_nice}")
         if not 0 <= self.model_threads <= 16:
