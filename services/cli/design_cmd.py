@@ -27,8 +27,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from puppetry.design.example import EXAMPLE_FREE_S, write_example
 
 TOPIC = "capture.skeleton"
@@ -186,73 +184,9 @@ def _cmd_enrol(args: argparse.Namespace) -> int:
 # -- evaluate ----------------------------------------------------------------------------------
 
 
-def _positions_of(path: str, fps: float) -> np.ndarray:
-    """(T, 15, 3) positions of a recording at ``fps`` (resampled if need be), NaN where a
-    joint is missing."""
-    from puppetry.design.fit import load_take
-
-    perf = load_take(path, TOPIC)
-    if abs(perf.fps - fps) > 1e-3 * fps:
-        perf = perf.resample(fps)
-    return np.where(perf.valid[..., None], perf.positions, np.nan)
-
-
-def evaluate_profile(
-    profile_path: str | Path,
-    performance: str | Path,
-    labels: str | Path,
-    rest: str | Path | None = None,
-    rules: tuple[str, ...] = ("paper",),
-    rest_s: float | None = None,
-    settle_s: float = 0.0,
-) -> Any:
-    """Evaluate a profile's classifier on a labelled recording (an :class:`Evaluation`).
-
-    The performer is calibrated (rest-pose tuning, paper section 5) on ``rest`` if given, else on
-    the performance's first ``rest_s`` seconds if given, else as the live classify service does
-    it: uncalibrated until the first second they stand still, then calibrated on that second
-    (:func:`puppetry.classify.calibration.auto_calibrated_decisions`).
-    """
-    from puppetry.classify.calibration import auto_calibrated_decisions
-    from puppetry.classify.model import MotionClassifier
-    from puppetry.design.evaluate import evaluate, load_labels
-    from puppetry.profile import load_profile
-
-    profile = load_profile(profile_path)
-    clf = MotionClassifier.from_arrays(profile.classifier)
-    fps = float(clf.settings.fps)
-    # The classifier runs at one rate: a recording at another is resampled (labels are in
-    # seconds, so they still apply).
-    pos = _positions_of(str(performance), fps)
-    decisions = None
-    if rest is None and rest_s is None:
-        decisions, auto = auto_calibrated_decisions(clf, pos)
-        if auto.found_after_s is None:
-            how = "auto: never still for a second, not calibrated"
-        else:
-            t1 = auto.found_after_s
-            how = f"auto: still from {t1 - auto.frames / fps:.2f} to {t1:.2f} s"
-    else:
-        if rest is not None:
-            rest_pos = _positions_of(str(rest), fps)
-            how = str(rest)
-        else:
-            assert rest_s is not None
-            rest_pos = pos[: max(2, round(rest_s * fps))]
-            how = f"first {rest_s:g} s"
-        try:
-            clf.calibrate(rest_pos)
-        except ValueError as exc:
-            raise _CliError(f"rest-pose calibration failed: {exc}") from None
-    segs = load_labels(labels)
-    ev = evaluate(clf, pos, segs, fps=fps, rules=rules, settle_s=settle_s, decisions=decisions)
-    ev.meta.update({"profile": str(profile_path), "performance": str(performance),
-                    "labels": str(labels), "rest": how})
-    return ev
-
-
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from puppetry.design.fit import DesignError
+    from puppetry.design.profile_eval import evaluate_profile
     from puppetry.profile import ProfileError
 
     try:
