@@ -707,3 +707,18 @@ def test_realtime_priority_is_applied_or_warned(tmp_path: Path) -> None:
         wait_for(lambda: bool(src.poll(time.monotonic_ns())) or src.finished, 60.0, "a tracked frame")
     finally:
         src.close()
+
+
+def test_two_model_threads_track_the_same_landmarks(squats: list[W.LandmarkFrame]) -> None:
+    """model_threads = 2 builds the wheel's graph with two XNNPACK threads per inference node: the
+    same landmarks as the stock solution (the arithmetic is split, not changed)."""
+    model = W.PoseModel(W.WebcamOptions(model_threads=2))
+    try:
+        assert model.threads == 2
+        lfs = [model.process(fr, i) for i, fr in zip(range(6), W.iter_video(str(SQUATS)), strict=False)]
+    finally:
+        model.close()
+    for got, ref in zip(lfs, squats[:6], strict=True):
+        assert got.found
+        np.testing.assert_allclose(got.image[:, :2], ref.image[:, :2], atol=2e-3)
+        np.testing.assert_allclose(got.world, ref.world, atol=5e-3)
