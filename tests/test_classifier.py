@@ -472,3 +472,12 @@ def test_real_walk_vs_idle() -> None:
     ev = evaluate(clf, test, locomotion_segments(test, FPS, "walk"))
     # Measured 90 % walk recall, 48 % None (the stopping/starting margins are ignored).
     assert ev.table_pct("raw")[0, 0] >= 70.0, ev.format_text()
+
+
+def test_motion_gate_of_a_cycle_take_shorter_than_the_warm_up() -> None:
+    # An HDM05 repetition left alone by a held-out fold can be shorter than the extractor's
+    # warm-up: the gate is taken from the frames there are (this crashed with NaN before).
+    _, takes, rest = _designer("dinosaur")
+    short = dict(takes, walk=takes["walk"][:10])
+    clf = train_classifier(short, rest, FPS, ClassifierConfig(), np.random.default_rng(2))
+    assert clf.gate_min is not None and np.all(np.isfinite(clf.gate_min)) and clf.gate_min[0] > 0

@@ -769,7 +769,12 @@ def _motion_gate(ext: FeatureExtractor, bodies: Mapping[int, FloatArray], names:
     joints = np.zeros((len(names), NUM_JOINTS), dtype=bool)
     least = np.zeros(len(names))
     for c in range(len(names)):
-        s = ext.features_of_body(bodies[c])[ext.warmup:, idx]
+        feats = ext.features_of_body(bodies[c])
+        # After the warm-up where the take is long enough (an HDM05 repetition left alone by a
+        # held-out fold can be shorter); a class without frames gets no gate (least 0).
+        s = (feats[ext.warmup:] if feats.shape[0] > ext.warmup else feats)[:, idx]
+        if s.shape[0] == 0:
+            continue
         amp = np.sqrt(np.einsum("tjk,tjk->tj", s, s))
         med = np.median(amp, axis=0)
         joints[c] = med >= 0.5 * float(med.max())
