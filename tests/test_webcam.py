@@ -45,6 +45,17 @@ DANCE_REF = VIDEO_DIR / "pose_1.reference.json"
 PROFILE = REPO / "tests" / "data" / "puppetry" / "mammoth.puppet"
 
 
+def _interrupt(proc: subprocess.Popen[str]) -> str:
+    """Ctrl-C a running capture and return its stderr (killed if it does not stop in 20 s)."""
+    proc.send_signal(signal.SIGINT)
+    try:
+        _, err = proc.communicate(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, err = proc.communicate()
+    return err
+
+
 def need(*paths: Path) -> None:
     """Fail (not skip) with what is missing and where it comes from."""
     missing = [str(p) for p in paths if not p.is_file()]
@@ -517,12 +528,7 @@ def test_rest_capture_from_the_webcam(base: Path) -> None:
                             "--run", "wcrest", "--timeout", "30"], cwd=base, env=env, capture_output=True, text=True,
                            timeout=90, check=False)
     finally:
-        cap.send_signal(signal.SIGINT)
-        try:
-            _, err = cap.communicate(timeout=20)
-        except subprocess.TimeoutExpired:
-            cap.kill()
-            _, err = cap.communicate()
+        err = _interrupt(cap)
     assert r.returncode == 0, r.stderr + err[-2000:]
     assert (base / "squatter.json").is_file()
     m = re.search(r"head-to-foot ([0-9.]+) m", r.stdout)
@@ -660,12 +666,7 @@ def test_design_record_from_the_webcam(base: Path) -> None:
                             "--takes", "rest:1,none:2", "--countdown", "0", "--subscribers", "0", "--script", str(script),
                             "--timeout", "30"], cwd=base, env=env, capture_output=True, text=True, timeout=120, check=False)
     finally:
-        cap.send_signal(signal.SIGINT)
-        try:
-            _, err = cap.communicate(timeout=20)
-        except subprocess.TimeoutExpired:
-            cap.kill()
-            _, err = cap.communicate()
+        err = _interrupt(cap)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:] + err[-2000:]
     import tomllib
 

@@ -69,6 +69,7 @@ from protocol.topics import with_namespace
 from puppetry.rig.dofs import dof_set_id
 from puppetry.rig.model import Creature
 from services.runtime.node import Declaration, Node, Outputs
+from services.runtime.paths import pid_alive, write_private
 from services.stage.camera import CameraView
 from services.stage.server import StageAssets, StageServer
 
@@ -88,27 +89,6 @@ def _safe_name(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]", "_", name) or "_"
 
 
-def _alive(pid: int) -> bool:
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def _write_private(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically with mode 0600 (the URL may hold the access token)."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
-
-
 def list_stages(run_dir: Path) -> list[dict[str, Any]]:
     """The stage services of the stack in ``run_dir`` that are up, by name.
 
@@ -122,7 +102,7 @@ def list_stages(run_dir: Path) -> list[dict[str, Any]]:
             rec = json.loads(path.read_text())
         except (OSError, ValueError):
             continue
-        if not isinstance(rec, dict) or not isinstance(rec.get("url"), str) or not _alive(int(rec.get("pid", 0))):
+        if not isinstance(rec, dict) or not isinstance(rec.get("url"), str) or not pid_alive(int(rec.get("pid", 0))):
             continue
         out.append({k: rec.get(k, "") for k in ("name", "creature", "dof_set", "url", "host", "pid")})
     return sorted(out, key=lambda r: str(r["name"]))
@@ -331,13 +311,13 @@ class StageNode(Node):
                 "name": self.name, "creature": creature, "dof_set": self.dof_set, "url": self.url,
                 "host": self.config.host, "pid": os.getpid(),
             }
-            _write_private(own[0], self.url + "\n")
-            _write_private(own[1], json.dumps(record) + "\n")
+            write_private(own[0], (self.url + "\n").encode())
+            write_private(own[1], (json.dumps(record) + "\n").encode())
         path = self._url_path()
         if path is None:
             return
         if self.config.url_file:
-            _write_private(path, self.url + "\n")
+            write_private(path, (self.url + "\n").encode())  # 0600: the URL may hold the token
             return
         # stage.url belongs to the first stage of the stack to start: create it only if it is
         # missing (os.link fails on an existing name: two stages starting together cannot both
