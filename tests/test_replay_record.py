@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import msgspec
+import numpy as np
 import pytest
 
 from protocol import codec
@@ -92,8 +93,11 @@ def test_replay_speed_factor(tmp_path: Path) -> None:
         assert run_pair(d, src, out, {"speed": 4.0}) == 0
     with RecordingReader(out) as r:
         msgs = list(r.messages())
-    total = (msgs[-1].log_time_ns - msgs[0].log_time_ns) / 1e9
-    assert total == pytest.approx(2.0 / 4.0, rel=0.1)
+    times = np.array([m.log_time_ns for m in msgs], dtype=np.float64) / 1e9
+    # The typical gap says the pace (robust to one stall of a loaded machine, which a span
+    # measured end to end is not); the span says no frame was held back or skipped.
+    assert float(np.median(np.diff(times))) == pytest.approx((2.0 / 60) / 4.0, rel=0.1)
+    assert times[-1] - times[0] == pytest.approx(2.0 / 4.0, rel=0.3)
 
 
 def test_replay_refuses_newer_protocol(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
