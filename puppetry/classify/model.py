@@ -35,6 +35,13 @@ def std_block_index(settings: FeatureSettings) -> NDArray[np.int64] | None:
         return None
 
 
+def window_amplitude(features: FloatArray, std_idx: NDArray[np.int64]) -> FloatArray:
+    """Per joint, the window's motion amplitude (..., 15) of feature rows (..., D): the norm of
+    its position std over the summary window (``std_idx`` from :func:`std_block_index`)."""
+    s = np.asarray(features)[..., std_idx]
+    return np.sqrt(np.einsum("...jk,...jk->...j", s, s))
+
+
 @dataclass
 class MotionClassifier:
     """A trained motion classifier: features plus an RBF SVM, decisions -1 (None) or 0..K-1.
@@ -101,8 +108,7 @@ class MotionClassifier:
         """Per joint, the window's motion amplitude (T, 15) (or (15,) for one row): the norm of
         its position std over the summary window, in metres at the designer's size."""
         assert self._std_idx is not None, "no window std features"
-        s = np.asarray(features)[..., self._std_idx]
-        return np.sqrt(np.einsum("...jk,...jk->...j", s, s))
+        return window_amplitude(features, self._std_idx)
 
     def gate(self, features: FloatArray, decisions: IntArray, seen: int | None = None) -> IntArray:
         """The motion gate on decisions (T,) of feature rows (T, D): a cycle decision becomes

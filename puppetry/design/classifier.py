@@ -85,7 +85,13 @@ from puppetry.classify.features import (
     fill_missing,
     hold_last,
 )
-from puppetry.classify.model import ARRAYS_FORMAT, ARRAYS_VERSION, MotionClassifier, std_block_index
+from puppetry.classify.model import (
+    ARRAYS_FORMAT,
+    ARRAYS_VERSION,
+    MotionClassifier,
+    std_block_index,
+    window_amplitude,
+)
 from puppetry.classify.svm import SvmDecision, arrays_from_sklearn
 from puppetry.human import INDEX, NUM_JOINTS
 
@@ -772,10 +778,10 @@ def _motion_gate(ext: FeatureExtractor, bodies: Mapping[int, FloatArray], names:
         feats = ext.features_of_body(bodies[c])
         # After the warm-up where the take is long enough (an HDM05 repetition left alone by a
         # held-out fold can be shorter); a class without frames gets no gate (least 0).
-        s = (feats[ext.warmup:] if feats.shape[0] > ext.warmup else feats)[:, idx]
-        if s.shape[0] == 0:
+        rows = feats[ext.warmup:] if feats.shape[0] > ext.warmup else feats
+        if rows.shape[0] == 0:
             continue
-        amp = np.sqrt(np.einsum("tjk,tjk->tj", s, s))
+        amp = window_amplitude(rows, idx)
         med = np.median(amp, axis=0)
         joints[c] = med >= 0.5 * float(med.max())
         least[c] = ratio * float(np.median(amp[:, joints[c]].sum(axis=1)))
