@@ -23,10 +23,12 @@ CHILD = """
 import os, sys
 from services.runtime.entry import apply_nice
 def group():
+    # the autogroup's niceness, or -99 where the scheduler shares by no autogroup here
     try:
-        return open("/proc/self/autogroup").read().split()[-1]
+        parts = open("/proc/self/autogroup").read().split()
     except OSError:
-        return "-99"  # no autogroup
+        return "-99"
+    return parts[-1] if parts else "-99"
 before = group()
 now = apply_nice("svc", int(sys.argv[1]))
 print(before, now, os.getpriority(os.PRIO_PROCESS, 0), group())
@@ -38,6 +40,13 @@ def _autogroup() -> bool:
         return entry.AUTOGROUP_ENABLED.read_text().strip() == "1" and entry.AUTOGROUP_SELF.exists()
     except OSError:
         return False
+
+
+def _group_nice() -> int:
+    # as CHILD's group(): -99 in the default autogroup (a session init started, as under a
+    # container's or a CI runner's init), which the kernel shows as an empty file
+    parts = Path("/proc/self/autogroup").read_text().split()
+    return int(parts[-1]) if parts else -99
 
 
 def _child(increment: int, new_session: bool) -> list[int]:
@@ -58,11 +67,11 @@ def test_a_nice_service_in_its_own_session_gives_its_session_that_niceness() -> 
 
 @pytest.mark.skipif(not _autogroup(), reason="this kernel has no autogroup")
 def test_a_process_in_someone_elses_session_leaves_that_session_alone() -> None:
-    group0 = int(Path("/proc/self/autogroup").read_text().split()[-1])
+    group0 = _group_nice()
     before, now, proc, group = _child(5, new_session=False)
     assert now == proc == min(19, os.getpriority(os.PRIO_PROCESS, 0) + 5)
     assert before == group == group0  # the test run's own session: unchanged
-    assert int(Path("/proc/self/autogroup").read_text().split()[-1]) == group0
+    assert _group_nice() == group0
 
 
 def test_no_increment_changes_nothing() -> None:
@@ -70,3 +79,18 @@ def test_no_increment_changes_nothing() -> None:
     before, now, proc, group = _child(0, new_session=True)
     assert now == proc == mine
     assert group == before
+
+
+def test_the_default_autogroup_counts_as_none(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # the kernel shows an empty /proc/self/autogroup for a process in the default autogroup
+    # (init's session, as a CI runner's tests are): no id, and nothing is written to it
+    enabled, own = tmp_path / "enabled", tmp_path / "autogroup"
+    enabled.write_text("1\n")
+    own.write_text("")
+    monkeypatch.setattr(entry, "AUTOGROUP_ENABLED", enabled)
+    monkeypatch.setattr(entry, "AUTOGROUP_SELF", own)
+    assert entry.autogroup_id() is None
+    assert entry.set_autogroup_nice("svc", 5) is False
+    assert own.read_text() == ""
+    own.write_text("/autogroup-3375 nice 0\n")
+    assert entry.autogroup_id() == 3375

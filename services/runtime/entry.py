@@ -14,6 +14,7 @@ import ctypes
 import errno
 import logging
 import os
+import re
 import signal
 import sys
 import time
@@ -82,6 +83,21 @@ AUTOGROUP_SELF = Path("/proc/self/autogroup")
 AUTOGROUP_RETRY_S = 2.0
 
 
+def autogroup_id() -> int | None:
+    """This process's autogroup id, or None when it has none of its own: autogroup off, or the
+    process is in the default autogroup (a session started by init, as in a container or a CI
+    runner), for which the kernel shows an empty ``/proc/self/autogroup``. A process that
+    starts a session of its own (``setsid``) gets an autogroup of its own."""
+    try:
+        if AUTOGROUP_ENABLED.read_text().strip() != "1":
+            return None
+        text = AUTOGROUP_SELF.read_text()
+    except OSError:
+        return None
+    match = re.match(r"/autogroup-(\d+)\s", text)
+    return int(match.group(1)) if match else None
+
+
 def apply_nice(name: str, increment: int) -> int:
     """Make this process ``increment`` nicer than it started (launch file ``nice``; 0 keeps
     the supervisor's), before the bus creates its I/O threads (threads inherit it); returns the
@@ -112,10 +128,7 @@ def set_autogroup_nice(name: str, nice: int) -> bool:
     sessions, each at its autogroup's niceness (0 for a new session), and only then between the
     processes of a session by their own niceness: a service at ``nice = 10`` in its own session
     got the same share as one at 0, and the servo's ``nice = -5`` was no higher a priority."""
-    try:
-        if AUTOGROUP_ENABLED.read_text().strip() != "1":
-            return False
-    except OSError:
+    if autogroup_id() is None:
         return False
     if os.getsid(0) != os.getpid():
         return False
