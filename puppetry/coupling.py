@@ -38,7 +38,7 @@ _YAW_AT = tuple(3 * INDEX[j] for j in ("left_hip", "right_hip", "left_shoulder",
 #: FeatureSettings fields FastFeatureStep knows; a new field makes it step aside (supports()).
 _KNOWN_SETTINGS = frozenset(
     {"fps", "derivative_window", "summary_frames", "normalise_scale", "subtract_rest", "log_std",
-     "velocity_std", "pair_corr"}
+     "velocity_std", "pair_corr", "axis_share"}
 )
 # Unit roundoffs and the classic bound on a rounded sum of n products, |error| <= gamma_n sum|a b|
 # (any summation order, with or without fused multiply-adds).
@@ -87,9 +87,9 @@ class FastFeatureStep:
         self.w = int(s.derivative_window)
         self.sf = int(s.summary_frames)
         self.velocity_std = bool(s.velocity_std)
-        # Plain summary (mean, std): written in place; log-std or velocity-std go through the
-        # extractor's own summary_blocks.
-        self._plain = not (s.log_std or s.velocity_std)
+        # Plain summary (mean, std): written in place; log-std, velocity-std or axis shares go
+        # through the extractor's own summary_blocks.
+        self._plain = not (s.log_std or s.velocity_std or s.axis_share)
         wv, wa = fe.derivative_weights
         h = self.hist
         # pos, vel, acc (and mean) = rows @ window. The pos row picks the newest frame: 1 x

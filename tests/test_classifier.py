@@ -80,7 +80,8 @@ def test_online_features_equal_batch_with_missing_joints(recipe: str) -> None:
     assert batch.shape == (pos.shape[0], settings.dim)
     assert np.all(np.isfinite(batch))
     np.testing.assert_allclose(online, batch, rtol=0, atol=1e-9)
-    assert settings.dim == (135 if recipe == "paper" else 225)
+    # paper: pos, vel, acc; robust: + window mean, std and axis shares
+    assert settings.dim == (135 if recipe == "paper" else 270)
 
 
 def test_robust_features_are_body_size_invariant() -> None:
@@ -103,11 +104,58 @@ def test_robust_features_are_body_size_invariant() -> None:
 
 
 
+def test_axis_shares_tell_a_side_to_side_hand_from_a_forward_one_at_any_amplitude() -> None:
+    # A wave and a knock move the same hand at the same place; only the direction differs.
+    rest = rest_take(preset("designer"), 2.0, np.random.default_rng(3)).positions
+    settings = FeatureSettings.from_config(ClassifierConfig(recipe="robust"), FPS)
+    assert settings.axis_share and "share" in settings.kinds()
+    names = settings.names()
+    hand = INDEX["right_hand"]
+    t = np.arange(90) / FPS
+    shares = {}
+    for axis, amp in ((0, 0.08), (0, 0.2), (2, 0.08), (2, 0.2)):
+        take = np.repeat(rest[:1], t.size, axis=0).copy()
+        take[:, hand, axis] += amp * np.sin(2 * np.pi * 1.5 * t)
+        ext = FeatureExtractor(settings, body_scale(rest))
+        ext.calibrate(rest)
+        f = ext.transform(take)[-1]
+        ext.reset()
+        assert np.allclose([ext.step(p) for p in take][-1], f, atol=1e-9)
+        shares[axis, amp] = np.array([f[names.index(f"share:right_hand:{a}")] for a in "xyz"])
+        still = [f[names.index(f"share:left_hand:{a}")] for a in "xyz"]
+        assert max(still) < 1e-6  # a still joint shares nothing
+    for amp in (0.08, 0.2):
+        side, fwd = shares[0, amp], shares[2, amp]
+        assert side[0] > 0.6 and side[2] < 0.05, side
+        assert fwd[2] > 0.6 and fwd[0] < 0.05, fwd
+    # amplitude moves a share only through the denominator's 3 cm floor: 0.65 at 8 cm, 0.82
+    # at 20 cm, while the direction moves it from about 0 to there
+    assert abs(shares[0, 0.2][0] - shares[0, 0.08][0]) < 0.2
+
+
+def test_none_bias_shifts_only_the_none_pairs_and_never_turns_a_cycle_into_none() -> None:
+    cr, takes, rest = _designer("mammoth")
+    plain = train_classifier(takes, rest, FPS, ClassifierConfig(none_bias=0.0), np.random.default_rng(2))
+    biased = train_classifier(takes, rest, FPS, ClassifierConfig(none_bias=0.5), np.random.default_rng(2))
+    k = plain.num_classes  # None is libsvm class 0: its K pairs come first
+    assert int(plain.svm.classes[0]) == NONE
+    np.testing.assert_array_equal(biased.svm.support_vectors, plain.svm.support_vectors)
+    np.testing.assert_allclose(biased.svm.intercept[:k], plain.svm.intercept[:k] - 0.5, atol=1e-12)
+    np.testing.assert_array_equal(biased.svm.intercept[k:], plain.svm.intercept[k:])
+    take = naive_user_take(cr, "ear_flap", preset("child"), np.random.default_rng(4), seconds=6.0).positions
+    free = rest_take(preset("child"), 6.0, np.random.default_rng(5)).positions
+    both = np.concatenate([take, free])
+    p, b = plain.predict(both), biased.predict(both)
+    assert np.all(b[p >= 0] >= 0)  # a cycle stays a cycle
+    assert np.sum(b == NONE) < np.sum(p == NONE)  # and some None frames become cycles
+    assert biased.info["config"]["none_bias"] == 0.5
+
+
 def test_pair_corr_features_online_equal_batch_and_see_antiphase() -> None:
     cr = load_creature("dinosaur")
     take = naive_user_take(cr, "walk", preset("tall"), np.random.default_rng(11), seconds=4.0)
     settings = FeatureSettings.from_config(ClassifierConfig(recipe="robust", pair_corr=True), FPS)
-    assert settings.dim == 225 + 18 and len(settings.names()) == settings.dim
+    assert settings.dim == 270 + 18 and len(settings.names()) == settings.dim
     ext = FeatureExtractor(settings, reference_scale=4.2)
     ext.calibrate(rest_take(preset("tall"), 2.0, np.random.default_rng(12)).positions)
     batch = ext.transform(take.positions)
@@ -202,9 +250,11 @@ def test_svm_decision_equals_sklearn_multiclass_and_binary() -> None:
     z = (feats - clf.svm.mean) / clf.svm.scale
     ref = clf.sklearn_model.predict(z)
     assert len(set(ref.tolist())) >= 2  # a meaningful comparison needs several classes
-    np.testing.assert_array_equal(clf.svm.predict(feats), ref)
+    # the trained model's intercepts carry the recipe's none_bias; scikit-learn's do not
+    plain = SvmDecision.from_sklearn(clf.sklearn_model, clf.svm.mean, clf.svm.scale)
+    np.testing.assert_array_equal(plain.predict(feats), ref)
     # one frame at a time, as at runtime
-    assert [int(clf.svm.predict(f)) for f in feats[:50]] == ref[:50].tolist()
+    assert [int(plain.predict(f)) for f in feats[:50]] == ref[:50].tolist()
 
     # binary: scikit-learn flips the public signs; SvmDecision must undo that
     from sklearn.svm import SVC

@@ -106,11 +106,13 @@ def test_real_people_regression(lopo: rp.LopoResult) -> None:
 #: 2026-12-20): mean per-class 77.8 % (wave 99.5, clap 57.4, curl 77.1, none 77.3), fast rule
 #: 77.0 %, false triggers on the other actions 18.7 %; with the motion gate (0.2) 78.0 % (none
 #: 77.8), fast 77.0 %, false triggers 18.4 % (the subset holds draw-circle and knock,
-#: the right-arm actions most often taken for a wave). Deterministic (fixed seeds, one BLAS
-#: thread), so the margin is for BLAS builds, not for chance. With the perturbed None motions
-#: (the former default) the same subset measured 75.5 % and 17.8 %.
-ACC_MIN = 73.0
-CLASS_MIN = 52.0
+#: the right-arm actions most often taken for a wave); with the axis shares and none_bias 0.2
+#: 81.9 % (wave 99.5, clap 70.2, curl 81.9, none 76.0), fast 83.7 %, false triggers 19.8 %.
+#: Deterministic (fixed seeds, one BLAS thread), so the margin is for BLAS builds, not for
+#: chance. With the perturbed None motions (the former default) the same subset measured
+#: 75.5 % and 17.8 %.
+ACC_MIN = 78.0
+CLASS_MIN = 62.0
 FALSE_MAX = 23.0
 
 
@@ -119,7 +121,8 @@ def test_performer_enrolment_gains_on_the_same_sessions(utd: rp.Dataset) -> None
     classifier recognises their other repetitions better than zero-shot on the same sessions.
 
     Measured on this subset (designers s1, s2; 2026-12-20, with the motion gate): zero-shot
-    79.4 %, enrolled 84.5 % (clap 53.4 -> 68.5, curl 87.3 -> 95.8).
+    79.4 %, enrolled 84.5 % (clap 53.4 -> 68.5, curl 87.3 -> 95.8); with the axis shares and
+    none_bias 0.2, 82.8 % and 86.7 %.
     """
     cset = rp.CYCLE_SETS["utd-arms"]
     enrol = rp.enrolment_takes(utd, cset, "s2")
@@ -131,9 +134,9 @@ def test_performer_enrolment_gains_on_the_same_sessions(utd: rp.Dataset) -> None
     assert e >= ENROLLED_MIN and e >= z + ENROL_GAIN_MIN, f"enrolled {e:.1f} % vs zero-shot {z:.1f} %"
 
 
-#: Bounds of :func:`test_performer_enrolment_gains_on_the_same_sessions` (measured 84.5 % and
-#: +5.1 points).
-ENROLLED_MIN = 81.0
+#: Bounds of :func:`test_performer_enrolment_gains_on_the_same_sessions` (measured 86.7 % and
+#: +3.9 points).
+ENROLLED_MIN = 83.0
 ENROL_GAIN_MIN = 3.0
 
 

@@ -68,6 +68,8 @@ _ROOT = INDEX["torso"]
 #: Floors inside the log of window std features (metres, metres per second).
 _LOG_FLOOR_POS = 0.01
 _LOG_FLOOR_VEL = 0.1
+#: Floor (metres) of the axis-share denominator: a still joint's shares are about 0.
+_SHARE_FLOOR = 0.03
 #: Mirror pairs (left, right) of the pair-correlation features.
 _PAIRS: tuple[tuple[int, int], ...] = tuple(
     (INDEX[f"left_{j}"], INDEX[f"right_{j}"])
@@ -99,6 +101,10 @@ class FeatureSettings:
     #: in phase, -1 in antiphase (gaits), 0 when either side is still. Tempo and amplitude
     #: invariant.
     pair_corr: bool = False
+    #: Add, per joint and axis, the share of the joint's window motion along that axis:
+    #: ``std_axis / (|std| + floor)`` (floor :data:`_SHARE_FLOOR`). Amplitude invariant; tells
+    #: a side-to-side wave from a forward knock of the same hand at the same place.
+    axis_share: bool = False
 
     @classmethod
     def from_config(cls, config: Any, fps: float) -> FeatureSettings:
@@ -115,6 +121,7 @@ class FeatureSettings:
             log_std=bool(config.log_std),
             velocity_std=bool(config.velocity_std),
             pair_corr=bool(config.pair_corr) and summary >= 2,
+            axis_share=bool(getattr(config, "axis_share", False)) and summary >= 2,
         )
 
     def kinds(self) -> list[str]:
@@ -124,6 +131,8 @@ class FeatureSettings:
             out += ["mean", "lstd" if self.log_std else "std"]
             if self.velocity_std:
                 out.append("lvstd" if self.log_std else "vstd")
+            if self.axis_share:
+                out.append("share")
         return out
 
     @property
@@ -331,9 +340,17 @@ class FeatureExtractor:
 
     def _summary(self, mean: FloatArray, std: FloatArray, vstd: FloatArray) -> list[FloatArray]:
         s = self.settings
+        share = None
+        if s.axis_share:
+            per_joint = std.reshape(*std.shape[:-1], NUM_JOINTS, 3)
+            norm = np.sqrt(np.sum(per_joint * per_joint, axis=-1, keepdims=True))
+            share = (per_joint / (norm + _SHARE_FLOOR)).reshape(std.shape)
         if s.log_std:
             std, vstd = np.log(std + _LOG_FLOOR_POS), np.log(vstd + _LOG_FLOOR_VEL)
-        return [mean, std, vstd] if s.velocity_std else [mean, std]
+        out = [mean, std, vstd] if s.velocity_std else [mean, std]
+        if share is not None:
+            out.append(share)
+        return out
 
     # -- batch --------------------------------------------------------------------------------
 

@@ -168,6 +168,7 @@ class MotionClassifier:
             "log_std": int(s.log_std),
             "velocity_std": int(s.velocity_std),
             "pair_corr": int(s.pair_corr),
+            **({"axis_share": 1} if s.axis_share else {}),
             "reference_scale": float(self.reference_scale),
             "reference_rest": np.asarray(self.reference_rest, dtype=np.float64),
             "scaler_mean": np.asarray(svm.mean, dtype=np.float64),
@@ -202,6 +203,7 @@ class MotionClassifier:
             velocity_std=bool(int(np.asarray(d["velocity_std"]))),
             # Added after version 1 shipped: absent in older arrays, which had no such block.
             pair_corr=bool(int(np.asarray(d.get("pair_corr", 0)))),
+            axis_share=bool(int(np.asarray(d.get("axis_share", 0)))),
         )
         svm = SvmDecision(
             support_vectors=np.asarray(d["support_vectors"], dtype=np.float64),

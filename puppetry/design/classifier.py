@@ -133,6 +133,8 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         "log_std": False,
         "velocity_std": False,
         "pair_corr": False,
+        "axis_share": False,
+        "none_bias": 0.0,
         "gesture_takes": 0,
         "none_prior": False,
         "balanced": False,
@@ -166,6 +168,16 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         # (designer seed 11) but lost 2-8 points on the benchmark's users (designer seed 1):
         # fast cycles (dinosaur run, shark fast_swim) fell into None. Off by default.
         "pair_corr": False,
+        # Measured (2026-12-20) on UTD-MHAD s1-s4 as designers and users (arms and legs sets),
+        # the people the gate was chosen on; the benchmark's other people never took part.
+        # Axis shares moved the whole trade curve: at the false-trigger rate of the default
+        # before them, cycle recall +5 points (arms) and +2-3 (legs); at the same none_bias 0
+        # they turn that into fewer false triggers (14.5 -> 10.9 %, 12.7 -> 8.6 %) for less
+        # recall. none_bias 0.2 is the largest bias whose false triggers on other actions stay
+        # at or under the pre-share default on both sets (arms 14.3 %, legs 11.7 %): mean
+        # per-class there +3.4 (arms) and +1.2 (legs) points. See the issue-13 note.
+        "axis_share": True,
+        "none_bias": 0.2,
         # Gesture takes, filtered (gesture_filter) against the cycles: measured over 3 designers
         # x 10 users (Table-5 protocol), +1.2 points of class accuracy on average over the
         # augmentation alone, most of it free motion kept in None (mammoth, spider).
@@ -214,6 +226,15 @@ class ClassifierConfig:
     velocity_std: bool | None = None
     #: Left-right correlation features over the summary window (see FeatureSettings).
     pair_corr: bool | None = None
+    #: Per-joint axis shares of the window motion (FeatureSettings.axis_share): which way a
+    #: joint moves, whatever its amplitude.
+    axis_share: bool | None = None
+    #: Least spread (standardization scale) of an axis-share dimension: people move a joint in
+    #: roughly the designer's direction, not exactly.
+    share_floor: float = 0.3
+    #: Shift of every None-versus-cycle pair decision of the trained SVM towards the cycle
+    #: (libsvm's one-vs-one vote): the operating point between cycle recall and false triggers.
+    none_bias: float | None = None
     #: Synthetic free-motion None takes (8 s each) generated from the designer's rest pose.
     gesture_takes: int | None = None
     #: Pass the gesture takes through the conflict filter (like the perturbed motions).
@@ -665,6 +686,9 @@ def train_classifier(
         kinds = np.array([n.split(":")[0] for n in settings.names()])
         pose_like = np.isin(kinds, ["pos", "mean", "std"])  # log-std blocks are unitless
         scale[pose_like] = np.sqrt(scale[pose_like] ** 2 + float(cfg.pose_floor_m) ** 2)
+    if settings.axis_share and cfg.share_floor:
+        share = np.array([n.startswith("share:") for n in settings.names()])
+        scale[share] = np.sqrt(scale[share] ** 2 + float(cfg.share_floor) ** 2)
     z = (x_all - mean) / scale
 
     n_dropped = n_generated = 0
@@ -731,7 +755,7 @@ def train_classifier(
     svm = SvmDecision(
         support_vectors=arrays["support_vectors"],
         dual_coef=arrays["dual_coef"],
-        intercept=arrays["intercept"],
+        intercept=_biased_intercepts(arrays["intercept"], arrays["classes"], float(cfg.none_bias or 0.0)),
         n_support=arrays["n_support"],
         gamma=float(arrays["gamma"]),
         classes=arrays["classes"],
@@ -764,6 +788,18 @@ def train_classifier(
         gate_joints=gate_joints,
         gate_min=gate_min,
     )
+
+
+def _biased_intercepts(intercept: FloatArray, classes: Any, bias: float) -> FloatArray:
+    """libsvm's pair intercepts with every (None, cycle) pair shifted by ``bias`` towards the
+    cycle. The pairs run (0,1), (0,2), ..., (1,2), ... over the sorted classes, so None (-1)
+    is class 0 and its pairs come first; a positive pair decision votes for the first class."""
+    out = np.asarray(intercept, dtype=np.float64).copy()
+    labels = np.asarray(classes)
+    if bias == 0.0 or labels.size < 2 or int(labels[0]) != NONE:
+        return out
+    out[: labels.size - 1] -= bias
+    return out
 
 
 def _motion_gate(ext: FeatureExtractor, bodies: Mapping[int, FloatArray], names: Sequence[str],
