@@ -126,6 +126,9 @@ def main(argv: list[str] | None = None) -> int:
         print("            " + " ".join(f"{lab:>9}" for lab in labels))
         for lab, r in zip(labels, pooled["table_raw_pct"]):
             print(f"  {lab:>9} " + " ".join(f"{v:9.1f}" for v in r))
+        worst = list(pooled.get("false_trigger_by_action_pct", {}).items())[:6]
+        if worst:
+            print("  false triggers by other action (%): " + ", ".join(f"{a} {v:.1f}" for a, v in worst))
         print(flush=True)
 
     print_table(figures, f"Real people, leave-one-person-out ({args.recipe} recipe; "

@@ -171,3 +171,15 @@ def test_the_shipped_none_prior_loads_and_feeds_the_none_class(utd: rp.Dataset) 
     off = train_classifier(t.cycles, t.rest, rp.FPS, ClassifierConfig(), none_takes=t.none)
     on = train_classifier(t.cycles, t.rest, rp.FPS, ClassifierConfig(none_prior=True), none_takes=t.none)
     assert on.info["n_generated"] >= off.info["n_generated"] + 400
+
+
+def test_false_triggers_are_told_by_action(lopo: rp.LopoResult) -> None:
+    # the per-action tallies add up to the pooled false-trigger count, and the summary ranks
+    # the actions (the subset's knock and draw-circle are right-arm actions like the wave)
+    total = np.array(list(lopo.false_other.values())).sum(axis=0)
+    by = np.array(list(lopo.false_by_action.values())).sum(axis=0)
+    np.testing.assert_array_equal(by, total)
+    assert set(lopo.false_by_action) == {"swipe_right", "arm_cross", "baseball_swing", "push", "lunge",
+                                         "draw_circle_cw", "knock"}
+    ranked = list(lopo.summary()["pooled"]["false_trigger_by_action_pct"].values())
+    assert ranked == sorted(ranked, reverse=True) and ranked[0] > 0

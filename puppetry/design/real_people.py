@@ -391,6 +391,9 @@ class LopoResult:
     train_s: list[float]
     #: Per designer: as ``false_other``, for the coupling the fast queue rule makes active.
     false_other_fast: dict[str, list[int]] = field(default_factory=dict)
+    #: Pooled over designers and users, per other action: [its none frames given a cycle,
+    #: its none frames] (which actions the false triggers come from).
+    false_by_action: dict[str, list[int]] = field(default_factory=dict)
 
     def pooled(self) -> Evaluation:
         evs = list(self.per_designer.values())
@@ -434,6 +437,10 @@ class LopoResult:
         pooled = one(self.pooled(), list(self.false_other.values()),
                      [v for v in self.false_idle.values() if v], list(self.false_other_fast.values()))
         pooled["train_s_mean"] = round(float(np.mean(self.train_s)), 2)
+        if self.false_by_action:
+            pooled["false_trigger_by_action_pct"] = dict(sorted(
+                ((a, round(100.0 * n / m, 1)) for a, (n, m) in self.false_by_action.items() if m),
+                key=lambda kv: -kv[1]))
         return {"cycle_set": self.cycle_set, "pooled": pooled, "per_designer": per}
 
 
@@ -475,6 +482,7 @@ def run_lopo(
     f_other: dict[str, list[int]] = {}
     f_idle: dict[str, list[int]] = {}
     f_fast: dict[str, list[int]] = {}
+    by_action: dict[str, list[int]] = {}
     train_s = []
     sessions: dict[str, UserSession] = {}
     for d in who:
@@ -507,6 +515,12 @@ def run_lopo(
             other = np.array([a not in cset.cycles for a in s.actions])
             c = _false_counts(dec, true, other)
             fo = [fo[0] + c[0], fo[1] + c[1]]
+            acts = np.asarray(s.actions)
+            for a in np.unique(acts[other]):
+                n, m = _false_counts(dec, true, acts == a)
+                tally = by_action.setdefault(str(a), [0, 0])
+                tally[0] += n
+                tally[1] += m
             active, _ = CycleQueues(clf.num_classes, FPS, rule="fast").run(dec)
             c = _false_counts(np.asarray(active, dtype=np.int64), true, other)
             ff = [ff[0] + c[0], ff[1] + c[1]]
@@ -519,7 +533,7 @@ def run_lopo(
         per[d], f_other[d], f_idle[d], f_fast[d] = merged, fo, (fi if idle else []), ff
         if progress is not None:
             progress(f"{cset.name}: designer {d}: {merged.class_accuracy('raw'):.1f} %")
-    return LopoResult(cset.name, per, f_other, f_idle, train_s, f_fast)
+    return LopoResult(cset.name, per, f_other, f_idle, train_s, f_fast, by_action)
 
 
 def _first_reps(ds: Dataset, cset: CycleSet, person: str) -> list[Clip]:
