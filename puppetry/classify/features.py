@@ -25,12 +25,15 @@ names the cycle classes; :data:`NONE` (-1) is the None decision everywhere (``pr
 5. ``recipe="robust"`` only: a summary of the last ``summary_s`` (0.8) seconds of (3):
    per-dimension mean and standard deviation. The std is what tells a cycle (periodic motion:
    large std) from a static pose that happens to lie on the cycle's path (std near 0).
-   (``log_std`` / ``velocity_std`` add log-std and velocity-std blocks; ``pair_corr`` adds 18
-   left-right window correlations, tempo and amplitude invariant; all off by default: none
-   helped on the synthetic naive users.)
+   The robust recipe adds **axis shares** (``axis_share``): per joint, its window std per
+   axis over the norm of the three (plus a 3 cm floor), which way the joint moves whatever
+   its amplitude; a wave and a knock move the same hand at the same place, side to side and
+   forward. (``log_std`` / ``velocity_std`` add log-std and velocity-std blocks; ``pair_corr``
+   adds 18 left-right window correlations, tempo and amplitude invariant; all off by default:
+   none helped on the synthetic naive users.)
 
 So the paper recipe gives the paper's 135 dimensions (45 position + 45 velocity + 45
-acceleration) and the robust recipe 225 (+45 window mean +45 window std).
+acceleration) and the robust recipe 270 (+45 window mean +45 window std +45 axis shares).
 
 **Standardization.** ``StandardScaler`` statistics of the training samples (stored). The
 robust recipe floors each dimension's scale (``scale^2 + floor^2``): by the std that dimension
