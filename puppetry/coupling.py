@@ -444,7 +444,10 @@ class CouplingResult:
 class Coupler:
     """Classifier + queues + nearest-frame coupling for one performer."""
 
-    def __init__(self, profile: Profile, queues: QueueSettings | None = None, rest_pose: FloatArray | None = None) -> None:
+    def __init__(self, profile: Profile, queues: QueueSettings | None = None, rest_pose: FloatArray | None = None,
+                 none_bias: float | None = None) -> None:
+        """``none_bias``: the operating point between cycle recall and false triggers, instead of
+        the profile's (:meth:`MotionClassifier.set_none_bias`; None keeps the profile's)."""
         try:
             self.classifier = MotionClassifier.from_arrays(profile.classifier)
             svm = self.classifier.svm
@@ -466,6 +469,8 @@ class Coupler:
                 f"profile's classifier classes {self.classifier.classes} do not match its "
                 f"cycles {profile.cycle_names()}"
             )
+        if none_bias is not None:
+            self.classifier.set_none_bias(none_bias)  # a bad value: its own ValueError
         if rest_pose is not None:
             # A stored performer's rest pose (15, 3) is a one-frame rest take.
             self.classifier.calibrate(np.asarray(rest_pose, dtype=np.float64).reshape(-1, NUM_JOINTS, 3))

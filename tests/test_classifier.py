@@ -149,6 +149,16 @@ def test_none_bias_shifts_only_the_none_pairs_and_never_turns_a_cycle_into_none(
     assert np.all(b[p >= 0] >= 0)  # a cycle stays a cycle
     assert np.sum(b == NONE) < np.sum(p == NONE)  # and some None frames become cycles
     assert biased.info["config"]["none_bias"] == 0.5
+    # the dial without refitting: the stored model set back to 0 is the model fitted at 0
+    again = MotionClassifier.from_arrays(biased.to_arrays())
+    assert again.none_bias == 0.5
+    again.set_none_bias(0.0)
+    np.testing.assert_allclose(again.svm.intercept, plain.svm.intercept, atol=1e-12)
+    np.testing.assert_array_equal(again.predict(both), p)
+    assert MotionClassifier.from_arrays(again.to_arrays()).none_bias == 0.0
+    for bad in (math.nan, math.inf, 6.0):
+        with pytest.raises(ValueError, match="none_bias"):
+            again.set_none_bias(bad)
 
 
 def test_pair_corr_features_online_equal_batch_and_see_antiphase() -> None:

@@ -440,3 +440,32 @@ def test_cli_errors_exit_2(example: dict[str, Path], tmp_path: Path, capsys: pyt
     assert "puppet design: error:" in capsys.readouterr().err
     assert design_main(["example", "unicorn", "-o", str(tmp_path / "u")]) == 2
     assert "unknown creature" in capsys.readouterr().err
+
+
+def test_none_bias_is_a_dial_in_evaluate_coupler_and_classify_service(
+    fitted: tuple[Profile, FitReport, Path], example: dict[str, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    from services.classify.node import ClassifyConfig, ClassifyCore
+
+    profile, _, path = fitted
+    assert MotionClassifier.from_arrays(profile.classifier).none_bias == 0.2  # the robust recipe's
+    args = ["evaluate", str(path), "--performance", str(example["user"]), "--labels", str(example["labels"]),
+            "--rest", str(example["user_rest"]), "--json"]
+    decided_none = {}
+    for bias in (-1.0, 0.2, 1.5):
+        assert design_main([*args, "--none-bias", str(bias)]) == 0
+        counts = np.array(json.loads(capsys.readouterr().out)["counts"]["raw"])
+        decided_none[bias] = counts[:, -1].sum() / counts.sum()
+    assert design_main(args) == 0  # the profile's own operating point is 0.2
+    counts = np.array(json.loads(capsys.readouterr().out)["counts"]["raw"])
+    assert counts[:, -1].sum() / counts.sum() == decided_none[0.2]
+    assert decided_none[-1.0] > decided_none[0.2] > decided_none[1.5]
+    assert design_main([*args, "--none-bias", "nan"]) == 2
+    assert "none_bias must be finite" in capsys.readouterr().err
+    # the live path takes the same dial, and keeps its fast paths
+    coupler = Coupler(profile, none_bias=1.5)
+    assert coupler.classifier.none_bias == 1.5 and coupler.fast
+    core = ClassifyCore(ClassifyConfig(profile=str(path), none_bias=-1.0))
+    assert core.coupler.classifier.none_bias == -1.0
+    with pytest.raises(ValueError, match="none_bias"):
+        ClassifyCore(ClassifyConfig(profile=str(path), none_bias=50.0))

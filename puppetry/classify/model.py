@@ -35,6 +35,22 @@ def std_block_index(settings: FeatureSettings) -> NDArray[np.int64] | None:
         return None
 
 
+#: Largest |none_bias| accepted: pair decisions are O(1), so this is already "always a cycle".
+MAX_NONE_BIAS = 5.0
+
+
+def biased_intercepts(intercept: FloatArray, classes: Any, bias: float) -> FloatArray:
+    """libsvm's pair intercepts with every (None, cycle) pair shifted by ``bias`` towards the
+    cycle. The pairs run (0,1), (0,2), ..., (1,2), ... over the sorted classes, so None (-1)
+    is class 0 and its pairs come first; a positive pair decision votes for the first class."""
+    out = np.asarray(intercept, dtype=np.float64).copy()
+    labels = np.asarray(classes)
+    if bias == 0.0 or labels.size < 2 or int(labels[0]) != NONE:
+        return out
+    out[: labels.size - 1] -= bias
+    return out
+
+
 def window_amplitude(features: FloatArray, std_idx: NDArray[np.int64]) -> FloatArray:
     """Per joint, the window's motion amplitude (..., 15) of feature rows (..., D): the norm of
     its position std over the summary window (``std_idx`` from :func:`std_block_index`)."""
@@ -86,6 +102,23 @@ class MotionClassifier:
     def label(self, decision: int) -> str:
         """Class name of a decision (``"none"`` for -1)."""
         return NONE_LABEL if decision == NONE else self.classes[decision]
+
+    @property
+    def none_bias(self) -> float:
+        """How far the SVM's None pairs are shifted towards the cycles (the recipe's
+        ``none_bias``; 0 for profiles made before it)."""
+        value = self.info.get("none_bias", self.info.get("config", {}).get("none_bias"))
+        return float(value) if value is not None else 0.0
+
+    def set_none_bias(self, bias: float) -> None:
+        """Move the operating point between cycle recall and false triggers without refitting:
+        the None pairs end up shifted by ``bias`` instead of :attr:`none_bias` (a show's dial;
+        more bias, more cycles and more false triggers)."""
+        bias = float(bias)
+        if not np.isfinite(bias) or abs(bias) > MAX_NONE_BIAS:
+            raise ValueError(f"none_bias must be finite and within +-{MAX_NONE_BIAS:g}, got {bias!r}")
+        self.svm.intercept = biased_intercepts(self.svm.intercept, self.svm.classes, bias - self.none_bias)
+        self.info["none_bias"] = bias
 
     def calibrate(self, rest_positions: FloatArray) -> None:
         """Rest-pose tuning for a new performer (body scale and rest pose, no retraining)."""

@@ -89,6 +89,7 @@ from puppetry.classify.model import (
     ARRAYS_FORMAT,
     ARRAYS_VERSION,
     MotionClassifier,
+    biased_intercepts,
     std_block_index,
     window_amplitude,
 )
@@ -755,7 +756,7 @@ def train_classifier(
     svm = SvmDecision(
         support_vectors=arrays["support_vectors"],
         dual_coef=arrays["dual_coef"],
-        intercept=_biased_intercepts(arrays["intercept"], arrays["classes"], float(cfg.none_bias or 0.0)),
+        intercept=biased_intercepts(arrays["intercept"], arrays["classes"], float(cfg.none_bias or 0.0)),
         n_support=arrays["n_support"],
         gamma=float(arrays["gamma"]),
         classes=arrays["classes"],
@@ -788,18 +789,6 @@ def train_classifier(
         gate_joints=gate_joints,
         gate_min=gate_min,
     )
-
-
-def _biased_intercepts(intercept: FloatArray, classes: Any, bias: float) -> FloatArray:
-    """libsvm's pair intercepts with every (None, cycle) pair shifted by ``bias`` towards the
-    cycle. The pairs run (0,1), (0,2), ..., (1,2), ... over the sorted classes, so None (-1)
-    is class 0 and its pairs come first; a positive pair decision votes for the first class."""
-    out = np.asarray(intercept, dtype=np.float64).copy()
-    labels = np.asarray(classes)
-    if bias == 0.0 or labels.size < 2 or int(labels[0]) != NONE:
-        return out
-    out[: labels.size - 1] -= bias
-    return out
 
 
 def _motion_gate(ext: FeatureExtractor, bodies: Mapping[int, FloatArray], names: Sequence[str],

@@ -38,16 +38,20 @@ def evaluate_profile(
     rules: tuple[str, ...] = ("paper",),
     rest_s: float | None = None,
     settle_s: float = 0.0,
+    none_bias: float | None = None,
 ) -> Evaluation:
     """Evaluate a profile's classifier on a labelled recording (an :class:`Evaluation`).
 
     The performer is calibrated (rest-pose tuning, paper section 5) on ``rest`` if given, else on
     the performance's first ``rest_s`` seconds if given, else as the live classify service does
     it: uncalibrated until the first second they stand still, then calibrated on that second
-    (:func:`puppetry.classify.calibration.auto_calibrated_decisions`).
+    (:func:`puppetry.classify.calibration.auto_calibrated_decisions`). ``none_bias`` replaces
+    the profile's operating point, as the classify service's ``none_bias`` does.
     """
     profile = load_profile(profile_path)
     clf = MotionClassifier.from_arrays(profile.classifier)
+    if none_bias is not None:
+        clf.set_none_bias(none_bias)
     fps = float(clf.settings.fps)
     # The classifier runs at one rate: a recording at another is resampled (labels are in
     # seconds, so they still apply).

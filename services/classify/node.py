@@ -40,6 +40,9 @@ class ClassifyConfig(msgspec.Struct, forbid_unknown_fields=True):
     queue_length_s: float = 2.0
     queue_threshold_s: float = 1.0
     queue_ramp_s: float = 0.5
+    #: The classifier's operating point, instead of the profile's (none_bias of its recipe):
+    #: lower for fewer false triggers, higher for more cycle recall. None keeps the profile's.
+    none_bias: float | None = None
 
 
 class ClassifyCore:
@@ -49,7 +52,7 @@ class ClassifyCore:
         self.profile = load_profile(config.profile)
         rest = load_rest_pose(config.performer) if config.performer else None
         q = QueueSettings(config.queue_rule, config.queue_length_s, config.queue_threshold_s, config.queue_ramp_s)
-        self.coupler = Coupler(self.profile, q, rest)
+        self.coupler = Coupler(self.profile, q, rest, config.none_bias)
         #: What the classifier is calibrated as: a stored performer's name, "auto" or "" (not).
         self.calibrated_as = Path(config.performer).stem if config.performer else ""
         self.auto = AutoCalibration(self.profile.fps) if config.auto_calibrate and not config.performer else None

@@ -191,7 +191,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     try:
         ev = evaluate_profile(args.profile, args.performance, args.labels, args.rest,
-                              rules=(args.rule,), rest_s=args.rest_s, settle_s=args.settle)
+                              rules=(args.rule,), rest_s=args.rest_s, settle_s=args.settle,
+                              none_bias=args.none_bias)
     except (ProfileError, DesignError, _CliError, OSError) as exc:
         return _fail(str(exc))
     except ValueError as exc:  # labels file problems
@@ -286,6 +287,9 @@ def register(subparsers: Any) -> None:
     e.add_argument("--rule", choices=("paper", "fast"), default="paper", help="queue rule")
     e.add_argument("--settle", type=float, default=0.0,
                    help="leave the first seconds of each segment out of the tables")
+    e.add_argument("--none-bias", type=float, default=None, metavar="B",
+                   help="the classifier's operating point instead of the profile's (as the classify "
+                        "service's none_bias): lower, fewer false triggers; higher, more cycle recall")
     e.add_argument("--json", action="store_true", help="JSON output")
     e.set_defaults(func=_cmd_evaluate)
 
