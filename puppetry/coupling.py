@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from puppetry.classify.features import FeatureExtractor, hold_last
+from puppetry.classify.features import PAIR_FEATURES, FeatureExtractor, hold_last, pair_correlations
 from puppetry.classify.model import MotionClassifier
 from puppetry.classify.queues import CycleQueues, QueueState
 from puppetry.classify.svm import SvmDecision
@@ -90,6 +90,7 @@ class FastFeatureStep:
         # Plain summary (mean, std): written in place; log-std, velocity-std or axis shares go
         # through the extractor's own summary_blocks.
         self._plain = not (s.log_std or s.velocity_std or s.axis_share)
+        self.pair_corr = bool(s.pair_corr)
         wv, wa = fe.derivative_weights
         h = self.hist
         # pos, vel, acc (and mean) = rows @ window. The pos row picks the newest frame: 1 x
@@ -103,9 +104,11 @@ class FastFeatureStep:
         self._lin = rows
         self._mean_row = np.full(max(self.sf, 1), 1.0 / max(self.sf, 1))
         self._blocks = len(s.kinds())
-        self.dim = 3 * NUM_JOINTS * self._blocks
-        self._out = out = np.zeros((self._blocks, 3 * NUM_JOINTS))
-        self._flat = out.reshape(-1)  # a view: what step_into returns
+        self.dim = int(s.dim)
+        self._flat = np.zeros(self.dim)  # what step_into returns
+        # the 45-wide blocks, a view; the pair correlations (if any) follow them
+        self._out = out = self._flat[: 3 * NUM_JOINTS * self._blocks].reshape(self._blocks, 3 * NUM_JOINTS)
+        self._pairs_out = self._flat[3 * NUM_JOINTS * self._blocks :]
         self._out_lin = out[: len(rows)]
         d = 3 * NUM_JOINTS
         # Body coordinates in a doubled ring buffer: frame k is stored at k and k + hist, so the
@@ -122,10 +125,13 @@ class FastFeatureStep:
 
     @staticmethod
     def supports(fe: FeatureExtractor) -> bool:
-        """True for the settings this class reproduces (window pair correlations are not)."""
+        """True for the settings this class reproduces."""
         s = fe.settings
         fields = {f.name for f in dataclasses.fields(s)}
-        return fields <= _KNOWN_SETTINGS and not s.pair_corr and s.dim == 3 * NUM_JOINTS * len(s.kinds())
+        if s.pair_corr and not s.summary_frames:
+            return False  # no window to correlate over (the extractor itself has no such block)
+        pairs = PAIR_FEATURES if s.pair_corr else 0
+        return fields <= _KNOWN_SETTINGS and s.dim == 3 * NUM_JOINTS * len(s.kinds()) + pairs
 
     def reset(self) -> None:
         """Forget the history, as :meth:`FeatureExtractor.reset`."""
@@ -197,10 +203,13 @@ class FastFeatureStep:
         if self.sf:
             nv = self.sf
             d = self._sums[self._head] - out[3]
+            dev = d.copy() if self.pair_corr else d
             d *= d
             var = self._mean_row.dot(d)  # mean of the squared deviations (1/n each, one product)
             if self._plain:
                 np.sqrt(var, out=out[4])
+                if self.pair_corr:
+                    self._pairs_out[:] = pair_correlations(dev, out[4])
             else:
                 std = np.sqrt(var)
                 if self.velocity_std:
@@ -217,6 +226,8 @@ class FastFeatureStep:
                     vstd = std  # not part of the features: skip computing it
                 for i, block in enumerate(self.fe.summary_blocks(out[3].copy(), std, vstd)):
                     out[3 + i] = block
+                if self.pair_corr:
+                    self._pairs_out[:] = pair_correlations(dev, std)
         return self._flat
 
 

@@ -173,8 +173,12 @@ def test_nearest_frame_screen_equals_the_reference(profile: Profile, take_featur
         FeatureSettings(fps=30.0, derivative_window=7),  # the paper recipe: pos, vel, acc
         FeatureSettings(fps=30.0, derivative_window=15, summary_frames=24, normalise_scale=True, subtract_rest=True),
         FeatureSettings(fps=60.0, derivative_window=9, summary_frames=30, log_std=True, velocity_std=True),
+        # today's robust recipe: + axis shares and left-right pair correlations
+        FeatureSettings(fps=30.0, derivative_window=15, summary_frames=24, normalise_scale=True, subtract_rest=True,
+                        axis_share=True, pair_corr=True),
+        FeatureSettings(fps=30.0, derivative_window=7, summary_frames=12, pair_corr=True),  # plain std + pairs
     ],
-    ids=["paper", "robust", "log-vstd"],
+    ids=["paper", "mean-std", "log-vstd", "robust", "pairs"],
 )
 def test_fast_feature_step_equals_the_extractor(profile: Profile, settings: FeatureSettings) -> None:
     rest = np.asarray(profile.rest_pose)
@@ -204,8 +208,9 @@ def test_fast_feature_step_equals_the_extractor(profile: Profile, settings: Feat
         assert not np.allclose(after, before)
 
 
-def test_fast_feature_step_declines_pair_correlations() -> None:
-    fe = FeatureExtractor(FeatureSettings(fps=30.0, derivative_window=7, summary_frames=12, pair_corr=True))
+def test_fast_feature_step_declines_what_it_cannot_reproduce() -> None:
+    # pair correlations without a summary window: the extractor has no such block either
+    fe = FeatureExtractor(FeatureSettings(fps=30.0, derivative_window=7, summary_frames=0, pair_corr=True))
     assert not FastFeatureStep.supports(fe)
 
 

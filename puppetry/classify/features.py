@@ -80,8 +80,17 @@ _PAIRS: tuple[tuple[int, int], ...] = tuple(
 )
 _PAIR_L = np.array([3 * lj + a for lj, _ in _PAIRS for a in range(3)])
 _PAIR_R = np.array([3 * rj + a for _, rj in _PAIRS for a in range(3)])
+#: Features of the ``pair_corr`` block (mirror pairs x axes).
+PAIR_FEATURES = 3 * len(_PAIRS)
 #: Floor (metres) of the pair correlation's denominator: still limbs give about 0.
 _PAIR_FLOOR = 0.02
+def pair_correlations(deviations: FloatArray, std: FloatArray) -> FloatArray:
+    """The ``pair_corr`` block (18,) of one window: ``deviations`` (m, 45) from the window's
+    mean, ``std`` (45,) the window's std (see :attr:`FeatureSettings.pair_corr`)."""
+    cov = np.mean(deviations[:, _PAIR_L] * deviations[:, _PAIR_R], axis=0)
+    return cov / (std[_PAIR_L] * std[_PAIR_R] + _PAIR_FLOOR**2)  # type: ignore[no-any-return]
+
+
 _BONES: tuple[tuple[int, int], ...] = tuple((p, c) for c, p in enumerate(PARENT_INDEX) if p >= 0)
 
 
@@ -336,9 +345,7 @@ class FeatureExtractor:
             mean, std = win.mean(axis=0), win.std(axis=0)
             parts += self._summary(mean, std, self._vbuf.std(axis=0))
             if s.pair_corr:
-                d = win - mean
-                cov = np.mean(d[:, _PAIR_L] * d[:, _PAIR_R], axis=0)
-                parts.append(cov / (std[_PAIR_L] * std[_PAIR_R] + _PAIR_FLOOR**2))
+                parts.append(pair_correlations(win - mean, std))
         return np.concatenate(parts)
 
     def _summary(self, mean: FloatArray, std: FloatArray, vstd: FloatArray) -> list[FloatArray]:

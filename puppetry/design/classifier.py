@@ -168,6 +168,13 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         # The three below (pair_corr, balanced, augment_joint_gain) helped on tuning users
         # (designer seed 11) but lost 2-8 points on the benchmark's users (designer seed 1):
         # fast cycles (dinosaur run, shark fast_swim) fell into None. Off by default.
+        # pair_corr measured again on real people (2026-12-20, UTD-MHAD s1-s4, with
+        # axis_share and none_bias 0.2): mean per-class 73.8 -> 76.3 (arms) and 91.0 -> 93.5 %
+        # (legs), false triggers on other actions 14.3 -> 14.3 and 11.7 -> 3.0 %, designer's
+        # own repetitions +0.2 / +1.5. But on the synthetic users the shark falls 86.3 -> 80.3 %
+        # (swim and bite into None) and offsets grow (mammoth 0.86 s after a cycle ends, spider
+        # onset past 0.5 s): the synthetic bounds. An option ([classifier] pair_corr =
+        # true), as fast as the default since the live path computes it too.
         "pair_corr": False,
         # Measured (2026-12-20) on UTD-MHAD s1-s4 as designers and users (arms and legs sets),
         # the people the gate was chosen on; the benchmark's other people never took part.
@@ -690,6 +697,7 @@ def train_classifier(
     if settings.axis_share and cfg.share_floor:
         share = np.array([n.startswith("share:") for n in settings.names()])
         scale[share] = np.sqrt(scale[share] ** 2 + float(cfg.share_floor) ** 2)
+
     z = (x_all - mean) / scale
 
     n_dropped = n_generated = 0
