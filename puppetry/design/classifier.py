@@ -688,15 +688,14 @@ def train_classifier(
         # (a still joint's window std, say) must not become a hair trigger for sensor jitter.
         floor = _noise_feature_std(ext, rest_body, float(cfg.noise_floor_m), gen)
         scale = np.sqrt(scale * scale + floor * floor)
-    if cfg.pose_floor_m:
-        # Performers differ from the designer by centimetres in where their joints sit and how
-        # far they move; position-like dimensions get at least that much spread.
-        kinds = np.array([n.split(":")[0] for n in settings.names()])
-        pose_like = np.isin(kinds, ["pos", "mean", "std"])  # log-std blocks are unitless
-        scale[pose_like] = np.sqrt(scale[pose_like] ** 2 + float(cfg.pose_floor_m) ** 2)
-    if settings.axis_share and cfg.share_floor:
-        share = np.array([n.startswith("share:") for n in settings.names()])
-        scale[share] = np.sqrt(scale[share] ** 2 + float(cfg.share_floor) ** 2)
+    # Least spreads by feature block: performers differ from the designer by centimetres in
+    # where their joints sit and how far they move (position-like blocks; log-std blocks are
+    # unitless), and move a joint in roughly the designer's direction, not exactly (shares).
+    kinds = np.array([n.split(":")[0] for n in settings.names()])
+    for blocks, least in ((("pos", "mean", "std"), cfg.pose_floor_m), (("share",), cfg.share_floor)):
+        if least:
+            sel = np.isin(kinds, blocks)
+            scale[sel] = np.sqrt(scale[sel] ** 2 + float(least) ** 2)
 
     z = (x_all - mean) / scale
 
