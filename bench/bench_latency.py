@@ -22,13 +22,12 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import argparse
 import itertools
 import shutil
-import signal
 import subprocess
 import sys
 import time
 
 import common
-from common import print_table, short_run_dir, summarize, write_result
+from common import print_table, short_run_dir, stop_process, summarize, write_result
 
 from tests import process_replay as pr
 from tests.faultstack import pipeline_launch
@@ -91,12 +90,7 @@ def run_rate(rate_hz: float, seconds: float) -> dict[str, float]:
                 bus.refresh_peers()
         bus.close()
     finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+        stop_process(proc, 15)
         shutil.rmtree(base, ignore_errors=True)
     s = summarize(lat)
     gaps = sum(max(0, b - a - 1) for a, b in itertools.pairwise(seqs))

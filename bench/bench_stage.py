@@ -153,11 +153,7 @@ def main(argv: list[str] | None = None) -> int:
             browser.close()
     finally:
         bus.close()
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        common.stop_process(proc, 10, signal.SIGTERM)
         shutil.rmtree(run_dir, ignore_errors=True)
 
     figures: dict[str, dict[str, Any]] = {}

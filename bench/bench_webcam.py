@@ -46,7 +46,6 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
 import shutil
-import signal
 import subprocess
 import sys
 import time
@@ -261,12 +260,7 @@ def run_stack(video: Path, seconds: float, threads: int = 1, nice: int = 0, rt: 
             worker_cpu = t.user + t.system - cpu0
         bus.close()
     finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+        common.stop_process(proc, 20)
         err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
         shutil.rmtree(base, ignore_errors=True)
     if not skel_t:

@@ -1,4 +1,5 @@
-"""Shared helpers for the benchmarks: percentiles, machine info, result files, tables.
+"""Shared helpers for the benchmarks: percentiles, machine info, result files, tables, stopping a
+stack.
 
 Every benchmark writes ``bench/results/<name>.json`` through :func:`write_result`, which adds
 the machine it ran on, so a figure is never separated from its context. Figures are
@@ -12,7 +13,9 @@ import json
 import math
 import os
 import platform
+import signal
 import statistics
+import subprocess
 import sys
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -162,3 +165,18 @@ def short_run_dir(tag: str) -> Path:
 
     d = Path(tempfile.mkdtemp(prefix=f"pb-{tag}-", dir="/tmp"))
     return d
+
+
+def stop_process(proc: subprocess.Popen[bytes], timeout_s: float, sig: int = signal.SIGINT) -> None:
+    """Stop ``proc`` the orderly way (``sig``; SIGINT is the supervisor's Ctrl-C), and kill it
+    if it has not exited within ``timeout_s``.
+
+    The orderly stop lets the stack close its services and remove its sockets; the kill is only
+    for a bench that hung, so that it never leaves a process behind.
+    """
+    proc.send_signal(sig)
+    try:
+        proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(5)
