@@ -17,18 +17,32 @@ from protocol import frames as f
 
 if TYPE_CHECKING:
     import numpy as np
+    import pytest
 
     from puppetry.performance import Performance
 
 
 @contextmanager
-def short_run_dir() -> Iterator[Path]:
-    """A run directory short enough for ipc:// socket paths."""
-    d = Path(tempfile.mkdtemp(prefix="pp-", dir="/tmp"))
+def short_run_dir(prefix: str = "pp-") -> Iterator[Path]:
+    """A run directory short enough for ipc:// socket paths (``/tmp/<prefix>...``), removed after."""
+    d = Path(tempfile.mkdtemp(prefix=prefix, dir="/tmp"))
     try:
         yield d
     finally:
         shutil.rmtree(d, ignore_errors=True)
+
+
+@contextmanager
+def private_run_base(monkeypatch: pytest.MonkeyPatch, prefix: str = "pp-") -> Iterator[Path]:
+    """A :func:`short_run_dir` whose ``run`` subdirectory is this test's ``PUPPET_RUN_BASE``, so
+    the stacks a test starts cannot meet another test's (or a developer's) run directories.
+
+    For the ``base`` fixtures of the tests that start a supervisor: ``with`` it, ``yield`` the
+    directory.
+    """
+    with short_run_dir(prefix) as d:
+        monkeypatch.setenv("PUPPET_RUN_BASE", str(d / "run"))
+        yield d
 
 
 def wait_for(cond: Callable[[], object], timeout_s: float = 5.0, what: str = "condition") -> object:

@@ -13,8 +13,6 @@ run without a partner.
 
 from __future__ import annotations
 
-import shutil
-import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -26,6 +24,7 @@ from protocol import frames as f
 from protocol.recording import RecordingReader, write_frames
 from tests import process_replay as pr
 from tests.faultstack import pipeline_launch
+from tests.helpers import private_run_base
 from tests.test_supervisor import Stack
 
 #: 16 s of the input: rest, the walk's onset and offset, free motion, the ear flap's onset.
@@ -35,10 +34,8 @@ SLICE_FRAMES = 480
 @pytest.fixture
 def base(monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
     """A short private directory (ipc:// paths stay under 100 chars) as PUPPET_RUN_BASE."""
-    d = Path(tempfile.mkdtemp(prefix="pl-", dir="/tmp"))
-    monkeypatch.setenv("PUPPET_RUN_BASE", str(d / "run"))
-    yield d
-    shutil.rmtree(d, ignore_errors=True)
+    with private_run_base(monkeypatch, "pl-") as d:
+        yield d
 
 
 def test_pipeline_under_supervisor_loses_nothing_and_equals_lockstep(base: Path) -> None:

@@ -10,11 +10,9 @@ made with ``chown`` to uid 65534 (nobody).
 from __future__ import annotations
 
 import os
-import shutil
 import stat
 import subprocess
 import sys
-import tempfile
 import textwrap
 import time
 from collections.abc import Iterator
@@ -25,6 +23,7 @@ import pytest
 from services.cli.stack import UnsafeStack, find_stack
 from services.runtime.bus import announce
 from services.runtime.paths import UnsafeRunDir, prepare_run_dir, run_base, write_private
+from tests.helpers import private_run_base
 
 REPO = Path(__file__).resolve().parent.parent
 NOBODY = 65534
@@ -46,11 +45,9 @@ type = "test.ticker"
 
 @pytest.fixture
 def tmp(monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
-    d = Path(tempfile.mkdtemp(prefix="pp-", dir="/tmp"))
-    monkeypatch.setenv("PUPPET_RUN_BASE", str(d / "run"))
     monkeypatch.delenv("XDG_RUNTIME_DIR", raising=False)
-    yield d
-    shutil.rmtree(d, ignore_errors=True)
+    with private_run_base(monkeypatch, "pp-") as d:
+        yield d
 
 
 def _mode(p: Path) -> int:

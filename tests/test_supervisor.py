@@ -10,11 +10,9 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import textwrap
 import time
 from collections.abc import Callable, Iterator
@@ -32,6 +30,7 @@ from services.supervisor.supervisor import (
     expected_subscriber_names,
     expected_subscribers,
 )
+from tests.helpers import private_run_base
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -71,10 +70,8 @@ def group_alive(pgid: int) -> bool:
 @pytest.fixture
 def base(monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
     """A short private directory (ipc:// paths must stay under 100 chars) as PUPPET_RUN_BASE."""
-    d = Path(tempfile.mkdtemp(prefix="pp-", dir="/tmp"))
-    monkeypatch.setenv("PUPPET_RUN_BASE", str(d / "run"))
-    yield d
-    shutil.rmtree(d, ignore_errors=True)
+    with private_run_base(monkeypatch, "pp-") as d:
+        yield d
 
 
 class Stack:

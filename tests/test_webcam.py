@@ -12,11 +12,9 @@ import contextlib
 import json
 import os
 import re
-import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -33,7 +31,7 @@ from puppetry.filters import OneEuroFilter
 from puppetry.human import INDEX as J
 from services.capture.node import CaptureConfig, CaptureCore
 from services.runtime.config import ConfigError, validate_config
-from tests.helpers import wait_for
+from tests.helpers import private_run_base, wait_for
 
 REPO = Path(__file__).resolve().parent.parent
 VIDEO_DIR = (REPO / ".." / "shared" / "data" / "video").resolve()
@@ -458,10 +456,8 @@ def test_worker_process_tracks_every_frame_then_reports_the_loss(tmp_path: Path)
 
 @pytest.fixture
 def base(monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
-    d = Path(tempfile.mkdtemp(prefix="wc-", dir="/tmp"))
-    monkeypatch.setenv("PUPPET_RUN_BASE", str(d / "run"))
-    yield d
-    shutil.rmtree(d, ignore_errors=True)
+    with private_run_base(monkeypatch, "wc-") as d:
+        yield d
 
 
 def webcam_launch_text(video: Path, recording: Path, name: str) -> str:
