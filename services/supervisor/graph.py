@@ -138,19 +138,32 @@ def _q(text: str) -> str:
     return '"' + text.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
 
 
+def _drawn_services(df: Dataflow) -> list[tuple[str, str, str | None]]:
+    """(name, type, endpoint) of each service as the drawings show it: the endpoint only where
+    other machines can reach it (an ipc or loopback one says nothing about the wiring)."""
+    drawn: list[tuple[str, str, str | None]] = []
+    for n, typ in df.services:
+        ep, exposed = df.binds[n]
+        drawn.append((n, typ, ep if exposed else None))
+    return drawn
+
+
+def _topic_edges(df: Dataflow) -> list[tuple[str, str, str]]:
+    """(publisher, topic, subscriber) of the drawings' arrows: one per subscriber of each output."""
+    return [(pub, topic, s) for pub, topic, subs in df.topics for s in subs]
+
+
 def render_dot(df: Dataflow) -> str:
     """The dataflow as a Graphviz DOT digraph (data topics and outside inputs; heartbeats and
     logs, which every service sends, are left out of the drawing)."""
     out = [f"digraph {_q(df.name)} {{", "  rankdir=LR;", "  node [shape=box, style=rounded];",
            f"  subgraph cluster_local {{ label={_q('this machine: ' + df.name)};"]
-    for n, typ in df.services:
-        ep, exposed = df.binds[n]
-        label = f"{n}\n({typ})" + ("\n" + ep if exposed else "")
+    for n, typ, ep in _drawn_services(df):
+        label = f"{n}\n({typ})" + ("\n" + ep if ep else "")
         out.append(f"    {_q(n)} [label={_q(label)}];")
     out.append("  }")
-    for pub, topic, subs in df.topics:
-        for s in subs:
-            out.append(f"  {_q(pub)} -> {_q(s)} [label={_q(topic)}];")
+    for pub, topic, s in _topic_edges(df):
+        out.append(f"  {_q(pub)} -> {_q(s)} [label={_q(topic)}];")
     for i, (topic, subs) in enumerate(df.external.items()):
         src = f"outside_{i}"
         out.append(f"  {src} [label={_q('outside: ' + topic)}, shape=plaintext];")
@@ -173,13 +186,11 @@ def render_mermaid(df: Dataflow) -> str:
         return '"' + text.replace('"', "#quot;") + '"'
 
     out = ["flowchart LR", f"  subgraph local[{label('this machine: ' + df.name)}]"]
-    for n, typ in df.services:
-        ep, exposed = df.binds[n]
-        out.append(f"    {ids[n]}[{label(f'{n}<br>({typ})' + ('<br>' + ep if exposed else ''))}]")
+    for n, typ, ep in _drawn_services(df):
+        out.append(f"    {ids[n]}[{label(f'{n}<br>({typ})' + ('<br>' + ep if ep else ''))}]")
     out.append("  end")
-    for pub, topic, subs in df.topics:
-        for s in subs:
-            out.append(f"  {ids[pub]} -- {label(topic)} --> {ids[s]}")
+    for pub, topic, s in _topic_edges(df):
+        out.append(f"  {ids[pub]} -- {label(topic)} --> {ids[s]}")
     for i, (topic, subs) in enumerate(df.external.items()):
         out.append(f"  x{i}([{label('outside: ' + topic)}])")
         for s in subs:
