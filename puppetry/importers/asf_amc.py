@@ -937,16 +937,15 @@ def acclaim_to_performance(
             :func:`puppetry.importers.bvh.bvh_to_performance`.
         source: the result's ``source``; default ``amc:<file name>``.
     """
-    if not (math.isfinite(fps) and fps > 0):
-        raise ValueError(f"fps must be positive, got {fps}")
+    placement.check_positive("fps", fps)
     placement.check_placement_args(facing, anchor, distance, floor_y)
-    if scale is None:
-        scale = skeleton.metres_per_unit
-        unit = f"acclaim length {skeleton.length_unit:g} (1/{skeleton.length_unit:g} in)"
-    else:
-        if not (math.isfinite(scale) and scale > 0):
-            raise ValueError(f"scale must be positive, got {scale}")
-        unit = "given"
+    scale, unit = placement.scale_and_unit(
+        scale,
+        lambda: (
+            skeleton.metres_per_unit,
+            f"acclaim length {skeleton.length_unit:g} (1/{skeleton.length_unit:g} in)",
+        ),
+    )
     if motion.values.shape[1] != skeleton.num_channels:
         raise ValueError("the motion does not belong to this skeleton")
     if joint_map is None or (isinstance(joint_map, str) and joint_map == "acclaim"):
@@ -968,10 +967,8 @@ def acclaim_to_performance(
         lowest[s : s + _FK_CHUNK] = world[:, :, 1].min(axis=1)
     placement.check_bones(j15, jm, skeleton.path, "bones")
 
-    heading = placement.heading_of(j15) if facing == "auto" else placement.FACING[facing]
-    rot = placement.facing_rotation(heading)
-    j15 = placement.anchor_on_floor(
-        j15 @ rot.T, lowest, anchor=anchor, distance=distance, floor_y=floor_y
+    j15, heading = placement.face_and_place(
+        j15, lowest, facing=facing, anchor=anchor, distance=distance, floor_y=floor_y
     )
 
     rest = skeleton.rest_positions() * scale
@@ -1024,8 +1021,7 @@ def load_amc(
     amc = Path(amc_path)
     if not amc.is_file():
         raise PerformanceImportError(amc, None, "no such AMC file")
-    if not (math.isfinite(fps) and fps > 0):
-        raise ValueError(f"fps must be positive, got {fps}")
+    placement.check_positive("fps", fps)  # before reading two files for nothing
     asf = find_asf(amc) if asf_path is None else Path(asf_path)
     skeleton = read_asf(asf)
     motion = read_amc(amc, skeleton, max_frames=max_frames)

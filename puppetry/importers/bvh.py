@@ -49,14 +49,12 @@ import numpy as np
 from puppetry.importers.errors import PerformanceImportError
 from puppetry.importers.joint_maps import JointMap, auto_joint_map, get_joint_map
 from puppetry.importers.placement import (
-    FACING,
-    anchor_on_floor,
     check_bones,
     check_placement_args,
-    facing_rotation,
-    heading_of,
+    face_and_place,
     map_positions,
     placed_performance,
+    scale_and_unit,
 )
 from puppetry.performance import Performance
 from puppetry.rotations import axis_rotation
@@ -611,21 +609,13 @@ def bvh_to_performance(
         raise PerformanceImportError(bvh.path, None, "the BVH file has no motion frames")
     jm = auto_joint_map(bvh.names, bvh.path) if joint_map is None else get_joint_map(joint_map)
     resolved = jm.resolve(bvh.names, bvh.path)
-    if scale is None:
-        scale, unit = detect_scale(bvh)
-    else:
-        if not (math.isfinite(scale) and scale > 0):
-            raise ValueError(f"scale must be positive, got {scale}")
-        unit = "given"
+    scale, unit = scale_and_unit(scale, lambda: detect_scale(bvh))
     world = bvh.global_positions(scale, position_channels) @ _UP[up].T
     j15 = map_positions(world, resolved)
     check_bones(j15, jm, bvh.path, "BVH joints")
 
-    heading = heading_of(j15) if facing == "auto" else FACING[facing]
-    rot = facing_rotation(heading)
-    world = world @ rot.T
-    j15 = anchor_on_floor(
-        j15 @ rot.T, world[:, :, 1].min(axis=1), anchor=anchor, distance=distance, floor_y=floor_y
+    j15, heading = face_and_place(
+        j15, world[:, :, 1].min(axis=1), facing=facing, anchor=anchor, distance=distance, floor_y=floor_y
     )
 
     n = bvh.num_frames

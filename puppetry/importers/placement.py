@@ -11,6 +11,7 @@ rotation about the vertical and a translation are applied, never a mirror, so le
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +36,22 @@ def check_placement_args(facing: str, anchor: str, distance: float, floor_y: flo
         raise ValueError(f"anchor must be 'mean' or 'first', got {anchor!r}")
     if not (math.isfinite(distance) and math.isfinite(floor_y)):
         raise ValueError("distance and floor_y must be finite")
+
+
+def check_positive(name: str, value: float) -> None:
+    """Raise ``ValueError`` unless ``value`` (the argument ``name``: a scale, a frame rate) is a
+    finite positive number."""
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be positive, got {value}")
+
+
+def scale_and_unit(scale: float | None, detect: Callable[[], tuple[float, str]]) -> tuple[float, str]:
+    """(metres per file unit, where that comes from): a given ``scale``, checked, as ``"given"``;
+    for None, what the format's ``detect`` finds (called only then, as a guess may fail)."""
+    if scale is None:
+        return detect()
+    check_positive("scale", scale)
+    return scale, "given"
 
 
 def map_positions(world: np.ndarray, resolved: ResolvedMap) -> np.ndarray:
@@ -107,6 +124,22 @@ def anchor_on_floor(
     torso = j15[:, INDEX["torso"], :]
     ref = torso.mean(axis=0) if anchor == "mean" else torso[0]
     return j15 + np.array([-ref[0], floor_y - floor, distance - ref[2]])
+
+
+def face_and_place(
+    j15: np.ndarray, lowest: np.ndarray, *, facing: str, anchor: str, distance: float, floor_y: float
+) -> tuple[np.ndarray, float]:
+    """``j15`` turned about the vertical to face the sensor and put on the floor in front of it
+    (:func:`anchor_on_floor`), with the heading it faced in the file: ``facing``'s, or for
+    ``auto`` the clip's (:func:`heading_of`).
+
+    ``lowest`` is each frame's lowest point; the turn leaves heights alone, so it can come from
+    the file's unturned nodes.
+    """
+    heading = heading_of(j15) if facing == "auto" else FACING[facing]
+    rot = facing_rotation(heading)
+    placed = anchor_on_floor(j15 @ rot.T, lowest, anchor=anchor, distance=distance, floor_y=floor_y)
+    return placed, heading
 
 
 def placed_performance(
