@@ -42,6 +42,11 @@ class FrameError(ValueError):
 
 
 def _check_finite(name: str, values: list[float]) -> None:
+    # Fast path (every frame of the live path comes through here): a sum is finite only if
+    # every value is (a NaN or an infinity makes it NaN or infinite). Only a non-finite sum,
+    # which finite values can also give by overflowing, needs the value-by-value look.
+    if math.isfinite(sum(values)):
+        return
     for v in values:
         if not math.isfinite(v):
             raise FrameError(f"{name} holds a non-finite value ({v}); NaN/Inf are not allowed")
