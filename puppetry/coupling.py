@@ -18,7 +18,13 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from puppetry.classify.features import PAIR_FEATURES, FeatureExtractor, hold_last, pair_correlations
+from puppetry.classify.features import (
+    PAIR_FEATURES,
+    FeatureExtractor,
+    hold_last,
+    pair_products,
+    pair_ratio,
+)
 from puppetry.classify.model import MotionClassifier
 from puppetry.classify.queues import CycleQueues, QueueState
 from puppetry.classify.svm import SvmDecision
@@ -203,13 +209,14 @@ class FastFeatureStep:
         if self.sf:
             nv = self.sf
             d = self._sums[self._head] - out[3]
-            dev = d.copy() if self.pair_corr else d
+            # The pairs' covariance before d is squared in place (one product, no copy).
+            cov = self._mean_row.dot(pair_products(d)) if self.pair_corr else None
             d *= d
             var = self._mean_row.dot(d)  # mean of the squared deviations (1/n each, one product)
             if self._plain:
                 np.sqrt(var, out=out[4])
-                if self.pair_corr:
-                    self._pairs_out[:] = pair_correlations(dev, out[4])
+                if cov is not None:
+                    self._pairs_out[:] = pair_ratio(cov, out[4])
             else:
                 std = np.sqrt(var)
                 if self.velocity_std:
@@ -226,8 +233,8 @@ class FastFeatureStep:
                     vstd = std  # not part of the features: skip computing it
                 for i, block in enumerate(self.fe.summary_blocks(out[3].copy(), std, vstd)):
                     out[3 + i] = block
-                if self.pair_corr:
-                    self._pairs_out[:] = pair_correlations(dev, std)
+                if cov is not None:
+                    self._pairs_out[:] = pair_ratio(cov, std)
         return self._flat
 
 

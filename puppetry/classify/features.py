@@ -28,12 +28,16 @@ names the cycle classes; :data:`NONE` (-1) is the None decision everywhere (``pr
    The robust recipe adds **axis shares** (``axis_share``): per joint, its window std per
    axis over the norm of the three (plus a 3 cm floor), which way the joint moves whatever
    its amplitude; a wave and a knock move the same hand at the same place, side to side and
-   forward. (``log_std`` / ``velocity_std`` add log-std and velocity-std blocks; ``pair_corr``
-   adds 18 left-right window correlations, tempo and amplitude invariant; all off by default:
-   none helped on the synthetic naive users.)
+   forward. It also adds **pair correlations** (``pair_corr``): per mirror pair of joints
+   (shoulders, elbows, hands, hips, knees, feet) and axis, the window correlation of the left
+   and the right joint, tempo and amplitude invariant: how the limbs move together (a jog's
+   feet in antiphase, a clap's hands towards each other). (``log_std`` / ``velocity_std`` add
+   log-std and velocity-std blocks; off by default: neither helped on the synthetic naive
+   users.)
 
 So the paper recipe gives the paper's 135 dimensions (45 position + 45 velocity + 45
-acceleration) and the robust recipe 270 (+45 window mean +45 window std +45 axis shares).
+acceleration) and the robust recipe 288 (+45 window mean +45 window std +45 axis shares +18
+pair correlations).
 
 **Standardization.** ``StandardScaler`` statistics of the training samples (stored). The
 robust recipe floors each dimension's scale (``scale^2 + floor^2``): by the std that dimension
@@ -80,15 +84,31 @@ _PAIRS: tuple[tuple[int, int], ...] = tuple(
 )
 _PAIR_L = np.array([3 * lj + a for lj, _ in _PAIRS for a in range(3)])
 _PAIR_R = np.array([3 * rj + a for _, rj in _PAIRS for a in range(3)])
+#: Both sides in one index (left columns first), so one gather takes both.
+_PAIR_LR = np.concatenate([_PAIR_L, _PAIR_R])
 #: Features of the ``pair_corr`` block (mirror pairs x axes).
 PAIR_FEATURES = 3 * len(_PAIRS)
 #: Floor (metres) of the pair correlation's denominator: still limbs give about 0.
 _PAIR_FLOOR = 0.02
+def pair_products(deviations: FloatArray) -> FloatArray:
+    """Per frame, the products of the mirror pairs' deviations (m, 18) of ``deviations`` (m, 45)
+    from the window's mean; their mean over the window is the pairs' covariance."""
+    both = deviations[..., _PAIR_LR]
+    n = _PAIR_L.size
+    return both[..., :n] * both[..., n:]  # type: ignore[no-any-return]
+
+
+def pair_ratio(cov: FloatArray, std: FloatArray) -> FloatArray:
+    """The ``pair_corr`` block (18,) from the pairs' covariance (18,) and the window's std (45,)."""
+    both = std[..., _PAIR_LR]
+    n = _PAIR_L.size
+    return cov / (both[..., :n] * both[..., n:] + _PAIR_FLOOR**2)  # type: ignore[no-any-return]
+
+
 def pair_correlations(deviations: FloatArray, std: FloatArray) -> FloatArray:
     """The ``pair_corr`` block (18,) of one window: ``deviations`` (m, 45) from the window's
     mean, ``std`` (45,) the window's std (see :attr:`FeatureSettings.pair_corr`)."""
-    cov = np.mean(deviations[:, _PAIR_L] * deviations[:, _PAIR_R], axis=0)
-    return cov / (std[_PAIR_L] * std[_PAIR_R] + _PAIR_FLOOR**2)  # type: ignore[no-any-return]
+    return pair_ratio(np.mean(pair_products(deviations), axis=0), std)
 
 
 _BONES: tuple[tuple[int, int], ...] = tuple((p, c) for c, p in enumerate(PARENT_INDEX) if p >= 0)
