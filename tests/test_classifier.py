@@ -81,7 +81,7 @@ def test_online_features_equal_batch_with_missing_joints(recipe: str) -> None:
     assert np.all(np.isfinite(batch))
     np.testing.assert_allclose(online, batch, rtol=0, atol=1e-9)
     # paper: pos, vel, acc; robust: + window mean, std and axis shares
-    assert settings.dim == (135 if recipe == "paper" else 270)
+    assert settings.dim == (135 if recipe == "paper" else 288)
 
 
 def test_robust_features_are_body_size_invariant() -> None:
@@ -180,6 +180,33 @@ def test_pair_corr_features_online_equal_batch_and_see_antiphase() -> None:
     assert np.median(still[30:, col]) > -0.1
 
 
+def test_common_mode_jitter_moves_every_joint_alike_and_leaves_the_torso() -> None:
+    """``augment_common_m`` is the torso's sensor jitter as body coordinates see it: one
+    offset for every other joint, none for the torso, and nothing at all when it is 0."""
+    from puppetry.design.classifier import _augment
+
+    body = np.random.default_rng(3).normal(0.0, 0.2, (120, 15, 3))
+    body[:, INDEX["torso"]] = 0.0
+    rest = np.zeros((15, 3))
+
+    def variant(common: float) -> np.ndarray:
+        cfg = ClassifierConfig(recipe="robust", augment_common_m=common, augment_jitter_m=0.0,
+                               augment_amplitude=(1.0, 1.0))
+        x, _ = _augment(body, rest, cfg, FPS, np.random.default_rng(5), tempo=False)
+        return x
+
+    plain, jittered = variant(0.0), variant(0.05)
+    moved = jittered - plain
+    assert np.all(jittered[:, INDEX["torso"]] == 0.0)
+    others = [j for j in range(15) if j != INDEX["torso"]]
+    # Alike for every joint (the short joint holds of the augmentation aside) ...
+    spread = np.median(np.abs(moved[:, others] - moved[:, others[:1]]), axis=(0, 1))
+    assert np.all(spread < 1e-12)
+    # ... and of the size asked for (uniform sd up to 5 cm; this draw is well above 0).
+    assert 0.003 < float(np.std(moved[:, others[0]])) < 0.08
+    assert ClassifierConfig(recipe="paper").augment_common_m == 0.0
+
+
 def test_gesture_none_motion_keeps_bones_and_moves_arms() -> None:
     from puppetry.design.classifier import _gestures
 
@@ -197,8 +224,11 @@ def test_gesture_none_motion_keeps_bones_and_moves_arms() -> None:
 
 
 def test_old_arrays_without_new_keys_still_load() -> None:
-    # Arrays written before the pair features existed have no "pair_corr" key.
-    cr, clf = _trained("dinosaur", "robust")
+    # Arrays written before the pair features existed have no "pair_corr" key (and no such
+    # block: a classifier trained without it, as the robust recipe was until session 7).
+    cr, takes, rest = _designer("dinosaur")
+    clf = train_classifier(takes, rest, FPS, ClassifierConfig(recipe="robust", pair_corr=False),
+                           np.random.default_rng(2))
     d = clf.to_arrays()
     d.pop("pair_corr")
     back = MotionClassifier.from_arrays(d)

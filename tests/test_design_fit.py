@@ -448,18 +448,18 @@ def test_none_bias_is_a_dial_in_evaluate_coupler_and_classify_service(
     from services.classify.node import ClassifyConfig, ClassifyCore
 
     profile, _, path = fitted
-    assert MotionClassifier.from_arrays(profile.classifier).none_bias == 0.2  # the robust recipe's
+    assert MotionClassifier.from_arrays(profile.classifier).none_bias == 0.3  # the robust recipe's
     args = ["evaluate", str(path), "--performance", str(example["user"]), "--labels", str(example["labels"]),
             "--rest", str(example["user_rest"]), "--json"]
     decided_none = {}
-    for bias in (-1.0, 0.2, 1.5):
+    for bias in (-1.0, 0.3, 1.5):
         assert design_main([*args, "--none-bias", str(bias)]) == 0
         counts = np.array(json.loads(capsys.readouterr().out)["counts"]["raw"])
         decided_none[bias] = counts[:, -1].sum() / counts.sum()
-    assert design_main(args) == 0  # the profile's own operating point is 0.2
+    assert design_main(args) == 0  # the profile's own operating point is 0.3
     counts = np.array(json.loads(capsys.readouterr().out)["counts"]["raw"])
-    assert counts[:, -1].sum() / counts.sum() == decided_none[0.2]
-    assert decided_none[-1.0] > decided_none[0.2] > decided_none[1.5]
+    assert counts[:, -1].sum() / counts.sum() == decided_none[0.3]
+    assert decided_none[-1.0] > decided_none[0.3] > decided_none[1.5]
     assert design_main([*args, "--none-bias", "nan"]) == 2
     assert "none_bias must be finite" in capsys.readouterr().err
     # the live path takes the same dial, and keeps its fast paths

@@ -41,15 +41,18 @@ rest take) is also replayed as ``augment_copies`` (5) variants with a random tem
 (``augment_tempo`` 0.6-1.6, by resampling), amplitude about the rest pose (``augment_amplitude``
 0.6-1.5, in body coordinates; optionally each joint's gain spread by a log-normal factor of sd
 ``augment_joint_gain``, as a naive user's limbs do not all exaggerate alike; off by default),
-extra AR(1) jitter (uniform up to ``augment_jitter_m`` = 5 cm, tau 0.1 s) and a few short joint
-holds (the runtime's fill of sensor dropouts). The ranges are wider than the synthetic naive
-users' (tempo 0.7-1.4, amplitude 0.7-1.3) on purpose: a user who walks both faster *and* bigger
-(a child at tempo 1.34 and amplitude 1.26, say) lies in the corner of that box, which three
-uniform copies hardly visit, and fell into None or into the next faster cycle (measured: the
-mammoth walk of such a user 36 % -> 98 % recognised). Body size, heading and distance need no
-augmentation: steps 2-3 normalise them away. Training frames are evenly strided down to
-``max_frames_per_take`` per source take (paper 240, robust 90) to keep training (with the CV)
-to a few seconds for 3 cycles + None.
+extra AR(1) jitter (uniform up to ``augment_jitter_m`` = 5 cm, tau 0.1 s), common-mode AR(1)
+jitter of every joint but the torso (uniform up to ``augment_common_m`` = 2 cm: the sensor's
+torso estimate jitters, and body coordinates are relative to it, so its jitter moves every other
+joint alike, which the pair correlations would otherwise read as the limbs moving together) and
+a few short joint holds (the runtime's fill of sensor dropouts). The ranges are wider than the
+synthetic naive users' (tempo 0.7-1.4, amplitude 0.7-1.3) on purpose: a user who walks both
+faster *and* bigger (a child at tempo 1.34 and amplitude 1.26, say) lies in the corner of that
+box, which three uniform copies hardly visit, and fell into None or into the next faster cycle
+(measured: the mammoth walk of such a user 36 % -> 98 % recognised). Body size, heading and
+distance need no augmentation: steps 2-3 normalise them away. Training frames are evenly strided
+down to ``max_frames_per_take`` per source take (paper 240, robust 90) to keep training (with
+the CV) to a few seconds for 3 cycles + None.
 
 **Hyper-parameters.** ``C`` and ``gamma`` (in units of 1/D, scikit-learn's "scale" for
 standardized data) by a small grid search with *contiguous-segment* folds: every source take is
@@ -106,6 +109,8 @@ __all__ = [
 ]
 
 RECIPES: tuple[str, ...] = ("paper", "robust")
+#: The root of body coordinates (always at the origin there).
+_TORSO = INDEX["torso"]
 
 #: Body groups of the robust recipe's perturbed None motions (joint indices).
 _GROUPS: dict[str, tuple[int, ...]] = {
@@ -128,6 +133,7 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         "background_sigma": 1.0,
         "background_ratio": 1.0,
         "augment_copies": 0,
+        "augment_common_m": 0.0,
         "perturbed_none": False,
         "noise_floor_m": 0.0,
         "pose_floor_m": 0.0,
@@ -165,27 +171,34 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         "pose_floor_m": 0.08,
         "log_std": False,
         "velocity_std": False,
-        # The three below (pair_corr, balanced, augment_joint_gain) helped on tuning users
-        # (designer seed 11) but lost 2-8 points on the benchmark's users (designer seed 1):
-        # fast cycles (dinosaur run, shark fast_swim) fell into None. Off by default.
-        # pair_corr measured again on real people (2026-12-20, UTD-MHAD s1-s4, with
-        # axis_share and none_bias 0.2): mean per-class 73.8 -> 76.3 (arms) and 91.0 -> 93.5 %
-        # (legs), false triggers on other actions 14.3 -> 14.3 and 11.7 -> 3.0 %, designer's
-        # own repetitions +0.2 / +1.5. But on the synthetic users the shark falls 86.3 -> 80.3 %
-        # (swim and bite into None) and offsets grow (mammoth 0.86 s after a cycle ends, spider
-        # onset past 0.5 s): the issue's synthetic bounds. An option ([classifier] pair_corr =
-        # true), as fast as the default since the live path computes it too.
-        "pair_corr": False,
+        # balanced and augment_joint_gain (below) helped on tuning users (designer seed 11) but
+        # lost 2-8 points on the benchmark's users (designer seed 1): fast cycles (dinosaur
+        # run, shark fast_swim) fell into None. Off by default.
+        # pair_corr with augment_common_m, on since 2026-12-20 (session 7). Chosen on UTD-MHAD
+        # s1-s4 only (arms and legs sets, mean of two training seeds: one seed moves the
+        # figures by 1-3 points) and the synthetic users; the benchmark's other people never
+        # took part. Left-right correlations see how the limbs move together (a jog's feet in
+        # antiphase), but alone they took the synthetic shark 86.3 -> 80.3 %: the sensor's
+        # torso jitter, common to every body coordinate, correlated a naive user's still
+        # shoulders and hips (+0.15-0.3) where the cleaner designer's did not. Training with
+        # that common-mode jitter (augment_common_m 2 cm) fixed it: synthetic Table 5 (3
+        # designers) dinosaur 90.7 -> 89.8, mammoth 91.9 -> 90.8, shark 85.2 -> 91.0, spider
+        # 90.7 -> 93.9 %. Real dev people at none_bias 0.2: arms 74.2 -> 73.9 %, false
+        # triggers on other actions 16.7 -> 13.8 %; legs 90.7 -> 93.1 %, 13.6 -> 6.7 %.
+        "pair_corr": True,
+        "augment_common_m": 0.02,
         # Measured (2026-12-20) on UTD-MHAD s1-s4 as designers and users (arms and legs sets),
         # the people the gate was chosen on; the benchmark's other people never took part.
         # Axis shares moved the whole trade curve: at the false-trigger rate of the default
-        # before them, cycle recall +5 points (arms) and +2-3 (legs); at the same none_bias 0
-        # they turn that into fewer false triggers (14.5 -> 10.9 %, 12.7 -> 8.6 %) for less
-        # recall. none_bias 0.2 is the largest bias whose false triggers on other actions stay
-        # at or under the pre-share default on both sets (arms 14.3 %, legs 11.7 %): mean
-        # per-class there +3.4 (arms) and +1.2 (legs) points. See the issue-13 note.
+        # before them, cycle recall +5 points (arms) and +2-3 (legs).
+        # none_bias: the largest bias whose false triggers on other actions stay at or under
+        # the previous default's on both sets. Session 6 (shares, before pair_corr): 0.2.
+        # Session 7 (pair_corr + common-mode jitter; mean of two seeds; previous default arms
+        # 74.2 % / 16.7 % false triggers, legs 90.7 % / 13.6 %): 0.2 / 0.3 / 0.35 gave arms
+        # 73.9 / 76.1 / 77.3 % at 13.8 / 15.8 / 17.0 %, legs 93.1 / 93.5 / 93.6 % at 6.7 / 8.6 /
+        # 9.6 %; 0.35 is over the arms bound (17.0 > 16.7 %), so 0.3.
         "axis_share": True,
-        "none_bias": 0.2,
+        "none_bias": 0.3,
         # Gesture takes, filtered (gesture_filter) against the cycles: measured over 3 designers
         # x 10 users (Table-5 protocol), +1.2 points of class accuracy on average over the
         # augmentation alone, most of it free motion kept in None (mammoth, spider).
@@ -272,6 +285,9 @@ class ClassifierConfig:
     augment_tempo: tuple[float, float] = (0.6, 1.6)
     augment_amplitude: tuple[float, float] = (0.6, 1.5)
     augment_jitter_m: float = 0.05
+    #: Common-mode AR(1) jitter of every joint but the torso (uniform sd up to this, metres):
+    #: the torso's own sensor jitter, as body coordinates see it (see :func:`_augment`).
+    augment_common_m: float | None = None
     #: Per-joint amplitude spread of the augmentation (sd of the log gain; 0 = one gain for
     #: the whole body): a naive user's limbs do not all exaggerate alike.
     augment_joint_gain: float | None = None
@@ -367,6 +383,15 @@ def _augment(
         rho = math.exp(-1.0 / (0.1 * fps))
         sd = float(rng.uniform(0.0, config.augment_jitter_m))
         x = x + sd * _ar1_noise(x.shape, rho, rng)
+    if config.augment_common_m:
+        # The sensor's torso estimate jitters too, and body coordinates are relative to it: that
+        # jitter moves every other joint alike. It is what pair correlations see (two still
+        # shoulders of a user at 3.5 m correlate at +0.2 from it alone), so train with it.
+        rho = math.exp(-1.0 / (0.1 * fps))
+        sd = float(rng.uniform(0.0, float(config.augment_common_m)))
+        common = sd * _ar1_noise((x.shape[0], 1, 3), rho, rng)
+        x = x + common
+        x[:, _TORSO] -= common[:, 0]
     # Short holds of single joints, as the runtime's fill produces for sensor dropouts.
     x = x.copy()
     for _ in range(max(1, x.shape[0] // 60)):
