@@ -207,6 +207,24 @@ def test_common_mode_jitter_moves_every_joint_alike_and_leaves_the_torso() -> No
     assert ClassifierConfig(recipe="paper").augment_common_m == 0.0
 
 
+def test_none_augment_replays_the_none_takes_as_variants_worth_one_take_more() -> None:
+    """``none_augment``: the designer's none takes also come as augmented variants (as the
+    cycle takes do), together as many frames again as the take itself."""
+    from puppetry.synth import free_motion_take
+
+    _, takes, rest = _designer("dinosaur")
+    free = free_motion_take(preset("designer"), 12.0, np.random.default_rng(4)).positions
+    kept = {}
+    for on in (False, True):
+        cfg = ClassifierConfig(recipe="robust", none_augment=on, gesture_takes=0,
+                               generated_ratio=50.0, c_grid=(3.0,), gamma_grid=(1.0,))
+        clf = train_classifier(takes, rest, FPS, cfg, np.random.default_rng(2), none_takes=[free])
+        kept[on] = clf.info["n_generated"] + clf.info["n_generated_dropped"]
+    assert 1.8 * kept[False] <= kept[True] <= 2.2 * kept[False], kept
+    assert ClassifierConfig(recipe="robust").none_augment
+    assert not ClassifierConfig(recipe="paper").none_augment
+
+
 def test_gesture_none_motion_keeps_bones_and_moves_arms() -> None:
     from puppetry.design.classifier import _gestures
 

@@ -31,7 +31,8 @@ for an arm cycle, so the gesture takes go through the same conflict filter as th
 motions (``gesture_filter``).
 
 The perturbed motions, the gesture takes and any ``none_takes`` (kept per 3 s chunk, up to
-``max_frames_per_take`` frames each) are filtered: a sample nearer (standardized) to some cycle
+``max_frames_per_take`` frames each; with ``none_augment``, robust default, also replayed as
+``augment_copies`` augmented variants worth as many frames again) are filtered: a sample nearer (standardized) to some cycle
 sample than ``conflict_factor`` (2) times that cycle's median nearest-neighbour spacing is
 dropped, since it would only teach the SVM that a legitimate variant of a cycle is None; at most
 ``generated_ratio`` (1.0) of them per cycle sample are kept.
@@ -134,6 +135,7 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         "background_ratio": 1.0,
         "augment_copies": 0,
         "augment_common_m": 0.0,
+        "none_augment": False,
         "perturbed_none": False,
         "noise_floor_m": 0.0,
         "pose_floor_m": 0.0,
@@ -187,6 +189,10 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         # triggers on other actions 16.7 -> 13.8 %; legs 90.7 -> 93.1 %, 13.6 -> 6.7 %.
         "pair_corr": True,
         "augment_common_m": 0.02,
+        # The none takes replayed as augmented variants too (session 7; UTD-MHAD s1-s4, mean
+        # of two seeds, none_bias 0.3): arms 76.1 -> 77.5 %, false triggers on other actions
+        # 15.8 -> 14.9 %; legs 93.5 -> 94.2 %, 8.6 -> 6.6 %; idle 2.3 -> 2.5 / 0.6 -> 0.9 %.
+        "none_augment": True,
         # Measured (2026-12-20) on UTD-MHAD s1-s4 as designers and users (arms and legs sets),
         # the people the gate was chosen on; the benchmark's other people never took part.
         # Axis shares moved the whole trade curve: at the false-trigger rate of the default
@@ -285,6 +291,9 @@ class ClassifierConfig:
     augment_tempo: tuple[float, float] = (0.6, 1.6)
     augment_amplitude: tuple[float, float] = (0.6, 1.5)
     augment_jitter_m: float = 0.05
+    #: Replay the ``none_takes`` as augmented variants too (``augment_copies`` of them, each
+    #: kept at 1/``augment_copies`` of the take's frames), as the cycle takes are.
+    none_augment: bool | None = None
     #: Common-mode AR(1) jitter of every joint but the torso (uniform sd up to this, metres):
     #: the torso's own sensor jitter, as body coordinates see it (see :func:`_augment`).
     augment_common_m: float | None = None
@@ -676,19 +685,29 @@ def train_classifier(
         x = x - ref_rest if settings.subtract_rest else x
         x, src = _augment(x, rest_body, cfg, fps, gen, tempo=False)
         add(generated if cfg.gesture_filter else samples, x, src, n, NONE)
-    for extra in none_takes or []:
-        # Filtered like the generated motions: a stretch of it may well look like a cycle.
-        body = ext.body_coordinates(_positions(extra))
-        n = body.shape[0]
+    def add_chunks(body: FloatArray, src: FloatArray, n_src: int, cap: int) -> None:
         # Features over the whole take (no warm-up per chunk), kept per 3 s chunk: the frame
         # cap is per source take, and a long free-motion take is worth more than 90 frames.
+        # Filtered like the generated motions: a stretch of it may well look like a cycle.
         feats = ext.features_of_body(body)
         chunk = max(1, round(3.0 * fps))
+        m = body.shape[0]
+        dst = generated if cfg.none_filter else samples
+        for a in range(0, m, chunk):
+            idx = a + _keep(min(chunk, m - a), warm if a == 0 else 0, cap)
+            dst.add(feats[idx], NONE, _blocks(src[idx], n_src, folds))
+
+    for extra in none_takes or []:
+        body = ext.body_coordinates(_positions(extra))
+        n = body.shape[0]
         cap = int(cfg.max_frames_per_take)  # type: ignore[arg-type]
-        for a in range(0, n, chunk):
-            idx = a + _keep(min(chunk, n - a), warm if a == 0 else 0, cap)
-            dst = generated if cfg.none_filter else samples
-            dst.add(feats[idx], NONE, _blocks(idx.astype(np.float64), n, folds))
+        add_chunks(body, np.arange(n, dtype=np.float64), n, cap)
+        # A naive user's other motions vary in tempo and size as their cycles do: the none
+        # takes' variants, together as many frames as the take itself.
+        copies = int(cfg.augment_copies or 0) if cfg.none_augment else 0
+        for _ in range(copies):
+            x, src = _augment(body, rest_body, cfg, fps, gen)
+            add_chunks(x, src, n, max(1, cap // copies))
     if cfg.none_prior:
         from puppetry.design.priors import none_prior
 
