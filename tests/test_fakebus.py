@@ -570,22 +570,30 @@ def test_baud_mismatch_is_silence_and_baud_writes_take_effect() -> None:
             s.close()
 
 
-def _median_ms(fn, n: int = 40) -> float:  # type: ignore[no-untyped-def]
+def _times_ms(fn, n: int = 40) -> list[float]:  # type: ignore[no-untyped-def]
     ts = []
     for _ in range(n):
         t = time.perf_counter()
         assert fn() == COMM_SUCCESS
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts) * 1e3
+        ts.append((time.perf_counter() - t) * 1e3)
+    return ts
 
 
-def _sync_read_median_ms(s: Sdk, n: int, length: int, return_delay: int, calls: int) -> float:
+def _median_ms(fn, n: int = 40) -> float:  # type: ignore[no-untyped-def]
+    return statistics.median(_times_ms(fn, n))
+
+
+def _sync_read_times_ms(s: Sdk, n: int, length: int, return_delay: int, calls: int) -> list[float]:
     for i in range(1, n + 1):
         s.ok(s.w1(i, ct.RETURN_DELAY, return_delay))
     sr = GroupSyncRead(s.port, s.ph, ct.PRESENT_POSITION, length)
     for i in range(1, n + 1):
         sr.addParam(i)
-    return _median_ms(sr.txRxPacket, calls)
+    return _times_ms(sr.txRxPacket, calls)
+
+
+def _sync_read_median_ms(s: Sdk, n: int, length: int, return_delay: int, calls: int) -> float:
+    return statistics.median(_sync_read_times_ms(s, n, length, return_delay, calls))
 
 
 def test_wire_simulation_costs_the_transmission_time() -> None:
@@ -610,14 +618,17 @@ def test_wire_simulation_costs_the_transmission_time() -> None:
     with running_fakebus(servos=n, simulate_wire=True) as fb:
         s = Sdk(fb.port)
         try:
-            fast = _sync_read_median_ms(s, n, length, 0, 40)
+            fast_times = _sync_read_times_ms(s, n, length, 0, 40)
+            fast = statistics.median(fast_times)
             expected = nbytes * 10 / 1e6 * 1e3
             # never faster than the wire allows (the emulator's own work overlaps the wait); the
             # upper bound is loose because a loaded 2-core machine adds ms of scheduling delay
             assert expected * 0.95 < fast < base + 5 * expected, (fast, base, expected)
-            # Return Delay is waited too: 250 -> 0.5 ms before each of the n statuses
-            delayed = _sync_read_median_ms(s, n, length, 250, 40)
-            assert delayed - fast == pytest.approx(n * 0.5, rel=0.5), (delayed, fast)
+            # Return Delay is waited too: 250 -> 0.5 ms before each of the n statuses. Compared
+            # by the fastest call of each: scheduling delay only ever adds time, and on a busy
+            # 2-core VM it moved the medians by ms (a median difference of 1.9 ms was seen).
+            delayed = min(_sync_read_times_ms(s, n, length, 250, 40))
+            assert delayed - min(fast_times) == pytest.approx(n * 0.5, rel=0.5), (delayed, fast_times)
         finally:
             s.close()
 
