@@ -414,7 +414,7 @@ class FeatureExtractor:
             if s.pair_corr:
                 d = win - mean[..., None]
                 cov = np.mean(d[:, _PAIR_L] * d[:, _PAIR_R], axis=-1)
-                parts.append(cov / (std[:, _PAIR_L] * std[:, _PAIR_R] + _PAIR_FLOOR**2))
+                parts.append(pair_ratio(cov, std))
         return np.concatenate(parts, axis=1)
 
     @property
