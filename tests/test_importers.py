@@ -18,6 +18,7 @@ from protocol.frames import SKEL_LOST, SKEL_TRACKED
 from puppetry.human import INDEX, JOINTS, NUM_JOINTS
 from puppetry.importers import (
     PerformanceImportError,
+    Placement,
     detect_format,
     load_performance,
     write_skeleton_csv,
@@ -164,12 +165,15 @@ def test_cmu_walk_moves_towards_the_sensor() -> None:
 
 
 def test_distance_and_anchor_options() -> None:
-    p = load_performance(data_file("reactidle", "003_genuine.bvh"), distance=3.25)
+    p = load_performance(
+        data_file("reactidle", "003_genuine.bvh"), placement=Placement(distance=3.25)
+    )
     assert col(p, "torso", 2).mean() == pytest.approx(3.25)
     from puppetry.importers.bvh import bvh_to_performance
 
     q = bvh_to_performance(
-        read_bvh(data_file("cmu-131", "131_02.bvh")), anchor="first", floor_y=-0.8
+        read_bvh(data_file("cmu-131", "131_02.bvh")),
+        placement=Placement(anchor="first", floor_y=-0.8),
     )
     assert q.joint("torso")[0, [0, 2]] == pytest.approx([0.0, 2.5])
     assert float(np.median(np.minimum(col(q, "left_foot", 1), col(q, "right_foot", 1)))) > -0.8
@@ -436,7 +440,7 @@ def test_facing_auto_turns_figure_to_the_sensor(tmp_path: Path, facing: str) -> 
     f = tmp_path / "fig.bvh"
     f.write_text(tpose_bvh(1.0, facing))
     for how in ("auto", facing):
-        perf = load_performance(f, facing=how)
+        perf = load_performance(f, placement=Placement(facing=how))
         pos = perf.positions[0]
         # Right hand at +x, shoulders level in z (no residual turn), torso at the distance.
         assert pos[INDEX["right_hand"], 0] == pytest.approx(0.18 + 0.28 + 0.25, abs=1e-6)

@@ -14,7 +14,7 @@ import msgspec
 import numpy as np
 
 from hw.sources.base import RawSkeleton
-from puppetry.importers import load_performance
+from puppetry.importers import Placement, load_performance
 from puppetry.performance import Performance
 
 
@@ -61,8 +61,9 @@ class FileSource:
                 format=self.options.format,
                 joint_map=self.options.joint_map,
                 rate=self.options.rate_hz or None,
-                distance=self.options.distance,
-                performer=self.options.performer,
+                placement=Placement(
+                    distance=self.options.distance, performer=self.options.performer
+                ),
             )
         perf = self.perf
         if len(perf) == 0:

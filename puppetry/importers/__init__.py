@@ -21,6 +21,7 @@ from pathlib import Path
 from puppetry.importers.bvh import bvh_to_performance, read_bvh
 from puppetry.importers.errors import PerformanceImportError
 from puppetry.importers.joint_maps import BUILTIN_MAPS, JointMap, load_joint_map
+from puppetry.importers.placement import DEFAULT_PLACEMENT, Placement
 from puppetry.importers.skeleton_csv import read_skeleton_csv, sniff_variant, write_skeleton_csv
 from puppetry.performance import Performance
 
@@ -32,6 +33,7 @@ __all__ = [
     "FORMATS",
     "JointMap",
     "PerformanceImportError",
+    "Placement",
     "detect_format",
     "load_joint_map",
     "load_performance",
@@ -71,12 +73,7 @@ def load_performance(
     joint_map: JointMap | str | Path | Mapping[str, object] | None = None,
     mirror_x: bool | None = None,
     rate: float | None = None,
-    scale: float | None = None,
-    distance: float = 2.5,
-    floor_y: float = -1.0,
-    facing: str = "auto",
-    performer: int = 0,
-    source: str | None = None,
+    placement: Placement = DEFAULT_PLACEMENT,
 ) -> Performance:
     """Import a motion file as a :class:`Performance` in the stack convention.
 
@@ -90,13 +87,11 @@ def load_performance(
             False for ``csv`` and True for ``kinect-csv`` (the Kinect SDK's skeleton space is
             mirrored).
         rate: resample to this rate (Hz) after import; None keeps the file's rate.
-        scale: metres per file unit; None detects it (BVH: from the figure size; CSV: metres
-            or millimetres).
-        distance: BVH only: metres from the sensor to the performer.
-        floor_y: BVH only: height of the floor (the sensor is at y = 0).
-        facing: BVH only: the direction the figure faces in the file, or ``auto``.
-        performer: performer index of the result.
-        source: the result's ``source`` string; default ``<format>:<file name>``.
+        placement: the figure's :class:`~puppetry.importers.placement.Placement`. Its
+            ``scale`` (metres per file unit) None detects it (BVH: from the figure size; CSV:
+            metres or millimetres); ``distance``, ``floor_y``, ``facing`` and ``anchor`` apply
+            to BVH only; ``performer`` is the result's performer index and ``source`` its
+            ``source`` string (None: ``<format>:<file name>``).
 
     Raises:
         PerformanceImportError: the file is unreadable, malformed, or does not fit the map.
@@ -108,16 +103,7 @@ def load_performance(
     if fmt == "bvh":
         if mirror_x:
             raise ValueError("mirror_x applies to CSV files, not BVH")
-        perf = bvh_to_performance(
-            read_bvh(path),
-            joint_map,
-            scale=scale,
-            distance=distance,
-            floor_y=floor_y,
-            facing=facing,
-            performer=performer,
-            source=source,
-        )
+        perf = bvh_to_performance(read_bvh(path), joint_map, placement=placement)
     else:
         if joint_map is not None:
             raise ValueError("joint maps apply to BVH files; CSV columns name the joints")
@@ -126,9 +112,9 @@ def load_performance(
             path,
             variant="kinect" if kinect else "openni",
             mirror_x=kinect if mirror_x is None else mirror_x,
-            scale=scale,
-            performer=performer,
-            source=source,
+            scale=placement.scale,
+            performer=placement.performer,
+            source=placement.source,
         )
     if rate is not None:
         perf = perf.resample(rate)

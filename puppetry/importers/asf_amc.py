@@ -108,10 +108,19 @@ from pathlib import Path
 import numpy as np
 
 from puppetry.human import NUM_JOINTS
-from puppetry.importers import placement
 from puppetry.importers.errors import PerformanceImportError
 from puppetry.importers.joint_maps import JointMap, get_joint_map
 from puppetry.importers.limits import MAX_POSITION_M
+from puppetry.importers.placement import (
+    DEFAULT_PLACEMENT,
+    Placement,
+    check_bones,
+    check_positive,
+    face_and_place,
+    map_positions,
+    placed_performance,
+    scale_and_unit,
+)
 from puppetry.importers.text_lines import bounded_lines
 from puppetry.performance import Performance
 from puppetry.rotations import axis_rotation, euler_fixed
@@ -917,13 +926,7 @@ def acclaim_to_performance(
     *,
     fps: float = DEFAULT_FPS,
     joint_map: JointMap | str | Path | Mapping[str, object] | None = None,
-    scale: float | None = None,
-    distance: float = 2.5,
-    floor_y: float = -1.0,
-    facing: str = "auto",
-    anchor: str = "mean",
-    performer: int = 0,
-    source: str | None = None,
+    placement: Placement = DEFAULT_PLACEMENT,
 ) -> Performance:
     """Convert a parsed ASF skeleton and AMC motion into a :class:`Performance`.
 
@@ -932,15 +935,14 @@ def acclaim_to_performance(
         fps: the frame rate (AMC files carry none).
         joint_map: None or ``"acclaim"`` for :data:`ACCLAIM_MAP`; otherwise a
             :class:`JointMap`, a TOML file or a ``[map]``-like table naming bone ends.
-        scale: metres per file unit; None uses ``:units length`` (module docstring).
-        distance, floor_y, facing, anchor, performer: as for
-            :func:`puppetry.importers.bvh.bvh_to_performance`.
-        source: the result's ``source``; default ``amc:<file name>``.
+        placement: scale, distance, floor, facing, anchor, performer and source
+            (:class:`~puppetry.importers.placement.Placement`); a None ``scale`` uses
+            ``:units length`` (module docstring), a None ``source`` is ``amc:<file name>``.
     """
-    placement.check_positive("fps", fps)
-    placement.check_placement_args(facing, anchor, distance, floor_y)
-    scale, unit = placement.scale_and_unit(
-        scale,
+    check_positive("fps", fps)
+    placement.check()
+    scale, unit = scale_and_unit(
+        placement.scale,
         lambda: (
             skeleton.metres_per_unit,
             f"acclaim length {skeleton.length_unit:g} (1/{skeleton.length_unit:g} in)",
@@ -963,13 +965,11 @@ def acclaim_to_performance(
         world = skeleton.global_positions(
             motion.values[s : s + _FK_CHUNK], degrees=motion.degrees, scale=scale
         )
-        j15[s : s + _FK_CHUNK] = placement.map_positions(world, resolved)
+        j15[s : s + _FK_CHUNK] = map_positions(world, resolved)
         lowest[s : s + _FK_CHUNK] = world[:, :, 1].min(axis=1)
-    placement.check_bones(j15, jm, skeleton.path, "bones")
+    check_bones(j15, jm, skeleton.path, "bones")
 
-    j15, heading = placement.face_and_place(
-        j15, lowest, facing=facing, anchor=anchor, distance=distance, floor_y=floor_y
-    )
+    j15, heading = face_and_place(j15, lowest, placement)
 
     rest = skeleton.rest_positions() * scale
     info = {
@@ -981,17 +981,17 @@ def acclaim_to_performance(
         "scale_m_per_unit": f"{scale:.6g}",
         "figure_height_m": f"{float(rest[:, 1].max() - rest[:, 1].min()):.3f}",
         "facing_deg_in_file": f"{math.degrees(heading):.1f}",
-        "distance_m": f"{distance:g}",
-        "floor_y_m": f"{floor_y:g}",
+        "distance_m": f"{placement.distance:g}",
+        "floor_y_m": f"{placement.floor_y:g}",
         "amc_frames": str(n),
         "amc_fps": f"{fps:g}",
         "amc_fps_from": "given (AMC files carry no frame rate)",
     }
-    return placement.placed_performance(
+    return placed_performance(
         j15,
         fps,
-        source=source if source is not None else f"amc:{Path(motion.path).name}",
-        performer=performer,
+        placement,
+        default_source=f"amc:{Path(motion.path).name}",
         info=info,
         path=motion.path,
     )
@@ -1003,13 +1003,7 @@ def load_amc(
     fps: float = DEFAULT_FPS,
     *,
     joint_map: JointMap | str | Path | Mapping[str, object] | None = None,
-    scale: float | None = None,
-    distance: float = 2.5,
-    floor_y: float = -1.0,
-    facing: str = "auto",
-    anchor: str = "mean",
-    performer: int = 0,
-    source: str | None = None,
+    placement: Placement = DEFAULT_PLACEMENT,
     max_frames: int = MAX_AMC_FRAMES,
 ) -> Performance:
     """Import an AMC motion with its ASF skeleton as a :class:`Performance` (stack convention).
@@ -1021,20 +1015,10 @@ def load_amc(
     amc = Path(amc_path)
     if not amc.is_file():
         raise PerformanceImportError(amc, None, "no such AMC file")
-    placement.check_positive("fps", fps)  # before reading two files for nothing
+    check_positive("fps", fps)  # before reading two files for nothing
     asf = find_asf(amc) if asf_path is None else Path(asf_path)
     skeleton = read_asf(asf)
     motion = read_amc(amc, skeleton, max_frames=max_frames)
     return acclaim_to_performance(
-        skeleton,
-        motion,
-        fps=fps,
-        joint_map=joint_map,
-        scale=scale,
-        distance=distance,
-        floor_y=floor_y,
-        facing=facing,
-        anchor=anchor,
-        performer=performer,
-        source=source,
+        skeleton, motion, fps=fps, joint_map=joint_map, placement=placement
     )

@@ -49,8 +49,9 @@ import numpy as np
 from puppetry.importers.errors import PerformanceImportError
 from puppetry.importers.joint_maps import JointMap, auto_joint_map, get_joint_map
 from puppetry.importers.placement import (
+    DEFAULT_PLACEMENT,
+    Placement,
     check_bones,
-    check_placement_args,
     face_and_place,
     map_positions,
     placed_performance,
@@ -572,15 +573,9 @@ def bvh_to_performance(
     bvh: BvhFile,
     joint_map: JointMap | str | Path | Mapping[str, object] | None = None,
     *,
-    scale: float | None = None,
-    distance: float = 2.5,
-    floor_y: float = -1.0,
-    facing: str = "auto",
+    placement: Placement = DEFAULT_PLACEMENT,
     up: str = "y",
-    anchor: str = "mean",
     position_channels: str = "auto",
-    performer: int = 0,
-    source: str | None = None,
 ) -> Performance:
     """Convert a parsed BVH file into a :class:`Performance` in the stack convention.
 
@@ -589,34 +584,25 @@ def bvh_to_performance(
         joint_map: a :class:`JointMap`, a built-in name (``cmu``, ``rigify``, ``mixamo``), a
             TOML file, a mapping like a TOML ``[map]`` table, or None to pick the first built-in
             map whose joints all exist in the file.
-        scale: metres per file unit; None detects it (:func:`detect_scale`).
-        distance: metres from the sensor to the performer along +z (the anchor point).
-        floor_y: height of the floor in the stack (the sensor is at y = 0).
-        facing: the direction the figure faces in the file's horizontal plane: ``auto``
-            (estimated from hips and shoulders over the clip) or one of ``+z``, ``-z``, ``+x``,
-            ``-x``. The figure is turned about the vertical so that this direction becomes -z.
+        placement: scale, distance, floor, facing, anchor, performer and source
+            (:class:`~puppetry.importers.placement.Placement`); a None ``scale`` is detected
+            (:func:`detect_scale`), a None ``source`` is ``bvh:<file name>``.
         up: the file's vertical axis, ``y`` (BVH custom) or ``z``.
-        anchor: ``mean`` puts the clip's mean torso floor position at (0, distance); ``first``
-            puts the first frame's there (a walk then starts at the distance).
         position_channels: ``auto``, ``add`` or ``replace`` (module docstring).
-        performer: performer index of the result.
-        source: the result's ``source``; default ``bvh:<file name>``.
     """
     if up not in _UP:
         raise ValueError(f"up must be 'y' or 'z', got {up!r}")
-    check_placement_args(facing, anchor, distance, floor_y)
+    placement.check()
     if bvh.num_frames == 0:
         raise PerformanceImportError(bvh.path, None, "the BVH file has no motion frames")
     jm = auto_joint_map(bvh.names, bvh.path) if joint_map is None else get_joint_map(joint_map)
     resolved = jm.resolve(bvh.names, bvh.path)
-    scale, unit = scale_and_unit(scale, lambda: detect_scale(bvh))
+    scale, unit = scale_and_unit(placement.scale, lambda: detect_scale(bvh))
     world = bvh.global_positions(scale, position_channels) @ _UP[up].T
     j15 = map_positions(world, resolved)
     check_bones(j15, jm, bvh.path, "BVH joints")
 
-    j15, heading = face_and_place(
-        j15, world[:, :, 1].min(axis=1), facing=facing, anchor=anchor, distance=distance, floor_y=floor_y
-    )
+    j15, heading = face_and_place(j15, world[:, :, 1].min(axis=1), placement)
 
     n = bvh.num_frames
     name = Path(bvh.path).name
@@ -627,16 +613,16 @@ def bvh_to_performance(
         "unit": unit,
         "scale_m_per_unit": f"{scale:.6g}",
         "facing_deg_in_file": f"{math.degrees(heading):.1f}",
-        "distance_m": f"{distance:g}",
-        "floor_y_m": f"{floor_y:g}",
+        "distance_m": f"{placement.distance:g}",
+        "floor_y_m": f"{placement.floor_y:g}",
         "bvh_frames": str(n),
         "bvh_fps": f"{bvh.fps:.6g}",
     }
     return placed_performance(
         j15,
         bvh.fps,
-        source=source if source is not None else f"bvh:{name}",
-        performer=performer,
+        placement,
+        default_source=f"bvh:{name}",
         info=info,
         path=bvh.path,
     )

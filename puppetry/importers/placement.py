@@ -2,7 +2,8 @@
 front of the sensor.
 
 Shared by the skeleton importers (:mod:`~puppetry.importers.bvh` and
-:mod:`~puppetry.importers.asf_amc`): the joint map's nodes averaged into the 15 stack joints, the
+:mod:`~puppetry.importers.asf_amc`): the options that say where the figure goes
+(:class:`Placement`), the joint map's nodes averaged into the 15 stack joints, the
 check that no bone collapsed, the facing direction, and the turn about the vertical and the
 translation that put the figure on the floor at its distance from the sensor, facing it. Only a
 rotation about the vertical and a translation are applied, never a mirror, so left stays left.
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,14 +30,49 @@ FACING: dict[str, float] = {"+z": 0.0, "-z": math.pi, "+x": math.pi / 2, "-x": -
 MIN_BONE_M = 0.02
 
 
-def check_placement_args(facing: str, anchor: str, distance: float, floor_y: float) -> None:
-    """Raise ``ValueError`` for a ``facing``, ``anchor``, ``distance`` or ``floor_y`` out of range."""
-    if facing != "auto" and facing not in FACING:
-        raise ValueError(f"facing must be auto, +z, -z, +x or -x, got {facing!r}")
-    if anchor not in ("mean", "first"):
-        raise ValueError(f"anchor must be 'mean' or 'first', got {anchor!r}")
-    if not (math.isfinite(distance) and math.isfinite(floor_y)):
-        raise ValueError("distance and floor_y must be finite")
+@dataclass(frozen=True)
+class Placement:
+    """How an importer puts the figure in the stack: its size, where it stands, whose it is.
+
+    The options the skeleton importers (BVH, ASF/AMC) share; a skeleton CSV, already in the stack
+    convention, uses only ``scale``, ``performer`` and ``source``.
+
+    Attributes:
+        scale: metres per file unit; None detects it (each format says how).
+        distance: metres from the sensor to the performer along +z (the anchor point).
+        floor_y: height of the floor in the stack (the sensor is at y = 0).
+        facing: the direction the figure faces in the file's horizontal plane: ``auto``
+            (estimated from hips and shoulders over the clip) or one of ``+z``, ``-z``, ``+x``,
+            ``-x``. The figure is turned about the vertical so that this direction becomes -z.
+        anchor: ``mean`` puts the clip's mean torso floor position at (0, distance); ``first``
+            puts the first frame's there (a walk then starts at the distance).
+        performer: performer index of the result.
+        source: the result's ``source`` string; None for the format's default
+            (``<format>:<file name>``).
+    """
+
+    scale: float | None = None
+    distance: float = 2.5
+    floor_y: float = -1.0
+    facing: str = "auto"
+    anchor: str = "mean"
+    performer: int = 0
+    source: str | None = None
+
+    def check(self) -> None:
+        """Raise ``ValueError`` for a ``facing``, ``anchor``, ``distance`` or ``floor_y`` out of
+        range (``scale`` is checked where it is used: :func:`scale_and_unit`)."""
+        if self.facing != "auto" and self.facing not in FACING:
+            raise ValueError(f"facing must be auto, +z, -z, +x or -x, got {self.facing!r}")
+        if self.anchor not in ("mean", "first"):
+            raise ValueError(f"anchor must be 'mean' or 'first', got {self.anchor!r}")
+        if not (math.isfinite(self.distance) and math.isfinite(self.floor_y)):
+            raise ValueError("distance and floor_y must be finite")
+
+
+#: The defaults: the scale detected, 2.5 m from the sensor, the floor 1 m below it, the facing
+#: estimated, the clip's mean torso position anchored, performer 0, the format's source name.
+DEFAULT_PLACEMENT = Placement()
 
 
 def check_positive(name: str, value: float) -> None:
@@ -127,41 +164,44 @@ def anchor_on_floor(
 
 
 def face_and_place(
-    j15: np.ndarray, lowest: np.ndarray, *, facing: str, anchor: str, distance: float, floor_y: float
+    j15: np.ndarray, lowest: np.ndarray, place: Placement
 ) -> tuple[np.ndarray, float]:
     """``j15`` turned about the vertical to face the sensor and put on the floor in front of it
-    (:func:`anchor_on_floor`), with the heading it faced in the file: ``facing``'s, or for
+    (:func:`anchor_on_floor`), with the heading it faced in the file: ``place.facing``'s, or for
     ``auto`` the clip's (:func:`heading_of`).
 
     ``lowest`` is each frame's lowest point; the turn leaves heights alone, so it can come from
     the file's unturned nodes.
     """
-    heading = heading_of(j15) if facing == "auto" else FACING[facing]
+    heading = heading_of(j15) if place.facing == "auto" else FACING[place.facing]
     rot = facing_rotation(heading)
-    placed = anchor_on_floor(j15 @ rot.T, lowest, anchor=anchor, distance=distance, floor_y=floor_y)
+    placed = anchor_on_floor(
+        j15 @ rot.T, lowest, anchor=place.anchor, distance=place.distance, floor_y=place.floor_y
+    )
     return placed, heading
 
 
 def placed_performance(
     j15: np.ndarray,
     fps: float,
+    place: Placement,
     *,
-    source: str,
-    performer: int,
+    default_source: str,
     info: dict[str, str],
     path: str | Path,
 ) -> Performance:
     """The placed joints as a fully confident :class:`Performance` at ``fps``, frame 0 at t = 0,
-    after the limits every importer applies (:func:`~puppetry.importers.limits.check_performance`).
+    of ``place.performer``, named ``place.source`` or else ``default_source``, after the limits
+    every importer applies (:func:`~puppetry.importers.limits.check_performance`).
     """
     n = j15.shape[0]
     perf = Performance(
         times_s=np.arange(n, dtype=np.float64) / fps,
         positions=j15,
         conf=np.ones((n, NUM_JOINTS)),
-        source=source,
+        source=default_source if place.source is None else place.source,
         fps=fps,
-        performer=performer,
+        performer=place.performer,
         info=info,
     )
     return check_performance(perf, path)

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from puppetry.importers import Placement
     from puppetry.performance import Performance
 
 TOPIC = "capture.skeleton"
@@ -103,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
     """Import ``args.file`` and write ``args.output``; returns the exit code."""
     # Imported here so ``puppet --help`` stays fast and independent of numpy.
     from protocol.recording import RecordingError, write_frames
-    from puppetry.importers import PerformanceImportError, load_performance
+    from puppetry.importers import PerformanceImportError, Placement, load_performance
 
     src = Path(args.file)
     out = Path(args.output)
@@ -118,9 +119,10 @@ def run(args: argparse.Namespace) -> int:
         return _error("--asf and --fps apply to .amc files")
     if args.fps is not None and not args.fps > 0:
         return _error(f"--fps must be positive, got {args.fps:g}")
+    placement = Placement(distance=args.distance, performer=args.performer)
     try:
         if is_amc:
-            perf = _load_amc(args, src)
+            perf = _load_amc(args, src, placement)
         else:
             perf = load_performance(
                 src,
@@ -128,8 +130,7 @@ def run(args: argparse.Namespace) -> int:
                 joint_map=args.joint_map,
                 mirror_x=args.mirror_x,
                 rate=args.rate,
-                distance=args.distance,
-                performer=args.performer,
+                placement=placement,
             )
     except (PerformanceImportError, ValueError) as e:
         return _error(str(e))
@@ -155,7 +156,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_amc(args: argparse.Namespace, src: Path) -> Performance:
+def _load_amc(args: argparse.Namespace, src: Path, placement: Placement) -> Performance:
     """An AMC file (with its ASF skeleton) as a Performance, resampled like the other formats."""
     from puppetry.importers.asf_amc import DEFAULT_FPS, load_amc
 
@@ -166,8 +167,7 @@ def _load_amc(args: argparse.Namespace, src: Path) -> Performance:
         args.asf,
         DEFAULT_FPS if args.fps is None else args.fps,
         joint_map=args.joint_map,
-        distance=args.distance,
-        performer=args.performer,
+        placement=placement,
     )
     if args.rate is not None:
         perf = perf.resample(args.rate)
