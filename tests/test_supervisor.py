@@ -536,6 +536,15 @@ def test_silent_child_is_killed_and_restarted(base: Path, stacks: list[Stack], h
     s.assert_all_gone(timeout=1.0)
 
 
+def _watched_relay(name: str, config: str, restart: str = "on-failure") -> str:
+    """A ``test.relay`` service of the launch file, ``stalled`` after 1 s without output while
+    its inputs flow; ``config`` is its inline config table's content."""
+    return (
+        f'[services.{name}]\ntype = "test.relay"\nrestart = "{restart}"\n'
+        f"stall_timeout_s = 1.0\nconfig = {{ {config} }}\n"
+    )
+
+
 def test_stalled_service_is_shown_and_restarted_by_its_policy(base: Path, stacks: list[Stack]) -> None:
     """Issue 17 item 1: alive and heartbeating, inputs flowing, no output: *stalled*. Shown as
     such; restarted under ``on-failure``, only shown under ``never``."""
@@ -543,28 +552,15 @@ def test_stalled_service_is_shown_and_restarted_by_its_policy(base: Path, stacks
         base,
         "stall",
         COLD
-        + """
-        [services.tick]
-        type = "test.ticker"
-        config = { rate_hz = 50 }
-        [services.keep]
-        type = "test.relay"
-        restart = "never"
-        stall_timeout_s = 1.0
-        config = { out = "k/capture.skeleton", stall_after = 10 }
-        [services.fix]
-        type = "test.relay"
-        stall_timeout_s = 1.0
-        config = { out = "f/capture.skeleton", stall_after = 10 }
-        [services.fine]
-        type = "test.relay"
-        stall_timeout_s = 1.0
-        config = { out = "g/capture.skeleton" }
-        [services.half]
-        type = "test.relay"
-        stall_timeout_s = 1.0
-        config = { topic = "k/capture.skeleton", also = "capture.skeleton", out = "h/capture.skeleton" }
-        """,
+        + GOOD_SERVICE
+        + "config = { rate_hz = 50 }\n"
+        + _watched_relay("keep", 'out = "k/capture.skeleton", stall_after = 10', restart="never")
+        + _watched_relay("fix", 'out = "f/capture.skeleton", stall_after = 10')
+        + _watched_relay("fine", 'out = "g/capture.skeleton"')
+        # reads the stalled keep's output and the ticker's: one input still flows
+        + _watched_relay(
+            "half", 'topic = "k/capture.skeleton", also = "capture.skeleton", out = "h/capture.skeleton"'
+        ),
     )
     stacks.append(s)
     keep = s.wait_state("keep", "stalled", timeout=15.0)
