@@ -191,7 +191,7 @@ def test_common_mode_jitter_moves_every_joint_alike_and_leaves_the_torso() -> No
 
     def variant(common: float) -> np.ndarray:
         cfg = ClassifierConfig(recipe="robust", augment_common_m=common, augment_jitter_m=0.0,
-                               augment_amplitude=(1.0, 1.0))
+                               augment_offset_m=0.0, augment_amplitude=(1.0, 1.0))
         x, _ = _augment(body, rest, cfg, FPS, np.random.default_rng(5), tempo=False)
         return x
 
@@ -205,6 +205,40 @@ def test_common_mode_jitter_moves_every_joint_alike_and_leaves_the_torso() -> No
     # ... and of the size asked for (uniform sd up to 5 cm; this draw is well above 0).
     assert 0.003 < float(np.std(moved[:, others[0]])) < 0.08
     assert ClassifierConfig(recipe="paper").augment_common_m == 0.0
+
+
+def test_limb_offsets_shift_each_limb_for_the_whole_take_and_leave_the_trunk() -> None:
+    """``augment_offset_m``: each hand and foot of a variant is shifted by its own constant
+    offset, its elbow or knee by half of it; the torso, head, neck, shoulders and hips stay,
+    and 0 adds nothing."""
+    from puppetry.design.classifier import _augment
+
+    body = np.random.default_rng(3).normal(0.0, 0.2, (120, 15, 3))
+    body[:, INDEX["torso"]] = 0.0
+    rest = np.zeros((15, 3))
+
+    def variant(offset: float) -> np.ndarray:
+        cfg = ClassifierConfig(recipe="robust", augment_offset_m=offset, augment_jitter_m=0.0,
+                               augment_common_m=0.0, augment_amplitude=(1.0, 1.0))
+        x, _ = _augment(body, rest, cfg, FPS, np.random.default_rng(5), tempo=False)
+        return x
+
+    plain, shifted = variant(0.0), variant(0.06)
+    moved = np.median(shifted - plain, axis=0)  # the short joint holds aside
+    assert np.allclose(np.median(np.abs(shifted - plain - moved), axis=0), 0.0)  # constant
+    for side in ("left", "right"):
+        for mid, end in (("elbow", "hand"), ("knee", "foot")):
+            o = moved[INDEX[f"{side}_{end}"]]
+            assert 0.0 < float(np.linalg.norm(o)) < 0.5
+            assert np.allclose(moved[INDEX[f"{side}_{mid}"]], 0.5 * o)
+    limbs = {moved[INDEX[f"{s}_{e}"]].tobytes() for s in ("left", "right") for e in ("hand", "foot")}
+    assert len(limbs) == 4  # every limb its own offset
+    for still in ("torso", "head", "neck", "left_shoulder", "right_shoulder", "left_hip", "right_hip"):
+        assert np.all(moved[INDEX[still]] == 0.0)
+    # An option, off in both recipes (measured: within the training seeds' noise on real
+    # people, two points off the synthetic shark).
+    assert ClassifierConfig(recipe="robust").augment_offset_m == 0.0
+    assert ClassifierConfig(recipe="paper").augment_offset_m == 0.0
 
 
 def test_none_augment_replays_the_none_takes_as_variants_worth_one_take_more() -> None:

@@ -45,8 +45,11 @@ rest take) is also replayed as ``augment_copies`` (5) variants with a random tem
 extra AR(1) jitter (uniform up to ``augment_jitter_m`` = 5 cm, tau 0.1 s), common-mode AR(1)
 jitter of every joint but the torso (uniform up to ``augment_common_m`` = 2 cm: the sensor's
 torso estimate jitters, and body coordinates are relative to it, so its jitter moves every other
-joint alike, which the pair correlations would otherwise read as the limbs moving together) and
-a few short joint holds (the runtime's fill of sensor dropouts). The ranges are wider than the
+joint alike, which the pair correlations would otherwise read as the limbs moving together), a
+posture offset per limb (optional, ``augment_offset_m``, off: each hand and foot shifted by its
+own constant normal offset of that sd per axis, its elbow or knee by half: a naive user holds
+an arm or stands a few centimetres elsewhere than the designer) and a few short joint holds (the
+runtime's fill of sensor dropouts). The ranges are wider than the
 synthetic naive users' (tempo 0.7-1.4, amplitude 0.7-1.3) on purpose: a user who walks both
 faster *and* bigger (a child at tempo 1.34 and amplitude 1.26, say) lies in the corner of that
 box, which three uniform copies hardly visit, and fell into None or into the next faster cycle
@@ -135,6 +138,7 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         "background_ratio": 1.0,
         "augment_copies": 0,
         "augment_common_m": 0.0,
+        "augment_offset_m": 0.0,
         "none_augment": False,
         "perturbed_none": False,
         "noise_floor_m": 0.0,
@@ -189,6 +193,13 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         # triggers on other actions 16.7 -> 13.8 %; legs 90.7 -> 93.1 %, 13.6 -> 6.7 %.
         "pair_corr": True,
         "augment_common_m": 0.02,
+        # Per-limb posture offsets: an option, off (session 8). At 6 cm, on UTD-MHAD s1-s4
+        # (mean of six training seeds; one seed moves a figure by 1-3 points), mean per-class
+        # / false triggers on other actions: arms 77.7 / 15.4 -> 79.0 / 15.1 %, legs 94.1 / 5.6
+        # -> 93.5 / 4.5 % (jog 95.8 -> 92.0 %, into walk), within the seeds' noise; the
+        # synthetic shark (3 designers x 4 training seeds) 87.5 -> 85.7 %, the dinosaur 89.9 ->
+        # 90.9 %. Not enough for a default that costs the shark two points.
+        "augment_offset_m": 0.0,
         # The none takes replayed as augmented variants too (session 7; UTD-MHAD s1-s4, mean
         # of two seeds, none_bias 0.3): arms 76.1 -> 77.5 %, false triggers on other actions
         # 15.8 -> 14.9 %; legs 93.5 -> 94.2 %, 8.6 -> 6.6 %; idle 2.3 -> 2.5 / 0.6 -> 0.9 %.
@@ -297,6 +308,9 @@ class ClassifierConfig:
     #: Common-mode AR(1) jitter of every joint but the torso (uniform sd up to this, metres):
     #: the torso's own sensor jitter, as body coordinates see it (see :func:`_augment`).
     augment_common_m: float | None = None
+    #: Posture offset per limb (metres, sd per axis): each hand and foot of a variant shifted
+    #: by its own constant normal offset, its elbow or knee by half (see :func:`_augment`).
+    augment_offset_m: float | None = None
     #: Per-joint amplitude spread of the augmentation (sd of the log gain; 0 = one gain for
     #: the whole body): a naive user's limbs do not all exaggerate alike.
     augment_joint_gain: float | None = None
@@ -401,6 +415,10 @@ def _augment(
         common = sd * _ar1_noise((x.shape[0], 1, 3), rho, rng)
         x = x + common
         x[:, _TORSO] -= common[:, 0]
+    if config.augment_offset_m:
+        # A naive user holds an arm, or stands, a few centimetres elsewhere than the designer
+        # did, for the whole take; the limb's middle joint moves half as far as its end.
+        x = x + _limb_offsets(float(config.augment_offset_m), rng)
     # Short holds of single joints, as the runtime's fill produces for sensor dropouts.
     x = x.copy()
     for _ in range(max(1, x.shape[0] // 60)):
@@ -409,6 +427,24 @@ def _augment(
         b = min(x.shape[0], a + int(rng.integers(2, 9)))
         x[a:b, j] = x[a - 1, j]
     return x, src
+
+
+#: The limbs of the posture offsets: (middle joint, end joint).
+_LIMBS: tuple[tuple[int, int], ...] = tuple(
+    (INDEX[f"{side}_{mid}"], INDEX[f"{side}_{end}"])
+    for side in ("left", "right") for mid, end in (("elbow", "hand"), ("knee", "foot"))
+)
+
+
+def _limb_offsets(sd: float, rng: np.random.Generator) -> FloatArray:
+    """One constant posture offset (15, 3) per limb: its end joint by N(0, sd) per axis, its
+    middle joint by half of that; the torso, head, neck, shoulders and hips stay."""
+    off = np.zeros((NUM_JOINTS, 3))
+    for mid, end in _LIMBS:
+        o = sd * rng.standard_normal(3)
+        off[end] = o
+        off[mid] = 0.5 * o
+    return off
 
 
 def estimate_period(x: FloatArray, fps: float, min_s: float = 0.3) -> int:
