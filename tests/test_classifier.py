@@ -180,22 +180,28 @@ def test_pair_corr_features_online_equal_batch_and_see_antiphase() -> None:
     assert np.median(still[30:, col]) > -0.1
 
 
-def test_common_mode_jitter_moves_every_joint_alike_and_leaves_the_torso() -> None:
-    """``augment_common_m`` is the torso's sensor jitter as body coordinates see it: one
-    offset for every other joint, none for the torso, and nothing at all when it is 0."""
+def _augmented_pair(**option: float) -> tuple[np.ndarray, np.ndarray]:
+    """One random body (T, 15, 3; torso at 0) replayed by ``_augment`` without tempo, gain,
+    jitter, common-mode jitter or limb offsets, and again with the one ``option`` set (same
+    random draws before it)."""
     from puppetry.design.classifier import _augment
 
     body = np.random.default_rng(3).normal(0.0, 0.2, (120, 15, 3))
     body[:, INDEX["torso"]] = 0.0
     rest = np.zeros((15, 3))
+    quiet = {"augment_common_m": 0.0, "augment_offset_m": 0.0}
+    out = []
+    for extra in ({}, option):
+        cfg = ClassifierConfig(recipe="robust", augment_jitter_m=0.0, augment_amplitude=(1.0, 1.0),
+                               **{**quiet, **extra})
+        out.append(_augment(body, rest, cfg, FPS, np.random.default_rng(5), tempo=False)[0])
+    return out[0], out[1]
 
-    def variant(common: float) -> np.ndarray:
-        cfg = ClassifierConfig(recipe="robust", augment_common_m=common, augment_jitter_m=0.0,
-                               augment_offset_m=0.0, augment_amplitude=(1.0, 1.0))
-        x, _ = _augment(body, rest, cfg, FPS, np.random.default_rng(5), tempo=False)
-        return x
 
-    plain, jittered = variant(0.0), variant(0.05)
+def test_common_mode_jitter_moves_every_joint_alike_and_leaves_the_torso() -> None:
+    """``augment_common_m`` is the torso's sensor jitter as body coordinates see it: one
+    offset for every other joint, none for the torso, and nothing at all when it is 0."""
+    plain, jittered = _augmented_pair(augment_common_m=0.05)
     moved = jittered - plain
     assert np.all(jittered[:, INDEX["torso"]] == 0.0)
     others = [j for j in range(15) if j != INDEX["torso"]]
@@ -211,19 +217,7 @@ def test_limb_offsets_shift_each_limb_for_the_whole_take_and_leave_the_trunk() -
     """``augment_offset_m``: each hand and foot of a variant is shifted by its own constant
     offset, its elbow or knee by half of it; the torso, head, neck, shoulders and hips stay,
     and 0 adds nothing."""
-    from puppetry.design.classifier import _augment
-
-    body = np.random.default_rng(3).normal(0.0, 0.2, (120, 15, 3))
-    body[:, INDEX["torso"]] = 0.0
-    rest = np.zeros((15, 3))
-
-    def variant(offset: float) -> np.ndarray:
-        cfg = ClassifierConfig(recipe="robust", augment_offset_m=offset, augment_jitter_m=0.0,
-                               augment_common_m=0.0, augment_amplitude=(1.0, 1.0))
-        x, _ = _augment(body, rest, cfg, FPS, np.random.default_rng(5), tempo=False)
-        return x
-
-    plain, shifted = variant(0.0), variant(0.06)
+    plain, shifted = _augmented_pair(augment_offset_m=0.06)
     moved = np.median(shifted - plain, axis=0)  # the short joint holds aside
     assert np.allclose(np.median(np.abs(shifted - plain - moved), axis=0), 0.0)  # constant
     for side in ("left", "right"):
