@@ -20,7 +20,10 @@ Real data: a 2-class (walk vs None) classifier trained on CMU 131_01's walking f
 ReActIdle idle clip, tested on CMU 131_02 (walk), four other ReActIdle takes (None) and CMU 131_03
 (hopping: not a registered cycle, so None).
 
-    OPENBLAS_NUM_THREADS=1 python bench/bench_classifier.py [--quick]
+    OPENBLAS_NUM_THREADS=1 python bench/bench_classifier.py [--quick] [--train-seeds N]
+
+``--train-seeds N`` (results in ``classifier-train-seeds-N.json``) also averages over N seeds of
+the training's own randomness, which alone moves a creature's figure by up to 4 points.
 """
 
 from __future__ import annotations
@@ -96,7 +99,7 @@ def _evaluate_all(clf, sessions) -> Evaluation:
     return ev
 
 
-def synthetic(quick: bool) -> tuple[dict, dict]:
+def synthetic(quick: bool, train_seeds: int = 1) -> tuple[dict, dict]:
     """Both protocols, every creature and recipe, averaged over the designer seeds.
 
     - ``t5``: the paper's Table 5 protocol: each user performs every cycle and the None state
@@ -107,6 +110,11 @@ def synthetic(quick: bool) -> tuple[dict, dict]:
     A designer's takes decide a lot (one designer seed against another moves a creature's
     figure by up to 5 points), so every figure is the mean over ``DESIGNER_SEEDS`` designers,
     each tested on the same five users; ``t5_min``/``t5_max`` give the spread.
+
+    The training's own randomness (augmentation, gestures, background: ``train_classifier``'s
+    rng) moves a figure too, by up to 4 points for the shark. ``train_seeds`` > 1 trains every
+    designer with that many rng seeds (2, 3, ...) and averages over all of them: the way to
+    compare two recipes. The default, one seed (2), keeps the published figures comparable.
     """
     figures: dict[str, dict] = {}
     details: dict[str, dict] = {}
@@ -123,11 +131,11 @@ def synthetic(quick: bool) -> tuple[dict, dict]:
             ev_t5: Evaluation | None = None
             ev_ses: Evaluation | None = None
             clf = None
-            for seed in seeds:
+            for seed, train_seed in ((d, 2 + k) for d in seeds for k in range(train_seeds)):
                 _, takes, rest = designer_data(name, seed=seed)
                 t0 = time.perf_counter()
                 clf = train_classifier(takes, rest, 30.0, ClassifierConfig(recipe=recipe),
-                                       np.random.default_rng(2))
+                                       np.random.default_rng(train_seed))
                 train_s = time.perf_counter() - t0
                 e5 = _evaluate_all(clf, t5)
                 es = _evaluate_all(clf, sessions)
@@ -135,10 +143,12 @@ def synthetic(quick: bool) -> tuple[dict, dict]:
                 per_seed.append({"t5": e5.class_accuracy("raw"), "t5_fast": e5.class_accuracy("fast"),
                                  "t5_designer": ed.class_accuracy("raw"),
                                  "ses": es.class_accuracy("raw"), "ses_fast": es.class_accuracy("fast"),
-                                 "train_s": train_s, "n_sv": float(clf.info["n_support"])})
+                                 "train_s": train_s, "n_sv": float(clf.info["n_support"]),
+                                 "designer_seed": float(seed), "train_seed": float(train_seed)})
                 ev_t5 = e5 if ev_t5 is None else ev_t5.merged(e5)
                 ev_ses = es if ev_ses is None else ev_ses.merged(es)
-                print(f"== {name}/{recipe} designer seed {seed}: C={clf.info['C']:g} "
+                print(f"== {name}/{recipe} designer seed {seed}, training seed {train_seed}: "
+                      f"C={clf.info['C']:g} "
                       f"gamma={clf.info['gamma_per_dim']:g}/D, {clf.info['n_samples']} samples, "
                       f"{clf.info['n_support']} SVs, train {train_s:.2f} s; class accuracy (raw) "
                       f"Table-5 protocol {per_seed[-1]['t5']:.1f} %, session {per_seed[-1]['ses']:.1f} %",
@@ -168,9 +178,10 @@ def synthetic(quick: bool) -> tuple[dict, dict]:
                 "n_sv": mean("n_sv"),
                 "frame_us": frame_cost_us(clf),
             }
-            print(f"-- {row}, Table-5 protocol, {len(seeds)} designers merged:")
+            merged = f"{len(seeds)} designers x {train_seeds} training seeds merged"
+            print(f"-- {row}, Table-5 protocol, {merged}:")
             print(ev_t5.format_text())
-            print(f"-- {row}, sessions with transitions, {len(seeds)} designers merged:")
+            print(f"-- {row}, sessions with transitions, {merged}:")
             print(ev_ses.format_text())
             print()
             details[row] = {"table5": ev_t5.to_dict(), "session": ev_ses.to_dict(),
@@ -246,13 +257,20 @@ def main_real() -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="two naive users per creature")
+    ap.add_argument("--train-seeds", type=int, default=1, metavar="N",
+                    help="train every designer with N rng seeds and average (default 1: seed 2); "
+                         "compare recipes with 4 or more")
     args = ap.parse_args()
-    figures, details = synthetic(args.quick)
+    if args.train_seeds < 1:
+        ap.error("--train-seeds must be at least 1")
+    figures, details = synthetic(args.quick, args.train_seeds)
     print_table(figures, "naive users (unseen): accuracy %, latency s, training s, SVM us/frame")
     real, real_det = real_data()
     print_table(real, "real data (walk vs None), raw per-frame decision, % of frames")
-    write_result("classifier", {"figures": {**figures, **real}, "details": {**details, **real_det},
+    name = "classifier" if args.train_seeds == 1 else f"classifier-train-seeds-{args.train_seeds}"
+    write_result(name, {"figures": {**figures, **real}, "details": {**details, **real_det},
                                 "params": {"panel": [list(p) for p in PANEL], "designer_seeds": list(DESIGNER_SEEDS),
+                                           "train_seeds": [2 + k for k in range(args.train_seeds)],
                                            "quick": args.quick}})
 
 
