@@ -23,7 +23,7 @@ ReActIdle idle clip, tested on CMU 131_02 (walk), four other ReActIdle takes (No
     OPENBLAS_NUM_THREADS=1 python bench/bench_classifier.py [--quick] [--train-seeds N]
 
 ``--train-seeds N`` (results in ``classifier-train-seeds-N.json``) also averages over N seeds of
-the training's own randomness, which alone moves a creature's figure by up to 4 points.
+the training's own randomness, which alone moved the shark's figure by 8 points.
 """
 
 from __future__ import annotations
@@ -112,9 +112,10 @@ def synthetic(quick: bool, train_seeds: int = 1) -> tuple[dict, dict]:
     each tested on the same five users; ``t5_min``/``t5_max`` give the spread.
 
     The training's own randomness (augmentation, gestures, background: ``train_classifier``'s
-    rng) moves a figure too, by up to 4 points for the shark. ``train_seeds`` > 1 trains every
-    designer with that many rng seeds (2, 3, ...) and averages over all of them: the way to
-    compare two recipes. The default, one seed (2), keeps the published figures comparable.
+    rng) moves a figure too: the shark's 3-designer mean was 82.5-91.0 % over 4 seeds.
+    ``train_seeds`` > 1 trains every designer with that many rng seeds (2, 3, ...) and averages
+    over all of them: the way to compare two recipes. The default, one seed (2), keeps the
+    published figures comparable.
     """
     figures: dict[str, dict] = {}
     details: dict[str, dict] = {}
