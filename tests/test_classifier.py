@@ -235,6 +235,42 @@ def test_limb_offsets_shift_each_limb_for_the_whole_take_and_leave_the_trunk() -
     assert ClassifierConfig(recipe="paper").augment_offset_m == 0.0
 
 
+def test_still_pose_scale_weighs_down_only_the_still_joints_positions() -> None:
+    """``still_pose_scale``: the joints no cycle moves are found from the cycle takes, and only
+    their position features (``pos``, ``mean``) get the larger standardization scale; their
+    motion features and every moving joint's keep theirs. Off (1) in both recipes."""
+    from puppetry.design.classifier import _still_joints
+    from puppetry.human import JOINTS
+
+    body = np.zeros((90, 15, 3))
+    body[:, INDEX["right_hand"], 0] = 0.2 * np.sin(np.linspace(0.0, 12.0, 90))  # a wave
+    body[:, INDEX["right_elbow"], 0] = 0.1 * np.sin(np.linspace(0.0, 12.0, 90))
+    body += np.random.default_rng(1).normal(0.0, 0.005, body.shape)  # sensor noise
+    still = _still_joints([body])
+    assert [JOINTS[j] for j in np.flatnonzero(~still)] == ["right_elbow", "right_hand"]
+    other = body.copy()  # a second cycle moving the left hand: a joint one cycle moves moves
+    other[:, INDEX["left_hand"]], other[:, INDEX["right_hand"]] = body[:, INDEX["right_hand"]], 0.0
+    moving = sorted(JOINTS[j] for j in np.flatnonzero(~_still_joints([body, other])))
+    assert moving == ["left_hand", "right_elbow", "right_hand"]
+
+    _, takes, rest = _designer("spider")
+    scales = {}
+    for k in (1.0, 2.0):
+        cfg = ClassifierConfig(recipe="robust", still_pose_scale=k, c_grid=(3.0,), gamma_grid=(1.0,))
+        clf = train_classifier(takes, rest, FPS, cfg, np.random.default_rng(2))
+        scales[k] = clf.svm.scale
+    names = clf.settings.names()
+    still_names = clf.info["still_joints"]
+    assert still_names and "torso" in still_names
+    ratio = scales[2.0] / scales[1.0]
+    for i, n in enumerate(names):
+        kind, joint = n.split(":")[:2]
+        want = 2.0 if kind in ("pos", "mean") and joint in still_names else 1.0
+        assert ratio[i] == pytest.approx(want), n
+    assert ClassifierConfig(recipe="robust").still_pose_scale == 1.0
+    assert ClassifierConfig(recipe="paper").still_pose_scale == 1.0
+
+
 def test_none_augment_replays_the_none_takes_as_variants_worth_one_take_more() -> None:
     """``none_augment``: the designer's none takes also come as augmented variants (as the
     cycle takes do), together as many frames again as the take itself."""

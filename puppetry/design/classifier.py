@@ -6,7 +6,8 @@ they mean) and the trained model (:mod:`puppetry.classify.model`). This module h
 recipes (:class:`ClassifierConfig`), the None data, the augmentation and the hyper-parameter
 search, and re-exports the runtime names for older imports.
 
-**Standardization**: see :mod:`puppetry.classify.features` (the scale floors).
+**Standardization**: see :mod:`puppetry.classify.features` (the scale floors); optionally the
+position features of joints that no cycle moves weigh less (``still_pose_scale``, off).
 
 
 **None data** (decisions; the paper gives no numbers). Both recipes: the designer's rest take,
@@ -76,7 +77,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -101,7 +102,7 @@ from puppetry.classify.model import (
     window_amplitude,
 )
 from puppetry.classify.svm import SvmDecision, arrays_from_sklearn
-from puppetry.human import INDEX, NUM_JOINTS
+from puppetry.human import INDEX, JOINTS, NUM_JOINTS
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -139,6 +140,7 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         "augment_copies": 0,
         "augment_common_m": 0.0,
         "augment_offset_m": 0.0,
+        "still_pose_scale": 1.0,
         "none_augment": False,
         "perturbed_none": False,
         "noise_floor_m": 0.0,
@@ -200,6 +202,16 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         # synthetic shark (3 designers x 4 training seeds) 87.5 -> 85.7 %, the dinosaur 89.9 ->
         # 90.9 %. Not enough for a default that costs the shark two points.
         "augment_offset_m": 0.0,
+        # Still joints' positions at half weight: an option, off (session 8, measured at the end
+        # of it, too late to re-run the full benchmark and re-measure the CI subset's bounds).
+        # At 2, on UTD-MHAD s1-s4, mean of six training seeds: arms 77.7 -> 79.0 % mean
+        # per-class (+1.3 paired, 5 of 6 seeds up), false triggers on other actions 15.4 ->
+        # 15.5 %; legs 94.1 -> 93.9 %, 5.6 -> 5.4 %; idle 2.6 -> 2.8 / 0.9 -> 0.9 %. At 4: arms
+        # 79.5 % at 16.2 %. Synthetic Table 5 (3 designers x 4 training seeds) unchanged:
+        # dinosaur 90.0, mammoth 90.9, shark 87.5, spider 94.1 %. On the CI subset (test_real_
+        # people) at 2: 86.8 %, false triggers 22.2 %, enrolment 86.4 -> 87.2 % (under the
+        # enrolment test's +1 point). The first candidate for the default.
+        "still_pose_scale": 1.0,
         # The none takes replayed as augmented variants too (session 7; UTD-MHAD s1-s4, mean
         # of two seeds, none_bias 0.3): arms 76.1 -> 77.5 %, false triggers on other actions
         # 15.8 -> 14.9 %; legs 93.5 -> 94.2 %, 8.6 -> 6.6 %; idle 2.3 -> 2.5 / 0.6 -> 0.9 %.
@@ -308,6 +320,10 @@ class ClassifierConfig:
     #: Common-mode AR(1) jitter of every joint but the torso (uniform sd up to this, metres):
     #: the torso's own sensor jitter, as body coordinates see it (see :func:`_augment`).
     augment_common_m: float | None = None
+    #: Standardization scale of the still joints' position features (``pos``, ``mean``) times
+    #: this: a joint that no cycle moves (:func:`_still_joints`) says where a person stands and
+    #: holds it, which differs between people and tells no cycle from another. 1 = off.
+    still_pose_scale: float | None = None
     #: Posture offset per limb (metres, sd per axis): each hand and foot of a variant shifted
     #: by its own constant normal offset, its elbow or knee by half (see :func:`_augment`).
     augment_offset_m: float | None = None
@@ -427,6 +443,17 @@ def _augment(
         b = min(x.shape[0], a + int(rng.integers(2, 9)))
         x[a:b, j] = x[a - 1, j]
     return x, src
+
+
+def _still_joints(bodies: Iterable[FloatArray], ratio: float = 0.3) -> NDArray[np.bool_]:
+    """Joints (15,) that no cycle take (body coordinates, T x 15 x 3) moves: in every take,
+    the joint's spread over the take (norm of its per-axis std) is under ``ratio`` of the take's
+    most moving joint's."""
+    moving = np.zeros(NUM_JOINTS, dtype=bool)
+    for body in bodies:
+        spread = np.linalg.norm(np.nanstd(body, axis=0), axis=-1)
+        moving |= spread >= ratio * float(np.nanmax(spread))
+    return ~moving
 
 
 #: The limbs of the posture offsets: (middle joint, end joint).
@@ -776,6 +803,14 @@ def train_classifier(
         if least:
             sel = np.isin(kinds, blocks)
             scale[sel] = np.sqrt(scale[sel] ** 2 + float(least) ** 2)
+    still = _still_joints(bodies.values())
+    if cfg.still_pose_scale != 1.0:
+        # Another performer stands and holds their still limbs elsewhere than the designer
+        # (measured on UTD-MHAD: the arm cycles of other people fell into None by their leg
+        # and idle arm positions); their motion features (std, velocity, ...) keep full weight.
+        joint_of = np.array([n.split(":")[1] for n in settings.names()])
+        sel = np.isin(kinds, ("pos", "mean")) & np.isin(joint_of, [JOINTS[j] for j in np.flatnonzero(still)])
+        scale[sel] *= float(cfg.still_pose_scale or 1.0)
 
     z = (x_all - mean) / scale
 
@@ -860,6 +895,7 @@ def train_classifier(
         "n_generated_dropped": n_dropped,
         "n_generated": n_generated,
         "n_support": int(svm.support_vectors.shape[0]),
+        "still_joints": [JOINTS[j] for j in np.flatnonzero(still)],
         "train_s": round(time.perf_counter() - t_start, 3),
         "config": {k: (list(v) if isinstance(v, tuple) else v)
                    for k, v in dataclasses.asdict(cfg).items()},
