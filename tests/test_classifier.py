@@ -269,6 +269,12 @@ def test_still_pose_scale_weighs_down_only_the_still_joints_positions() -> None:
         assert ratio[i] == pytest.approx(want), n
     assert ClassifierConfig(recipe="robust").still_pose_scale == 1.0
     assert ClassifierConfig(recipe="paper").still_pose_scale == 1.0
+    for bad in (0.0, -2.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="still_pose_scale must be finite and greater than 0"):
+            ClassifierConfig(still_pose_scale=bad)
+    for bad in (-0.01, float("nan")):
+        with pytest.raises(ValueError, match="augment_offset_m must be finite and 0 or more"):
+            ClassifierConfig(augment_offset_m=bad)
 
 
 def test_none_augment_replays_the_none_takes_as_variants_worth_one_take_more() -> None:

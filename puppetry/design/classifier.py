@@ -342,6 +342,11 @@ class ClassifierConfig:
                 object.__setattr__(self, name, value)
         if int(self.derivative_window or 0) < 3:  # type: ignore[arg-type]
             raise ValueError("derivative_window must be at least 3")
+        for name, least, strict in (("still_pose_scale", 0.0, True), ("augment_offset_m", 0.0, False)):
+            value = float(getattr(self, name))
+            if not math.isfinite(value) or value < least or (strict and value == least):
+                bound = "greater than 0 (1 = off)" if strict else "0 or more (metres; 0 = off)"
+                raise ValueError(f"{name} must be finite and {bound}, got {value!r}")
         if self.cv_folds < 2 and (len(self.c_grid) > 1 or len(self.gamma_grid) > 1):
             raise ValueError("a grid search needs cv_folds >= 2")
 
@@ -806,8 +811,8 @@ def train_classifier(
     still = _still_joints(bodies.values())
     if cfg.still_pose_scale != 1.0:
         # Another performer stands and holds their still limbs elsewhere than the designer
-        # (measured on UTD-MHAD: the arm cycles of other people fell into None by their leg
-        # and idle arm positions); their motion features (std, velocity, ...) keep full weight.
+        # (measured on UTD-MHAD: posture offsets of the feet in the augmentation kept other
+        # people's arm cycles out of None); motion features (std, velocity, ...) keep full weight.
         joint_of = np.array([n.split(":")[1] for n in settings.names()])
         sel = np.isin(kinds, ("pos", "mean")) & np.isin(joint_of, [JOINTS[j] for j in np.flatnonzero(still)])
         scale[sel] *= float(cfg.still_pose_scale or 1.0)
