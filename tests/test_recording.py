@@ -32,7 +32,7 @@ from protocol.recording import (
 )
 from protocol.recording import writer as recording_writer
 from protocol.version import PROTOCOL_VERSION
-from tests.helpers import top_level_records
+from tests.helpers import MCAP_MAGIC, top_level_records
 
 REPO = Path(__file__).resolve().parents[1]
 MAGIC = b"\x89MCAP0\r\n"
@@ -451,8 +451,10 @@ def test_sigkilled_recorder_leaves_a_readable_prefix(tmp_path: Path) -> None:
         seen_chunks = 0
         while time.monotonic() < deadline:
             assert child.poll() is None, child.stderr.read().decode() if child.stderr else ""
-            if path.exists():
-                seen_chunks = len(chunk_message_counts(path.read_bytes()))
+            # The file exists a moment before its magic is written (seen on a loaded machine).
+            data = path.read_bytes() if path.exists() else b""
+            if data.startswith(MCAP_MAGIC):
+                seen_chunks = len(chunk_message_counts(data))
                 if seen_chunks >= 5:
                     break
             time.sleep(0.01)
