@@ -36,6 +36,7 @@ import argparse
 import math
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -99,7 +100,7 @@ def _evaluate_all(clf, sessions) -> Evaluation:
     return ev
 
 
-def synthetic(quick: bool, train_seeds: int = 1) -> tuple[dict, dict]:
+def synthetic(quick: bool, train_seeds: Sequence[int] = (2,)) -> tuple[dict, dict]:
     """Both protocols, every creature and recipe, averaged over the designer seeds.
 
     - ``t5``: the paper's Table 5 protocol: each user performs every cycle and the None state
@@ -113,9 +114,9 @@ def synthetic(quick: bool, train_seeds: int = 1) -> tuple[dict, dict]:
 
     The training's own randomness (augmentation, gestures, background: ``train_classifier``'s
     rng) moves a figure too: the shark's 3-designer mean was 82.5-91.0 % over 4 seeds.
-    ``train_seeds`` > 1 trains every designer with that many rng seeds (2, 3, ...) and averages
-    over all of them: the way to compare two recipes. The default, one seed (2), keeps the
-    published figures comparable.
+    Every designer is trained with each of ``train_seeds`` (rng seeds) and the figures average
+    over all the fits: several seeds are the way to compare two recipes. The default, one seed
+    (2), keeps the published figures comparable.
     """
     figures: dict[str, dict] = {}
     details: dict[str, dict] = {}
@@ -132,8 +133,10 @@ def synthetic(quick: bool, train_seeds: int = 1) -> tuple[dict, dict]:
             ev_t5: Evaluation | None = None
             ev_ses: Evaluation | None = None
             clf = None
-            for seed, train_seed in ((d, 2 + k) for d in seeds for k in range(train_seeds)):
-                _, takes, rest = designer_data(name, seed=seed)
+            # Each designer's takes once, then one fit per training seed.
+            designers = [(seed, designer_data(name, seed=seed)) for seed in seeds]
+            fits = [(seed, data, t) for seed, data in designers for t in train_seeds]
+            for seed, (_, takes, rest), train_seed in fits:
                 t0 = time.perf_counter()
                 clf = train_classifier(takes, rest, 30.0, ClassifierConfig(recipe=recipe),
                                        np.random.default_rng(train_seed))
@@ -179,7 +182,7 @@ def synthetic(quick: bool, train_seeds: int = 1) -> tuple[dict, dict]:
                 "n_sv": mean("n_sv"),
                 "frame_us": frame_cost_us(clf),
             }
-            merged = f"{len(seeds)} designers x {train_seeds} training seeds merged"
+            merged = f"{len(seeds)} designers x {len(train_seeds)} training seeds merged"
             print(f"-- {row}, Table-5 protocol, {merged}:")
             print(ev_t5.format_text())
             print(f"-- {row}, sessions with transitions, {merged}:")
@@ -264,14 +267,15 @@ def main() -> None:
     args = ap.parse_args()
     if args.train_seeds < 1:
         ap.error("--train-seeds must be at least 1")
-    figures, details = synthetic(args.quick, args.train_seeds)
+    train_seeds = [2 + k for k in range(args.train_seeds)]
+    figures, details = synthetic(args.quick, train_seeds)
     print_table(figures, "naive users (unseen): accuracy %, latency s, training s, SVM us/frame")
     real, real_det = real_data()
     print_table(real, "real data (walk vs None), raw per-frame decision, % of frames")
     name = "classifier" if args.train_seeds == 1 else f"classifier-train-seeds-{args.train_seeds}"
     write_result(name, {"figures": {**figures, **real}, "details": {**details, **real_det},
                                 "params": {"panel": [list(p) for p in PANEL], "designer_seeds": list(DESIGNER_SEEDS),
-                                           "train_seeds": [2 + k for k in range(args.train_seeds)],
+                                           "train_seeds": train_seeds,
                                            "quick": args.quick}})
 
 
