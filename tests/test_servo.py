@@ -504,14 +504,22 @@ def test_estop_torque_off_and_release(tmp_path: Path) -> None:
         node.close(time.monotonic_ns())
 
 
-def _spawn_service(run_dir: Path, puppet: Path, port: str) -> subprocess.Popen[bytes]:
+def _spawn_service(run_dir: Path, puppet: Path, port: str, log: Path) -> subprocess.Popen[bytes]:
+    """The servo service as its own process, its output written to ``log``."""
     spec = {"name": "servo", "type": "servo", "run_dir": str(run_dir),
             "config": {"puppet": str(puppet), "port": port, "latency_timer_ms": 8}}
     sp = run_dir / "servo.json"
     sp.write_text(json.dumps(spec))
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    return subprocess.Popen([sys.executable, "-m", "services.node", str(sp)], cwd=REPO, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    with log.open("wb") as out:
+        return subprocess.Popen([sys.executable, "-m", "services.node", str(sp)], cwd=REPO, env=env,
+                                stdout=out, stderr=subprocess.STDOUT)
+
+
+def _driving_all(log: Path, n: int) -> bool:
+    """Whether the service has brought up all ``n`` servos and armed their watchdogs: it logs
+    "driving n of n servos" only after that (holding the port comes long before)."""
+    return f"driving {n} of {n} servos" in log.read_text(errors="replace")
 
 
 def _holding_port(port: str, pid: int) -> bool:
@@ -535,11 +543,15 @@ def test_sigkill_servos_stop_by_bus_watchdog_and_sigterm_leaves_torque_off(tmp_p
     from hw.fakebus.launcher import running_fakebus
 
     with running_fakebus(servos=len(puppet.ids), config=str(cfg)) as fb, short_run_dir() as run:
-        proc = _spawn_service(run, path, fb.port)
+        log = tmp_path / "servo-1.log"
+        proc = _spawn_service(run, path, fb.port, log)
         try:
             # a second process cannot open the port; the error names the holder
             wait_for(lambda: _holding_port(fb.port, proc.pid), 10.0, "the service to hold the port")
             _assert_open_refused_naming(fb.port, proc.pid)
+            # Killed before every watchdog is armed, the unarmed servos would read 0, not expired.
+            n = len(puppet.ids)
+            wait_for(lambda: _driving_all(log, n), 10.0, "the service to drive every servo")
             time.sleep(0.5)  # T2 (0.3 s) passed: easing to rest at 200 ticks/s
             proc.kill()
             proc.wait(5)
@@ -563,9 +575,10 @@ def test_sigkill_servos_stop_by_bus_watchdog_and_sigterm_leaves_torque_off(tmp_p
         assert torque == [1] * len(puppet.ids)  # they hold (torque stays on)
 
         # normal shutdown: SIGTERM -> ease to rest, torque off
-        proc = _spawn_service(run, path, fb.port)
+        log = tmp_path / "servo-2.log"
+        proc = _spawn_service(run, path, fb.port, log)
         try:
-            wait_for(lambda: _holding_port(fb.port, proc.pid), 10.0, "the restarted service")
+            wait_for(lambda: _driving_all(log, n), 10.0, "the restarted service to drive every servo")
             proc.send_signal(signal.SIGTERM)
             assert proc.wait(10) == 0
         finally:
