@@ -202,15 +202,16 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         # synthetic shark (3 designers x 4 training seeds) 87.5 -> 85.7 %, the dinosaur 89.9 ->
         # 90.9 %. Not enough for a default that costs the shark two points.
         "augment_offset_m": 0.0,
-        # Still joints' positions at half weight: an option, off (session 8, measured at the end
-        # of it, too late to re-run the full benchmark and re-measure the CI subset's bounds).
-        # At 2, on UTD-MHAD s1-s4, mean of six training seeds: arms 77.7 -> 79.0 % mean
-        # per-class (+1.3 paired, 5 of 6 seeds up), false triggers on other actions 15.4 ->
-        # 15.5 %; legs 94.1 -> 93.9 %, 5.6 -> 5.4 %; idle 2.6 -> 2.8 / 0.9 -> 0.9 %. At 4: arms
-        # 79.5 % at 16.2 %. Synthetic Table 5 (3 designers x 4 training seeds) unchanged:
-        # dinosaur 90.0, mammoth 90.9, shark 87.5, spider 94.1 %. On the CI subset (test_real_
-        # people) at 2: 86.8 %, false triggers 22.2 %, enrolment 86.4 -> 87.2 % (under the
-        # enrolment test's +1 point). The first candidate for the default.
+        # Still joints' positions at half weight: an option, off (sessions 8-9). At 2, on
+        # UTD-MHAD s1-s4, mean of six training seeds: arms 77.7 -> 79.0 % mean per-class (+1.3
+        # paired, 5 of 6 seeds up), false triggers on other actions 15.4 -> 15.5 %; legs 94.1 ->
+        # 93.9 %, 5.6 -> 5.4 %; idle 2.6 -> 2.8 / 0.9 -> 0.9 %. At 4: arms 79.5 % at 16.2 %.
+        # Synthetic Table 5 (3 designers x 4 training seeds) unchanged: dinosaur 90.0, mammoth
+        # 90.9, shark 87.5, spider 94.1 %. The full benchmark at 2 (session 9, all people, the
+        # bench's one training seed) did not carry the gain: utd-arms 71.5 -> 71.6 % (s5-s8
+        # 63.9 -> 62.9), false triggers 18.3 -> 18.7 %; utd-legs 90.6 -> 90.3 %; hdm05 92.1 ->
+        # 92.1 %, false triggers 26.4 -> 25.5 %; enrolment unchanged (84.7 -> 84.3 % arms). On the
+        # CI subset the enrolment gain fell from +1.9 to +0.8 points. Within the noise: off.
         "still_pose_scale": 1.0,
         # The none takes replayed as augmented variants too (session 7; UTD-MHAD s1-s4, mean
         # of two seeds, none_bias 0.3): arms 76.1 -> 77.5 %, false triggers on other actions
