@@ -10,7 +10,9 @@ when every joint is missing the performer is lost. Nothing here ever returns NaN
 Pure: the caller passes frame times; no clock. Frame times that go back, or jump ahead by more
 than ``MAX_TIME_GAP_S`` (one frame with an absurd capture time, issue 17 item 1), forget the
 history (:meth:`JointConditioner.reset`) instead of extrapolating over a negative or enormous
-age: the next frames are conditioned as for a new performer.
+age: the next frames are conditioned as for a new performer. A coordinate beyond
+``MAX_COORD_M`` is no body either (a valid frame with a pose at the limits of float64 overflowed
+the features downstream, issue 17): such a joint counts as missing, as a NaN one does.
 """
 
 from __future__ import annotations
@@ -39,10 +41,27 @@ class ConditionerConfig:
 
 #: A jump ahead in frame time longer than this forgets the history (as does any step back).
 MAX_TIME_GAP_S = 10.0
+#: A joint coordinate farther than this (metres, on any axis) is not a body: no depth sensor or
+#: mocap volume reaches it (a Kinect about 8 m, a large optical stage about 20 m), and squared in
+#: a feature it would overflow. Such a joint is treated as missing, like a non-finite one.
+MAX_COORD_M = 100.0
 
 # The reductions without ndarray.min/sum's Python wrappers (a few hundred ns a call at 15 joints).
 _MIN = np.minimum.reduce
+_MAX = np.maximum.reduce
 _SUM = np.add.reduce
+
+
+def in_range(p: FloatArray) -> bool:
+    """Whether every coordinate of ``p`` is finite and within +-``MAX_COORD_M`` (NaN fails
+    both comparisons, since maximum/minimum propagate it; so does an infinity)."""
+    return float(_MAX(p, axis=None)) <= MAX_COORD_M and float(_MIN(p, axis=None)) >= -MAX_COORD_M
+
+
+def joints_in_range(p: FloatArray) -> NDArray[np.bool_]:
+    """Per joint of (15, 3) ``p``: all three coordinates finite and within +-``MAX_COORD_M``."""
+    with np.errstate(invalid="ignore"):
+        return np.all(np.abs(p) <= MAX_COORD_M, axis=1)
 #: All-tracked frames whose velocity update is deferred and then applied at once (JointConditioner._settle).
 _PENDING = 32
 _POW2 = 2.0 ** np.arange(_PENDING)  # exact powers of two
@@ -171,7 +190,7 @@ class JointConditioner:
             total = sum(conf)
             if math.isfinite(total) and min(conf) >= self.config.min_conf:
                 p = np.array(positions, dtype=np.float64).reshape(NUM_JOINTS, 3)  # returned
-                if math.isfinite(float(_SUM(p, axis=None))):
+                if in_range(p):
                     self._step_all_valid(t_s, p)
                     return p, SKEL_TRACKED
         p, _, flags = self.step(t_s, positions, conf)
@@ -184,11 +203,12 @@ class JointConditioner:
         p = np.array(positions, dtype=np.float64).reshape(NUM_JOINTS, 3)  # a copy: returned
         c = np.array(conf, dtype=np.float64).reshape(NUM_JOINTS)
         # All tracked: the minimum is NaN (and the test False) if any confidence is NaN, and a
-        # finite sum means every value is finite (Inf or NaN anywhere makes it Inf or NaN).
+        # finite sum means every confidence is finite (Inf or NaN anywhere makes it Inf or NaN).
         if (
             self._t_all is not None
             and _MIN(c) >= cfg.min_conf
-            and math.isfinite(float(_SUM(p, axis=None)) + float(_SUM(c)))
+            and math.isfinite(float(_SUM(c)))
+            and in_range(p)
         ):
             self._step_all_valid(t_s, p)
             return p, c, SKEL_TRACKED
@@ -196,7 +216,7 @@ class JointConditioner:
         self._times()
         if not np.isfinite(c).all():
             c = np.nan_to_num(c, nan=0.0)
-        valid = (c >= cfg.min_conf) & np.isfinite(p).all(axis=1)
+        valid = (c >= cfg.min_conf) & joints_in_range(p)
         if self._seen_all:
             return self._step_seen(t_s, p, c, valid)
         out = np.where(valid[:, None], p, 0.0)
@@ -301,7 +321,10 @@ class PositionGuard:
       the frame's own (finite) value;
     - a non-finite coordinate (a frame changed after validation, a hostile in-process caller):
       the joint holds its last usable position (reason ``"nan-joint-held"``); with none yet, the
-      frame is refused (``"nan-joint"``).
+      frame is refused (``"nan-joint"``);
+    - a finite coordinate beyond ``MAX_COORD_M`` (a valid frame from a hostile publisher, or a
+      source sending millimetres): the same, with reasons ``"far-joint-held"`` and
+      ``"far-joint"``.
 
     :meth:`step` returns the (15, 3) positions, or None for a refused frame, and the reason (or
     ``""``), which the service counts with ``Node.refuse``. Pure; no clock.
@@ -311,7 +334,8 @@ class PositionGuard:
         self.min_conf = min_conf
         self.legacy_held = 0  # joints held because a frame without age_s marked them missing
         self.nan_held = 0  # non-finite joints held at their last usable position
-        self.refused = 0  # frames refused: a non-finite joint with nothing to hold
+        self.far_held = 0  # joints beyond MAX_COORD_M held at their last usable position
+        self.refused = 0  # frames refused: a non-finite or far joint with nothing to hold
         self.reset()
 
     def reset(self) -> None:
@@ -321,12 +345,14 @@ class PositionGuard:
     def step(self, pos: list[float], conf: list[float], age_s: list[float]) -> tuple[FloatArray | None, str]:
         """The positions to use for one frame's ``pos``/``conf``/``age_s`` (class docstring)."""
         p = np.array(pos, dtype=np.float64).reshape(NUM_JOINTS, 3)  # a copy: returned
-        finite = math.isfinite(float(_SUM(p, axis=None)))
-        if finite and (age_s or min(conf) >= self.min_conf):  # the common case: use as given
+        if in_range(p) and (age_s or min(conf) >= self.min_conf):  # the common case: use as given
             self._last = p
             return p, ""
-        ok = np.isfinite(p).all(axis=1)
-        reason = "" if ok.all() else "nan-joint-held"
+        ok = joints_in_range(p)
+        # Which kind of bad a joint is, for the reason: NaN/Inf before far (the worse news).
+        nan = ~np.isfinite(p).all(axis=1)
+        kind = "nan-joint" if nan.any() else "far-joint"
+        reason = "" if ok.all() else f"{kind}-held"
         use = ok.copy()
         if not age_s:
             use &= np.asarray(conf, dtype=np.float64) >= self.min_conf
@@ -334,11 +360,12 @@ class PositionGuard:
         hold = ~use & have
         if np.any(~ok & ~have):
             self.refused += 1
-            return None, "nan-joint"
+            return None, kind
         if np.any(hold):
             p[hold] = self._last[hold]
-            n_nan = int(np.count_nonzero(~ok))
+            n_nan = int(np.count_nonzero(nan))
             self.nan_held += n_nan
-            self.legacy_held += int(np.count_nonzero(hold)) - n_nan
+            self.far_held += int(np.count_nonzero(~ok)) - n_nan
+            self.legacy_held += int(np.count_nonzero(hold & ok))
         self._last = p.copy()
         return p, reason

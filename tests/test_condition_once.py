@@ -9,6 +9,7 @@ non-finite joint never reaches the math (held, or the frame refused, with a coun
 from __future__ import annotations
 
 import math
+import warnings
 
 import msgspec
 import numpy as np
@@ -17,7 +18,7 @@ import pytest
 from hw.sources.replay import raw_from_frame
 from protocol import codec
 from protocol import frames as f
-from puppetry.conditioning import ConditionerConfig, JointConditioner, PositionGuard
+from puppetry.conditioning import MAX_COORD_M, ConditionerConfig, JointConditioner, PositionGuard
 from puppetry.human import NUM_JOINTS
 from services.capture.node import CaptureConfig, CaptureCore
 from services.classify.node import ClassifyNode
@@ -141,6 +142,14 @@ def _nan_frame(sk: f.Skeleton, joint: int) -> f.Skeleton:
     return bad
 
 
+def _far_frame(sk: f.Skeleton, joint: int, value: float) -> f.Skeleton:
+    """``sk`` with one joint's y at ``value``: finite, so valid on the wire, but no body."""
+    bad = msgspec.structs.replace(sk)
+    bad.pos = list(sk.pos)
+    bad.pos[3 * joint + 1] = value
+    return codec.FrameDecoder().decode("capture.skeleton", codec.encode(bad))
+
+
 @pytest.mark.parametrize("node_cls", [MappingNode, ClassifyNode])
 def test_a_nan_joint_never_reaches_the_math(node_cls: type) -> None:
     frames = pr.condition(pr.load_input())[:40]
@@ -156,3 +165,27 @@ def test_a_nan_joint_never_reaches_the_math(node_cls: type) -> None:
     for _topic, fr in out:
         for name in ("values", "mask", "fill"):
             assert all(math.isfinite(v) for v in getattr(fr, name, []))
+
+
+@pytest.mark.parametrize("node_cls", [MappingNode, ClassifyNode])
+def test_a_joint_beyond_any_sensor_range_never_reaches_the_math(node_cls: type) -> None:
+    """A valid frame (it decodes) with a joint at 1e300 m: overflowed the features before
+    (squared in a window deviation). Now as a NaN joint: refused with nothing to hold, held
+    later, counted by reason, and no floating-point warning anywhere on the way."""
+    frames = pr.condition(pr.load_input())[:40]
+    node = node_cls("n", node_cls.Config(profile=str(pr.PROFILE)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # an overflow or invalid-value RuntimeWarning fails
+        assert node.on_frame("capture.skeleton", _far_frame(frames[0], 2, 1e300), 0) == []
+        assert node.refusals["far-joint"] == 1
+        for sk in frames[1:20]:
+            assert node.on_frame("capture.skeleton", sk, 0)
+        for k, value in enumerate((1e300, -1.7e308, 2 * MAX_COORD_M)):
+            out = node.on_frame("capture.skeleton", _far_frame(frames[20 + k], 7, value), 0)
+            assert out and node.refusals["far-joint-held"] == k + 1
+            for _topic, fr in out:
+                for name in ("values", "mask", "fill"):
+                    assert all(abs(v) < 1e6 for v in getattr(fr, name, []))
+        for sk in frames[23:40]:
+            assert node.on_frame("capture.skeleton", sk, 0)
+    assert node.core.guard.far_held == 3 and node.core.guard.nan_held == 0

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from protocol.frames import SKEL_EXTRAPOLATED, SKEL_LOST, SKEL_STALE, SKEL_TRACKED
-from puppetry.conditioning import ConditionerConfig, JointConditioner
+from puppetry.conditioning import MAX_COORD_M, ConditionerConfig, JointConditioner
 from puppetry.human import INDEX
 
 HAND = INDEX["left_hand"]
@@ -57,3 +57,30 @@ def test_lost_performer_and_never_seen_joints_give_no_nan() -> None:
     assert np.allclose(out[HAND], out[INDEX["left_elbow"]])  # borrowed from its parent
     out, conf, flags = cond.step(0.033, np.full((15, 3), np.nan), np.zeros(15))
     assert flags & SKEL_LOST and np.all(np.isfinite(out)) and not np.any(conf)
+
+
+def test_a_joint_beyond_any_sensor_range_counts_as_missing() -> None:
+    """A finite but absurd coordinate (a valid frame from a hostile publisher, or a source in
+    millimetres) is no body: the joint is extrapolated as a missing one, on both the
+    all-tracked path and the general one, with full confidence reported nowhere."""
+    for far in (MAX_COORD_M * 1.01, -1e300, 1.7e308):
+        cond = JointConditioner()
+        fps = 30.0
+        for k in range(10):
+            cond.step_positions(k / fps, moving_body(k / fps).reshape(-1).tolist(), [1.0] * 15)
+        p = moving_body(10 / fps)
+        p[HAND, 1] = far
+        out, flags = cond.step_positions(10 / fps, p.reshape(-1).tolist(), [1.0] * 15)
+        assert flags & SKEL_EXTRAPOLATED and abs(out[HAND, 1] - p[INDEX["left_elbow"], 1]) < 1.0
+        out, conf, flags = cond.step(11 / fps, p, np.ones(15))  # the general path, twice far
+        assert flags & SKEL_EXTRAPOLATED and conf[HAND] == 0.0 and np.all(np.abs(out) < MAX_COORD_M)
+        # in range again: used as given
+        out, flags = cond.step_positions(12 / fps, moving_body(12 / fps).reshape(-1).tolist(), [1.0] * 15)
+        assert flags == SKEL_TRACKED and np.allclose(out, moving_body(12 / fps))
+    # A first frame with a far joint: borrowed from its parent, as a never-seen joint is.
+    cond = JointConditioner()
+    p = moving_body(0.0)
+    p[HAND] = 1e6
+    out, conf, flags = cond.step(0.0, p, np.ones(15))
+    assert flags & SKEL_STALE and conf[HAND] == 0.0
+    assert np.allclose(out[HAND], out[INDEX["left_elbow"]])
