@@ -10,6 +10,7 @@ import json
 import os
 import urllib.error
 import urllib.request
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -79,6 +80,20 @@ def test_dns_rebinding_host_is_refused(stage: StageServer) -> None:
     port = stage.url.rsplit(":", 1)[1].strip("/")
     assert http(_base(stage) + "api/stats", headers={"Host": f"evil.example:{port}"})[0] == 403
     assert http(_base(stage) + "api/stats", headers={"Host": f"localhost:{port}"})[0] == 200
+
+
+def test_the_app_registers_only_coroutine_handlers() -> None:
+    """aiohttp deprecates bare-function handlers and warned on every stage start (the favicon's
+    lambda); the favicon is a 204 with no body."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")  # the server thread's warnings land here too (global)
+        s = StageServer(_assets(), host="127.0.0.1", port=0)
+        s.start()
+        try:
+            assert http(_base(s) + "favicon.ico") == (204, b"")
+        finally:
+            s.stop()
+    assert not [w for w in caught if issubclass(w.category, DeprecationWarning)], [str(w.message) for w in caught]
 
 
 def test_bad_since_is_400_with_a_message(stage: StageServer) -> None:

@@ -154,7 +154,9 @@ _MISSING_THREE = """<!doctype html><meta charset="utf-8"><title>stage: three.js 
 reload.</p></body>"""
 
 
-async def _no_content() -> web.Response:
+async def _no_content(_request: web.Request) -> web.Response:
+    """204 with no body (the favicon: a coroutine handler, as aiohttp wants; a bare function
+    returning one is deprecated and warned about on every request)."""
     return web.Response(status=204)
 
 
@@ -290,7 +292,7 @@ class StageServer:
         app = web.Application(client_max_size=MAX_REQUEST_BYTES, middlewares=[self._guard])
         app.router.add_get("/", self._index)
         app.router.add_get("/index.html", self._index)
-        app.router.add_get("/favicon.ico", lambda r: _no_content())
+        app.router.add_get("/favicon.ico", _no_content)
         app.router.add_get("/ws", self._ws)
         app.router.add_get("/clock", self._clock)
         app.router.add_get("/creature.glb", self._glb)
