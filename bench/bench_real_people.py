@@ -14,7 +14,11 @@ onset/offset latencies, and the designer's own held-out repetitions; writes
 ``bench/results/real_people.json``.
 
     OPENBLAS_NUM_THREADS=1 python bench/bench_real_people.py [--quick] [--sets utd-arms,hdm05]
-        [--recipe robust|paper] [--no-self]
+        [--recipe robust|paper] [--no-self] [--set KEY=VALUE ...]
+
+``--set KEY=VALUE`` overrides one ``[classifier]`` field as DESIGN.toml would (VALUE is JSON:
+``--set 'ignore_joints=["legs", "head"]'``); the figures then go to
+``bench/results/real_people-<KEY>.json`` and the default run's file stays as it is.
 
 ``--quick``: designers 1-2 only, no held-out repetitions, no enrolment (a smoke run).
 
@@ -31,6 +35,7 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -46,6 +51,21 @@ from puppetry.design.classifier import ClassifierConfig
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
+def _overrides(pairs: list[str]) -> dict[str, object]:
+    """``KEY=VALUE`` pairs as ClassifierConfig keywords (VALUE parsed as JSON, else a string)."""
+    out: dict[str, object] = {}
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"{pair!r} is not KEY=VALUE")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        out[key.strip()] = tuple(value) if isinstance(value, list) else value
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="two designers, no held-out repetitions")
@@ -55,10 +75,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-enrol", action="store_true",
                     help="skip performer enrolment (each user's first repetition of each cycle)")
     ap.add_argument("--data", type=Path, default=DATA, help="folder holding utd-mhad/, hdm05/, reactidle/")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                    help="a [classifier] field for every designer (VALUE as JSON); repeatable")
     args = ap.parse_args(argv)
+    try:
+        overrides = _overrides(args.overrides)
+        config = ClassifierConfig(recipe=args.recipe, **overrides)
+    except (TypeError, ValueError) as exc:
+        ap.error(f"--set: {exc}")
 
     t_all = time.perf_counter()
-    trainer = rp.default_trainer(ClassifierConfig(recipe=args.recipe))
+    trainer = rp.default_trainer(config)
     idle = rp.load_idle(args.data / "reactidle", max_s=60.0)
     figures: dict[str, dict[str, float]] = {}
     details: dict[str, object] = {}
@@ -133,9 +160,9 @@ def main(argv: list[str] | None = None) -> int:
 
     print_table(figures, f"Real people, leave-one-person-out ({args.recipe} recipe; "
                          "mean per-class accuracy %, false triggers % of none frames)")
-    path = write_result("real_people", {
+    path = write_result("-".join(["real_people", *sorted(overrides)]), {
         "figures": figures,
-        "params": {"recipe": args.recipe, "quick": args.quick, "fps": rp.FPS,
+        "params": {"recipe": args.recipe, "quick": args.quick, "fps": rp.FPS, "overrides": overrides,
                    "margin_s": rp.MARGIN_S, "settle_s": rp.SETTLE_S, "rest_s": rp.REST_S,
                    "motion_speed_m_s": rp.MOTION_SPEED,
                    "targets": {"class_acc_raw_pct": 90, "false_other_pct": 3, "false_idle_pct": 1,

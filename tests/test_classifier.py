@@ -277,6 +277,46 @@ def test_still_pose_scale_weighs_down_only_the_still_joints_positions() -> None:
             ClassifierConfig(augment_offset_m=bad)
 
 
+def test_ignore_joints_takes_the_named_body_parts_out_of_the_decision() -> None:
+    """``ignore_joints``: every feature of the named joints (groups or joint names) gets the
+    standardization scale times IGNORE_SCALE, nothing else changes, and a performer's knees
+    and feet then neither veto nor trigger a cycle: decisions on a take whose legs move
+    arbitrarily are those on the same take with the legs as the designer's. Names are checked."""
+    from puppetry.design.classifier import IGNORE_SCALE, JOINT_GROUPS
+
+    _, takes, rest = _designer("mammoth")
+    fitted = {}
+    for ignore in ((), ("legs", "head")):
+        cfg = ClassifierConfig(recipe="robust", ignore_joints=ignore, c_grid=(3.0,), gamma_grid=(1.0,))
+        fitted[ignore] = train_classifier(takes, rest, FPS, cfg, np.random.default_rng(2))
+    plain, blind = fitted[()], fitted[("legs", "head")]
+    ignored = set(JOINT_GROUPS["legs"]) | {"head", "neck"}
+    assert set(blind.info["ignored_joints"]) == ignored and plain.info["ignored_joints"] == []
+    ratio = blind.svm.scale / plain.svm.scale
+    for i, n in enumerate(blind.settings.names()):
+        assert ratio[i] == pytest.approx(IGNORE_SCALE if n.split(":")[1] in ignored else 1.0), n
+
+    take = np.concatenate(list(takes.values()))
+    kicked = take.copy()
+    t = np.arange(len(take)) / FPS
+    for j, phase in ((INDEX["left_knee"], 0.0), (INDEX["right_foot"], 1.0), (INDEX["left_foot"], 2.0)):
+        kicked[:, j, 0] += 0.25 * np.sin(2.0 * np.pi * 1.3 * t + phase)  # legs kicking about
+        kicked[:, j, 2] += 0.15
+    changed = {}
+    for name, clf in (("plain", plain), ("blind", blind)):
+        clf.calibrate(rest)
+        changed[name] = float(np.mean(clf.predict(take) != clf.predict(kicked)))
+    assert changed["blind"] <= 0.01 and changed["plain"] >= 0.05, changed
+
+    assert ClassifierConfig(recipe="robust").ignore_joints == ()
+    assert ClassifierConfig(recipe="paper").ignore_joints == ()
+    assert ClassifierConfig(ignore_joints="legs").ignore_joints == ("legs",)  # TOML: a string too
+    with pytest.raises(ValueError, match="unknown joint or group 'legz'"):
+        ClassifierConfig(ignore_joints=("legz",))
+    with pytest.raises(ValueError, match="no joint but the torso"):
+        ClassifierConfig(ignore_joints=("legs", "arms", "head"))
+
+
 def test_none_augment_replays_the_none_takes_as_variants_worth_one_take_more() -> None:
     """``none_augment``: the designer's none takes also come as augmented variants (as the
     cycle takes do), together as many frames again as the take itself."""

@@ -141,6 +141,7 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         "augment_common_m": 0.0,
         "augment_offset_m": 0.0,
         "still_pose_scale": 1.0,
+        "ignore_joints": (),
         "none_augment": False,
         "perturbed_none": False,
         "noise_floor_m": 0.0,
@@ -213,6 +214,7 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         # 92.1 %, false triggers 26.4 -> 25.5 %; enrolment unchanged (84.7 -> 84.3 % arms). On the
         # CI subset the enrolment gain fell from +1.9 to +0.8 points. Within the noise: off.
         "still_pose_scale": 1.0,
+        "ignore_joints": (),
         # The none takes replayed as augmented variants too (session 7; UTD-MHAD s1-s4, mean
         # of two seeds, none_bias 0.3): arms 76.1 -> 77.5 %, false triggers on other actions
         # 15.8 -> 14.9 %; legs 93.5 -> 94.2 %, 8.6 -> 6.6 %; idle 2.3 -> 2.5 / 0.6 -> 0.9 %.
@@ -325,6 +327,12 @@ class ClassifierConfig:
     #: this: a joint that no cycle moves (:func:`_still_joints`) says where a person stands and
     #: holds it, which differs between people and tells no cycle from another. 1 = off.
     still_pose_scale: float | None = None
+    #: Body parts the classifier does not look at: joint names or the groups of
+    #: :data:`JOINT_GROUPS` (``"legs"``: hips, knees and feet). A designer's choice for cycles
+    #: that live in the rest of the body (arm gestures, a seated performer): every feature of
+    #: those joints is standardized away (:data:`IGNORE_SCALE`), so how a performer stands or
+    #: shifts their weight neither vetoes nor triggers a cycle. Empty = every joint counts.
+    ignore_joints: tuple[str, ...] | None = None
     #: Posture offset per limb (metres, sd per axis): each hand and foot of a variant shifted
     #: by its own constant normal offset, its elbow or knee by half (see :func:`_augment`).
     augment_offset_m: float | None = None
@@ -348,6 +356,9 @@ class ClassifierConfig:
             if not math.isfinite(value) or value < least or (strict and value == least):
                 bound = "greater than 0 (1 = off)" if strict else "0 or more (metres; 0 = off)"
                 raise ValueError(f"{name} must be finite and {bound}, got {value!r}")
+        names = self.ignore_joints or ()
+        object.__setattr__(self, "ignore_joints", (names,) if isinstance(names, str) else tuple(names))
+        ignored_joint_mask(self.ignore_joints or ())  # names checked here, by name
         if self.cv_folds < 2 and (len(self.c_grid) > 1 or len(self.gamma_grid) > 1):
             raise ValueError("a grid search needs cv_folds >= 2")
 
@@ -449,6 +460,36 @@ def _augment(
         b = min(x.shape[0], a + int(rng.integers(2, 9)))
         x[a:b, j] = x[a - 1, j]
     return x, src
+
+
+#: Named groups of joints for ``ignore_joints`` (any of the 15 joint names is accepted too).
+JOINT_GROUPS: dict[str, tuple[str, ...]] = {
+    "legs": tuple(f"{s}_{j}" for s in ("left", "right") for j in ("hip", "knee", "foot")),
+    "arms": tuple(f"{s}_{j}" for s in ("left", "right") for j in ("shoulder", "elbow", "hand")),
+    **{f"{s}_leg": tuple(f"{s}_{j}" for j in ("hip", "knee", "foot")) for s in ("left", "right")},
+    **{f"{s}_arm": tuple(f"{s}_{j}" for j in ("shoulder", "elbow", "hand")) for s in ("left", "right")},
+    "head": ("head", "neck"),
+}
+#: The standardization scale of an ignored joint's features is multiplied by this: a
+#: performer's 10-sd difference there moves the SVM's input by 0.01 (the profile format and the
+#: live path stay as they are).
+IGNORE_SCALE = 1e3
+
+
+def ignored_joint_mask(names: Iterable[str]) -> NDArray[np.bool_]:
+    """Joints (15,) named by ``names`` (joint names or :data:`JOINT_GROUPS`); a ValueError
+    names what is unknown, or says so when nothing but the torso would be left."""
+    out = np.zeros(NUM_JOINTS, dtype=bool)
+    for name in names:
+        members = JOINT_GROUPS.get(name, (name,) if name in INDEX else None)
+        if members is None:
+            raise ValueError(f"ignore_joints: unknown joint or group {name!r}; use one of "
+                             f"{sorted(JOINT_GROUPS)} or a joint name ({', '.join(JOINTS)})")
+        for j in members:
+            out[INDEX[j]] = True
+    if out.sum() >= NUM_JOINTS - 1:
+        raise ValueError("ignore_joints leaves no joint but the torso to recognise a cycle by")
+    return out
 
 
 def _still_joints(bodies: Iterable[FloatArray], ratio: float = 0.3) -> NDArray[np.bool_]:
@@ -817,6 +858,10 @@ def train_classifier(
         joint_of = np.array([n.split(":")[1] for n in settings.names()])
         sel = np.isin(kinds, ("pos", "mean")) & np.isin(joint_of, [JOINTS[j] for j in np.flatnonzero(still)])
         scale[sel] *= float(cfg.still_pose_scale or 1.0)
+    ignored = ignored_joint_mask(cfg.ignore_joints or ())
+    if ignored.any():
+        joint_of = np.array([n.split(":")[1] for n in settings.names()])
+        scale[np.isin(joint_of, [JOINTS[j] for j in np.flatnonzero(ignored)])] *= IGNORE_SCALE
 
     z = (x_all - mean) / scale
 
@@ -902,6 +947,7 @@ def train_classifier(
         "n_generated": n_generated,
         "n_support": int(svm.support_vectors.shape[0]),
         "still_joints": [JOINTS[j] for j in np.flatnonzero(still)],
+        "ignored_joints": [JOINTS[j] for j in np.flatnonzero(ignored)],
         "train_s": round(time.perf_counter() - t_start, 3),
         "config": {k: (list(v) if isinstance(v, tuple) else v)
                    for k, v in dataclasses.asdict(cfg).items()},
