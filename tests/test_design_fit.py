@@ -284,6 +284,8 @@ mimics = "cycle:walk"
         ("[mapping]\nepsilon = 0.2\nepsilom = 1\n", r"\[mapping\]: unknown key 'epsilom'"),
         ('[classifier]\nrecipe = "fancy"\n', r"\[classifier\]: recipe must be one of"),
         ("[classifier]\nc_grid = 3\n", "c_grid must be a list"),
+        ('[classifier]\nignore_joints = ["legz"]\n', r"\[classifier\]: ignore_joints: unknown joint or group 'legz'"),
+        ('[classifier]\nignore_joints = "legs"\n', "ignore_joints must be a list"),
         ("[mapping]\nsolver = \"cvx\"\n", "solver must be one of"),
         ("colour = 1\n", "unknown key 'colour'"),
         ('[[take]]\nfile = "@cycle-walk.mcap"\nmimics = "cycle:walk"\n', "'cycle:walk' already has a take"),
@@ -323,6 +325,8 @@ def test_design_coverage_and_creature_errors(tmp_path: Path, example: dict[str, 
     # A recipe switch keeps the file's explicit overrides and resets the rest to the recipe's.
     spec = load_design(_design(tmp_path, example, BASE + "[classifier]\nc_grid = [5.0]\n"))
     assert spec.classifier.recipe == "robust" and spec.classifier.c_grid == (5.0,)
+    legs = load_design(_design(tmp_path, example, BASE + '[classifier]\nignore_joints = ["legs", "head"]\n'))
+    assert legs.classifier.ignore_joints == ("legs", "head")
     paper = spec.with_recipe("paper")
     assert paper.classifier.recipe == "paper" and paper.classifier.c_grid == (5.0,)
     assert paper.classifier.summary_s == 0.0 and spec.classifier.summary_s > 0
