@@ -214,6 +214,9 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         # 92.1 %, false triggers 26.4 -> 25.5 %; enrolment unchanged (84.7 -> 84.3 % arms). On the
         # CI subset the enrolment gain fell from +1.9 to +0.8 points. Within the noise: off.
         "still_pose_scale": 1.0,
+        # A designer's choice, so empty by default (session 9). legs + head on UTD-MHAD s1-s4's
+        # arms set (six training seeds): 77.7 -> 79.8 % mean per-class, false triggers 15.4 ->
+        # 15.9 %, idle 2.6 -> 3.2 %; on all eight people (one seed) 71.5 -> 71.8 %, 18.3 -> 17.6 %.
         "ignore_joints": (),
         # The none takes replayed as augmented variants too (session 7; UTD-MHAD s1-s4, mean
         # of two seeds, none_bias 0.3): arms 76.1 -> 77.5 %, false triggers on other actions
