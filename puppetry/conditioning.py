@@ -62,6 +62,8 @@ def joints_in_range(p: FloatArray) -> NDArray[np.bool_]:
     """Per joint of (15, 3) ``p``: all three coordinates finite and within +-``MAX_COORD_M``."""
     with np.errstate(invalid="ignore"):
         return np.all(np.abs(p) <= MAX_COORD_M, axis=1)
+
+
 #: All-tracked frames whose velocity update is deferred and then applied at once (JointConditioner._settle).
 _PENDING = 32
 _POW2 = 2.0 ** np.arange(_PENDING)  # exact powers of two
