@@ -849,7 +849,7 @@ def train_classifier(
     # where their joints sit and how far they move (position-like blocks; log-std blocks are
     # unitless), and move a joint in roughly the designer's direction, not exactly (shares).
     kinds = np.array([n.split(":")[0] for n in settings.names()])
-    joint_of = np.array([n.split(":")[1] for n in settings.names()])
+    joint_of = np.array([INDEX[n.split(":")[1]] for n in settings.names()])  # each feature's joint
     for blocks, least in ((("pos", "mean", "std"), cfg.pose_floor_m), (("share",), cfg.share_floor)):
         if least:
             sel = np.isin(kinds, blocks)
@@ -859,11 +859,11 @@ def train_classifier(
         # Another performer stands and holds their still limbs elsewhere than the designer
         # (measured on UTD-MHAD: posture offsets of the feet in the augmentation kept other
         # people's arm cycles out of None); motion features (std, velocity, ...) keep full weight.
-        sel = np.isin(kinds, ("pos", "mean")) & np.isin(joint_of, [JOINTS[j] for j in np.flatnonzero(still)])
+        sel = np.isin(kinds, ("pos", "mean")) & still[joint_of]
         scale[sel] *= float(cfg.still_pose_scale or 1.0)
     ignored = ignored_joint_mask(cfg.ignore_joints or ())
     if ignored.any():
-        scale[np.isin(joint_of, [JOINTS[j] for j in np.flatnonzero(ignored)])] *= IGNORE_SCALE
+        scale[ignored[joint_of]] *= IGNORE_SCALE
 
     z = (x_all - mean) / scale
 
