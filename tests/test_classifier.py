@@ -317,6 +317,60 @@ def test_ignore_joints_takes_the_named_body_parts_out_of_the_decision() -> None:
         ClassifierConfig(ignore_joints=("legs", "arms", "head"))
 
 
+def test_near_miss_turns_only_the_moving_joints_motion_about_its_mean() -> None:
+    """A near miss swaps the plane's two axes of each moving joint's motion about the joint's
+    mean over the take (a wave side to side becomes a knock forward and back at the same
+    place); the joints the take does not move stay exactly as they were."""
+    from puppetry.design.classifier import near_miss
+
+    t = np.linspace(0.0, 12.0, 90)
+    body = np.zeros((90, 15, 3))
+    body[:, :, 1] = 0.5  # every joint half a metre up, so the means are not zero
+    hand, elbow = INDEX["right_hand"], INDEX["right_elbow"]
+    body[:, hand, 0] += 0.3 + 0.2 * np.sin(t)  # the wave: side to side
+    body[:, elbow, 0] += 0.1 * np.sin(t)
+    body += np.random.default_rng(1).normal(0.0, 0.002, body.shape)
+    for plane, axes in (("xz", (0, 2)), ("xy", (0, 1))):
+        out = near_miss(body, plane)
+        for j in (hand, elbow):
+            np.testing.assert_allclose(out[:, j].mean(axis=0), body[:, j].mean(axis=0), atol=1e-12)
+            dev, turned = body[:, j] - body[:, j].mean(axis=0), out[:, j] - out[:, j].mean(axis=0)
+            np.testing.assert_allclose(turned[:, axes[1]], dev[:, axes[0]], atol=1e-12)
+            np.testing.assert_allclose(turned[:, axes[0]], dev[:, axes[1]], atol=1e-12)
+        others = [j for j in range(15) if j not in (hand, elbow)]
+        np.testing.assert_array_equal(out[:, others], body[:, others])
+    assert np.std(near_miss(body, "xz")[:, hand, 2]) > 0.1  # it now moves forward and back
+
+
+def test_near_miss_none_keeps_the_cycles_and_rejects_them_turned() -> None:
+    """``near_miss_none``: the cycle takes turned to another direction join None. Another
+    session of the designer's cycles is still recognised as well as without it, and the same
+    session turned (the same limbs at the same place, moving another way) falls into None far
+    more often. Off (empty) in both recipes; planes are checked by name."""
+    from puppetry.design.classifier import near_miss
+
+    _, takes, rest = _designer("mammoth")
+    _, later, _ = _designer("mammoth", seed=7, seconds=6.0)
+    recall, rejected, generated = {}, {}, {}
+    for planes in ((), ("xz",)):
+        cfg = ClassifierConfig(recipe="robust", near_miss_none=planes, c_grid=(3.0,), gamma_grid=(1.0,))
+        clf = train_classifier(takes, rest, FPS, cfg, np.random.default_rng(2))
+        clf.calibrate(rest)
+        recall[planes] = [float(np.mean(clf.predict(later[c]) == k)) for k, c in enumerate(clf.classes)]
+        rejected[planes] = float(np.mean([np.mean(clf.predict(near_miss(later[c], "xz")) == NONE)
+                                          for c in clf.classes]))
+        generated[planes] = clf.info["n_generated"] + clf.info["n_generated_dropped"]
+    np.testing.assert_allclose(recall[("xz",)], recall[()], atol=0.02)
+    assert min(recall[("xz",)]) >= 0.9, recall
+    assert rejected[("xz",)] >= rejected[()] + 0.2, rejected
+    assert generated[("xz",)] > generated[()]
+    assert ClassifierConfig(recipe="robust").near_miss_none == ()
+    assert ClassifierConfig(recipe="paper").near_miss_none == ()
+    assert ClassifierConfig(near_miss_none="xz").near_miss_none == ("xz",)
+    with pytest.raises(ValueError, match="near_miss_none: unknown plane 'xx'"):
+        ClassifierConfig(near_miss_none=("xz", "xx"))
+
+
 def test_none_augment_replays_the_none_takes_as_variants_worth_one_take_more() -> None:
     """``none_augment``: the designer's none takes also come as augmented variants (as the
     cycle takes do), together as many frames again as the take itself."""

@@ -286,6 +286,7 @@ mimics = "cycle:walk"
         ("[classifier]\nc_grid = 3\n", "c_grid must be a list"),
         ('[classifier]\nignore_joints = ["legz"]\n', r"\[classifier\]: ignore_joints: unknown joint or group 'legz'"),
         ('[classifier]\nignore_joints = "legs"\n', "ignore_joints must be a list"),
+        ('[classifier]\nnear_miss_none = ["xw"]\n', r"\[classifier\]: near_miss_none: unknown plane 'xw'"),
         ("[mapping]\nsolver = \"cvx\"\n", "solver must be one of"),
         ("colour = 1\n", "unknown key 'colour'"),
         ('[[take]]\nfile = "@cycle-walk.mcap"\nmimics = "cycle:walk"\n', "'cycle:walk' already has a take"),
@@ -327,6 +328,8 @@ def test_design_coverage_and_creature_errors(tmp_path: Path, example: dict[str, 
     assert spec.classifier.recipe == "robust" and spec.classifier.c_grid == (5.0,)
     legs = load_design(_design(tmp_path, example, BASE + '[classifier]\nignore_joints = ["legs", "head"]\n'))
     assert legs.classifier.ignore_joints == ("legs", "head")
+    turned = load_design(_design(tmp_path, example, BASE + '[classifier]\nnear_miss_none = ["xz", "xy"]\n'))
+    assert turned.classifier.near_miss_none == ("xz", "xy")
     paper = spec.with_recipe("paper")
     assert paper.classifier.recipe == "paper" and paper.classifier.c_grid == (5.0,)
     assert paper.classifier.summary_s == 0.0 and spec.classifier.summary_s > 0

@@ -142,6 +142,7 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         "augment_offset_m": 0.0,
         "still_pose_scale": 1.0,
         "ignore_joints": (),
+        "near_miss_none": (),
         "none_augment": False,
         "perturbed_none": False,
         "noise_floor_m": 0.0,
@@ -218,6 +219,7 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         # arms set (six training seeds): 77.7 -> 79.8 % mean per-class, false triggers 15.4 ->
         # 15.9 %, idle 2.6 -> 3.2 %; on all eight people (one seed) 71.5 -> 71.8 %, 18.3 -> 17.6 %.
         "ignore_joints": (),
+        "near_miss_none": (),
         # The none takes replayed as augmented variants too (session 7; UTD-MHAD s1-s4, mean
         # of two seeds, none_bias 0.3): arms 76.1 -> 77.5 %, false triggers on other actions
         # 15.8 -> 14.9 %; legs 93.5 -> 94.2 %, 8.6 -> 6.6 %; idle 2.3 -> 2.5 / 0.6 -> 0.9 %.
@@ -336,6 +338,12 @@ class ClassifierConfig:
     #: those joints is standardized away (:data:`IGNORE_SCALE`), so how a performer stands or
     #: shifts their weight neither vetoes nor triggers a cycle. Empty = every joint counts.
     ignore_joints: tuple[str, ...] | None = None
+    #: Near-miss None motions, made from the designer's own cycle takes: each take with its
+    #: moving joints' motion turned to another direction, the axes of each named plane swapped
+    #: (:data:`NEAR_MISS_PLANES`: ``"xz"``, side to side <-> forward and back, makes a knock of
+    #: a wave). The same limbs at the same place, moving another way, are None; replayed as the
+    #: none takes are (augmented, filtered against the classes). Empty = off.
+    near_miss_none: tuple[str, ...] | None = None
     #: Posture offset per limb (metres, sd per axis): each hand and foot of a variant shifted
     #: by its own constant normal offset, its elbow or knee by half (see :func:`_augment`).
     augment_offset_m: float | None = None
@@ -362,6 +370,14 @@ class ClassifierConfig:
         names = self.ignore_joints or ()
         object.__setattr__(self, "ignore_joints", (names,) if isinstance(names, str) else tuple(names))
         ignored_joint_mask(self.ignore_joints or ())  # names checked here, by name
+        planes = self.near_miss_none or ()
+        planes = (planes,) if isinstance(planes, str) else tuple(planes)
+        bad = [p for p in planes if p not in NEAR_MISS_PLANES]
+        if bad:
+            raise ValueError(f"near_miss_none: unknown plane {bad[0]!r}; use any of "
+                             f"{', '.join(map(repr, NEAR_MISS_PLANES))} (body axes: x to the side, "
+                             "y up, z forward)")
+        object.__setattr__(self, "near_miss_none", planes)
         if self.cv_folds < 2 and (len(self.c_grid) > 1 or len(self.gamma_grid) > 1):
             raise ValueError("a grid search needs cv_folds >= 2")
 
@@ -504,6 +520,25 @@ def _still_joints(bodies: Iterable[FloatArray], ratio: float = 0.3) -> NDArray[n
         spread = np.linalg.norm(np.nanstd(body, axis=0), axis=-1)
         moving |= spread >= ratio * float(np.nanmax(spread))
     return ~moving
+
+
+#: The planes of ``near_miss_none``: the axis order of a joint's motion once that plane's two
+#: body axes (x to the side, y up, z forward) are swapped.
+NEAR_MISS_PLANES: dict[str, tuple[int, int, int]] = {"xz": (2, 1, 0), "xy": (1, 0, 2), "yz": (0, 2, 1)}
+
+
+def near_miss(body: FloatArray, plane: str, ratio: float = 0.3) -> FloatArray:
+    """A near miss of one cycle take (body coordinates, T x 15 x 3): its moving joints (spread
+    at least ``ratio`` of the most moving joint's, as in :func:`_still_joints`) move about the
+    same mean position, with the two axes of ``plane`` swapped in their motion; the other joints
+    are as they were."""
+    mean = np.nanmean(body, axis=0, keepdims=True)
+    spread = np.linalg.norm(np.nanstd(body, axis=0), axis=-1)
+    moving = spread >= ratio * float(np.nanmax(spread))
+    out = body.copy()
+    dev = body[:, moving] - mean[:, moving]
+    out[:, moving] = mean[:, moving] + dev[..., list(NEAR_MISS_PLANES[plane])]
+    return out
 
 
 #: The limbs of the posture offsets: (middle joint, end joint).
@@ -810,8 +845,10 @@ def train_classifier(
             idx = a + _keep(min(chunk, m - a), warm if a == 0 else 0, cap)
             dst.add(feats[idx], NONE, _blocks(src[idx], n_src, folds))
 
-    for extra in none_takes or []:
-        body = ext.body_coordinates(_positions(extra))
+    none_bodies = [ext.body_coordinates(_positions(extra)) for extra in none_takes or []]
+    # Near misses: the same limbs at the same place, moving another way (a knock for a wave).
+    none_bodies += [near_miss(b, plane) for plane in cfg.near_miss_none or () for b in bodies.values()]
+    for body in none_bodies:
         n = body.shape[0]
         cap = int(cfg.max_frames_per_take)  # type: ignore[arg-type]
         add_chunks(body, np.arange(n, dtype=np.float64), n, cap)
