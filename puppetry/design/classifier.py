@@ -31,7 +31,10 @@ by random smooth rotations of the arms (one, the other or both), the head and th
 for an arm cycle, so the gesture takes go through the same conflict filter as the perturbed
 motions (``gesture_filter``).
 
-The perturbed motions, the gesture takes and any ``none_takes`` (kept per 3 s chunk, up to
+Optionally (``near_miss_none``, off) near misses: each cycle take with the motion of the joints
+it moves turned into another direction (:func:`near_miss`: a knock at the place of a wave).
+
+The perturbed motions, the gesture takes, the near misses and any ``none_takes`` (kept per 3 s chunk, up to
 ``max_frames_per_take`` frames each; with ``none_augment``, robust default, also replayed as
 ``augment_copies`` augmented variants worth as many frames again) are filtered: a sample nearer (standardized) to some cycle
 sample than ``conflict_factor`` (2) times that cycle's median nearest-neighbour spacing is
@@ -219,6 +222,12 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         # arms set (six training seeds): 77.7 -> 79.8 % mean per-class, false triggers 15.4 ->
         # 15.9 %, idle 2.6 -> 3.2 %; on all eight people (one seed) 71.5 -> 71.8 %, 18.3 -> 17.6 %.
         "ignore_joints": (),
+        # Near misses (session 10): an option, off. "xz" on UTD-MHAD s1-s4 (three training
+        # seeds): arms 76.8 / 15.5 -> 77.3 / 11.3 % mean per-class / false triggers on other
+        # actions, legs 93.8 / 7.4 -> 92.7 / 6.9 % (jog and boxing into None); xz + xy + yz took
+        # legs to 87.4 %. Off for the legs' loss. All people afterwards (one seed, nothing chosen
+        # on it): utd-arms 71.5 / 18.3 -> 71.3 / 14.3, utd-legs 90.6 / 3.75 -> 89.7 / 3.49,
+        # hdm05 92.1 / 26.4 -> 93.4 / 21.7 %.
         "near_miss_none": (),
         # The none takes replayed as augmented variants too (session 7; UTD-MHAD s1-s4, mean
         # of two seeds, none_bias 0.3): arms 76.1 -> 77.5 %, false triggers on other actions
