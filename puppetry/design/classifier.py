@@ -384,8 +384,8 @@ class ClassifierConfig:
         bad = [p for p in planes if p not in NEAR_MISS_PLANES]
         if bad:
             raise ValueError(f"near_miss_none: unknown plane {bad[0]!r}; use any of "
-                             f"{', '.join(map(repr, NEAR_MISS_PLANES))} (body axes: x to the side, "
-                             "y up, z forward)")
+                             f"{', '.join(map(repr, NEAR_MISS_PLANES))} (body axes: x side to side, "
+                             "y up, z front to back)")
         object.__setattr__(self, "near_miss_none", planes)
         if self.cv_folds < 2 and (len(self.c_grid) > 1 or len(self.gamma_grid) > 1):
             raise ValueError("a grid search needs cv_folds >= 2")
@@ -526,24 +526,29 @@ def _still_joints(bodies: Iterable[FloatArray], ratio: float = 0.3) -> NDArray[n
     most moving joint's."""
     moving = np.zeros(NUM_JOINTS, dtype=bool)
     for body in bodies:
-        spread = np.linalg.norm(np.nanstd(body, axis=0), axis=-1)
-        moving |= spread >= ratio * float(np.nanmax(spread))
+        moving |= _moving_joints(body, ratio)
     return ~moving
 
 
+def _moving_joints(body: FloatArray, ratio: float) -> NDArray[np.bool_]:
+    """Joints (15,) whose spread over the take (norm of the per-axis std) is at least ``ratio``
+    of the take's most moving joint's."""
+    spread = np.linalg.norm(np.nanstd(body, axis=0), axis=-1)
+    return np.asarray(spread >= ratio * float(np.nanmax(spread)))
+
+
 #: The planes of ``near_miss_none``: the axis order of a joint's motion once that plane's two
-#: body axes (x to the side, y up, z forward) are swapped.
+#: body axes (x side to side, y up, z front to back) are swapped.
 NEAR_MISS_PLANES: dict[str, tuple[int, int, int]] = {"xz": (2, 1, 0), "xy": (1, 0, 2), "yz": (0, 2, 1)}
 
 
 def near_miss(body: FloatArray, plane: str, ratio: float = 0.3) -> FloatArray:
-    """A near miss of one cycle take (body coordinates, T x 15 x 3): its moving joints (spread
-    at least ``ratio`` of the most moving joint's, as in :func:`_still_joints`) move about the
+    """A near miss of one cycle take (body coordinates, T x 15 x 3): its moving joints (:func:`_moving_joints`, the
+    rule of :func:`_still_joints`) move about the
     same mean position, with the two axes of ``plane`` swapped in their motion; the other joints
     are as they were."""
     mean = np.nanmean(body, axis=0, keepdims=True)
-    spread = np.linalg.norm(np.nanstd(body, axis=0), axis=-1)
-    moving = spread >= ratio * float(np.nanmax(spread))
+    moving = _moving_joints(body, ratio)
     out = body.copy()
     dev = body[:, moving] - mean[:, moving]
     out[:, moving] = mean[:, moving] + dev[..., list(NEAR_MISS_PLANES[plane])]
