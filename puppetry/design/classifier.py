@@ -543,10 +543,10 @@ NEAR_MISS_PLANES: dict[str, tuple[int, int, int]] = {"xz": (2, 1, 0), "xy": (1, 
 
 
 def near_miss(body: FloatArray, plane: str, ratio: float = 0.3) -> FloatArray:
-    """A near miss of one cycle take (body coordinates, T x 15 x 3): its moving joints (:func:`_moving_joints`, the
-    rule of :func:`_still_joints`) move about the
-    same mean position, with the two axes of ``plane`` swapped in their motion; the other joints
-    are as they were."""
+    """A near miss of one cycle take (body coordinates, T x 15 x 3): its moving joints
+    (:func:`_moving_joints`, the rule of :func:`_still_joints`) move about the same mean
+    position, with the two axes of ``plane`` swapped in their motion; the other joints are as
+    they were."""
     mean = np.nanmean(body, axis=0, keepdims=True)
     moving = _moving_joints(body, ratio)
     out = body.copy()
