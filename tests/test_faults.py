@@ -424,10 +424,14 @@ wait_subscribers_s = 3.0
         assert hb.state == "running" and hb.frames_out >= len(cmd_t)
         v = stack.svc("faulty")
         assert v["state"] == "running" and v["restarts"] == 0
-        # The errors come from the injected faults: the clean bus counts none.
+        # The errors come from the injected faults (10 % of replies lost or corrupted; about 10
+        # errors counted by the window's end here): the clean bus keeps running and counts next
+        # to none. Not exactly none: on a loaded machine a reply can come after the
+        # SDK's packet timeout, a genuine bus error (seen once in CI: 1).
         clean.wait(lambda: len(states(clean)) >= 10, 3.0, "the clean servo's states")
-        assert all(s.bus_errors == 0 and s.state == "running" for s in states(clean)[-10:]), [
-            (s.state, s.bus_errors) for s in states(clean)][-10:]
+        last = states(clean)[-10:]
+        assert all(s.state == "running" for s in last), [(s.state, s.bus_errors) for s in last]
+        assert last[-1].bus_errors <= min(2, st[-1].bus_errors // 3), (last[-1].bus_errors, st[-1].bus_errors)
         stack.proc.send_signal(signal.SIGINT)
         assert stack.wait_exit(30.0) == 0, stack.stderr()[-3000:]
         stack.assert_all_gone(timeout=3.0)
