@@ -34,12 +34,13 @@ motions (``gesture_filter``).
 Optionally (``near_miss_none``, off) near misses: each cycle take with the motion of the joints
 it moves turned into another direction (:func:`near_miss`: a knock at the place of a wave).
 
-The perturbed motions, the gesture takes, the near misses and any ``none_takes`` (kept per 3 s chunk, up to
-``max_frames_per_take`` frames each; with ``none_augment``, robust default, also replayed as
-``augment_copies`` augmented variants worth as many frames again) are filtered: a sample nearer (standardized) to some cycle
-sample than ``conflict_factor`` (2) times that cycle's median nearest-neighbour spacing is
-dropped, since it would only teach the SVM that a legitimate variant of a cycle is None; at most
-``generated_ratio`` (1.0) of them per cycle sample are kept.
+The perturbed motions, the gesture takes, the near misses and any ``none_takes`` (kept per 3 s
+chunk, up to ``max_frames_per_take`` frames each; with ``none_augment``, robust default, also
+replayed as ``augment_copies`` augmented variants worth as many frames again) are filtered: a
+sample nearer (standardized) to some cycle sample than ``conflict_factor`` (2) times that
+cycle's median nearest-neighbour spacing is dropped, since it would only teach the SVM that a
+legitimate variant of a cycle is None; at most ``generated_ratio`` (1.0) of them per cycle
+sample are kept.
 
 **Augmentation** (robust only). Real performers are not the designer: each cycle take (and the
 rest take) is also replayed as ``augment_copies`` (5) variants with a random tempo
@@ -376,17 +377,16 @@ class ClassifierConfig:
             if not math.isfinite(value) or value < least or (strict and value == least):
                 bound = "greater than 0 (1 = off)" if strict else "0 or more (metres; 0 = off)"
                 raise ValueError(f"{name} must be finite and {bound}, got {value!r}")
-        names = self.ignore_joints or ()
-        object.__setattr__(self, "ignore_joints", (names,) if isinstance(names, str) else tuple(names))
+        for name in ("ignore_joints", "near_miss_none"):  # a name or a list of names (TOML)
+            value = getattr(self, name) or ()
+            object.__setattr__(self, name, (value,) if isinstance(value, str) else tuple(value))
         ignored_joint_mask(self.ignore_joints or ())  # names checked here, by name
         planes = self.near_miss_none or ()
-        planes = (planes,) if isinstance(planes, str) else tuple(planes)
         bad = [p for p in planes if p not in NEAR_MISS_PLANES]
         if bad:
             raise ValueError(f"near_miss_none: unknown plane {bad[0]!r}; use any of "
                              f"{', '.join(map(repr, NEAR_MISS_PLANES))} (body axes: x side to side, "
                              "y up, z front to back)")
-        object.__setattr__(self, "near_miss_none", planes)
         if self.cv_folds < 2 and (len(self.c_grid) > 1 or len(self.gamma_grid) > 1):
             raise ValueError("a grid search needs cv_folds >= 2")
 
