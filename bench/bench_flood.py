@@ -211,6 +211,23 @@ def _counts(hbs: list[Any], t_from: int, t_to: int) -> dict[str, float]:
             "refused": float(b.refused - a.refused), "dropped": float(b.dropped - a.dropped)}
 
 
+def demo_realtime_priority() -> int:
+    """The servo's ``realtime_priority`` in launch/demo.toml, the show launch file (0 if unset)."""
+    import tomllib
+
+    doc = tomllib.loads((REPO_DIR / "launch" / "demo.toml").read_text())
+    return int(doc["services"]["servo"].get("config", {}).get("realtime_priority", 0))
+
+
+def _policy(pid: int) -> dict[str, float]:
+    """A process's scheduling: ``fifo`` 1 if SCHED_FIFO, and its real-time priority."""
+    try:
+        return {"fifo": float(os.sched_getscheduler(pid) == os.SCHED_FIFO),
+                "rt_priority": float(os.sched_getparam(pid).sched_priority)}
+    except OSError:
+        return {"fifo": float("nan"), "rt_priority": float("nan")}
+
+
 def run(seconds: float, rate: float, settle_s: float, recorder_nice: int = 10,
         servo_nice: int = 0, servo_realtime: int = 0) -> dict[str, Any]:
     sys.path.insert(0, str(REPO_DIR))
@@ -245,6 +262,7 @@ def run(seconds: float, rate: float, settle_s: float, recorder_nice: int = 10,
                    60.0, lambda: f"every service running: {stack.status()}\n{stack.stderr()[-3000:]}")
         watch.wait(lambda: len(watch.topics["servo.command"].t_ns) >= 200, 20.0, "servo goal writes")
         rec_pid = stack.svc("recorder")["pid"]
+        servo_policy = _policy(int(stack.svc("servo")["pid"]))  # what the servo got, not what it asked for
         restarts0 = {k: v["restarts"] for k, v in stack.status()["services"].items()}  # type: ignore[index]
         rss: list[tuple[int, float]] = []
 
@@ -296,7 +314,9 @@ def run(seconds: float, rate: float, settle_s: float, recorder_nice: int = 10,
                                    "after_mb": round(after[-1] if after else rss[-1][1], 1)}
         log = stack.stderr()
         figures["servo log"] = {"watchdog_rearm_lines": float(log.count("re-arm")),
-                                "heartbeat_kills": float(log.count("no heartbeat for"))}
+                                "heartbeat_kills": float(log.count("no heartbeat for")),
+                                "realtime_not_permitted": float(log.count("not permitted"))}
+        figures["servo scheduling"] = servo_policy
         return {"figures": figures, "rogue": rogue_stats,
                 "params": {"seconds": seconds, "rate_target": rate, "settle_s": settle_s,
                            "heartbeat_s": HEARTBEAT_S, "heartbeat_timeout_s": HEARTBEAT_TIMEOUT_S,
@@ -369,9 +389,9 @@ def main() -> int:
                     help="the recorder's launch-file nice (default 10, as launch/demo.toml; 0 = as the servo)")
     ap.add_argument("--servo-nice", type=int, default=0,
                     help="the servo's launch-file nice (negative needs root or CAP_SYS_NICE; default 0)")
-    ap.add_argument("--servo-realtime", type=int, default=0,
+    ap.add_argument("--servo-realtime", type=int, default=demo_realtime_priority(),
                     help="the servo's realtime_priority (SCHED_FIFO 1..99; needs CAP_SYS_NICE or an rtprio limit; "
-                         "default 0: normal scheduling)")
+                         "0: normal scheduling; default: launch/demo.toml's, %(default)s)")
     ap.add_argument("--repeat", type=int, default=1,
                     help="run the whole measurement this many times (a busy machine is noisy): the figures "
                          "of the last run, every run's servo and heartbeat figures under runs, their spread")

@@ -1,4 +1,4 @@
-"""The servo's opt-in real-time loop (``realtime_priority``, issue 17 item 10)."""
+"""The servo's real-time loop (``realtime_priority``, issue 17 item 10): off by default in code, on in the show launch file."""
 
 from __future__ import annotations
 
@@ -73,3 +73,20 @@ def test_realtime_priority_is_bounded() -> None:
     with pytest.raises(msgspec.ValidationError):
         msgspec.convert({"realtime_priority": 100}, ServoServiceConfig)
     assert msgspec.convert({"realtime_priority": 99}, ServoServiceConfig).realtime_priority == 99
+
+
+def test_the_show_launch_file_runs_the_servo_loop_real_time() -> None:
+    """launch/demo.toml asks for SCHED_FIFO for the servo's loop (as ros2_control's controller
+    manager does for its own): under a garbage flood the normal scheduler let the 10 ms loop
+    sleep past the servos' 100 ms bus watchdog (bench/bench_flood.py)."""
+    import msgspec
+
+    from services.servo.node import ServoServiceConfig
+    from services.supervisor.launch import parse_launch
+
+    path = REPO / "launch" / "demo.toml"
+    launch = parse_launch(path.read_text(), path)
+    servos = [s for s in launch.services.values() if s.type == "servo"]
+    assert servos, "the show launch file has a servo service"
+    for s in servos:
+        assert msgspec.convert(s.config, ServoServiceConfig).realtime_priority == 50, s.name
