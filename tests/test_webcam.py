@@ -454,6 +454,39 @@ def test_worker_process_tracks_every_frame_then_reports_the_loss(tmp_path: Path)
     assert all(fr.src_t_ns == r.t_ns for fr, r in zip(skel[:20], tracked, strict=True))
 
 
+def test_each_result_wakes_the_capture_loop_instead_of_waiting_for_its_tick(tmp_path: Path) -> None:
+    """The worker's wake pipe: the capture service's real loop (Runner, ZeroMQ poller) publishes
+    every result as it is handed over. Its tick here is once every 2 s, so the 20 frames
+    (every_frame: one result at a time) would take 40 s on ticks alone."""
+    from services.capture.node import CaptureNode
+    from services.runtime.config import NodeSpec
+    from services.runtime.runner import Runner
+    from tests.test_runner_wake import RecordingBus
+
+    need(SQUATS)
+    frames = [fr for _, fr in zip(range(20), W.iter_video(str(SQUATS)), strict=False)]
+    clip = tmp_path / "squats.avi"
+    write_video(clip, frames, 30.0)
+    cfg = validate_config("capture", CaptureConfig, {"source": "webcam", "tick_hz": 0.5,
+                                                     "webcam": {"video": str(clip), "pace": "every_frame"}})
+    node = CaptureNode("capture", cfg)
+    bus = RecordingBus()
+    runner = Runner(node, NodeSpec(name="capture", type="capture", run_dir=""), bus=bus)  # type: ignore[arg-type]
+    try:
+        runner.begin(time.monotonic_ns())
+        assert node.wake_fd() is not None
+        deadline = time.monotonic() + 25.0  # far below the 40 s that ticks alone would need
+
+        def tracked() -> list[f.Skeleton]:
+            return [fr for top, fr in bus.published if top == "capture.skeleton" and not fr.flags & f.SKEL_LOST]
+
+        while len(tracked()) < 20 and not node.source.finished and time.monotonic() < deadline:
+            runner.turn()
+        assert len(tracked()) == 20, f"{len(tracked())} of 20 frames published"
+    finally:
+        node.source.close()
+
+
 @pytest.fixture
 def base(monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
     with private_run_base(monkeypatch, "wc-") as d:

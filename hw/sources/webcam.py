@@ -14,7 +14,9 @@ so a slow frame never stalls the capture service's loop, its bus or its heartbea
 worker a reader thread keeps only the newest camera frame (a 1-slot "newest wins" handoff), and
 the pose loop always takes the newest one: frames are dropped, never queued behind. Results go
 back through one shared-memory slot, also newest-wins, which :meth:`WebcamSource.poll` reads
-without blocking (the lock is taken with a timeout). ``pace = "every_frame"`` (video files only:
+without blocking (the lock is taken with a timeout). After each result the worker writes a byte
+to a pipe (:meth:`WebcamSource.wake_fd`), which the capture service's loop waits on with its
+schedule, so a result is published the moment it is done, not at the next tick. ``pace = "every_frame"`` (video files only:
 offline processing and tests) turns both slots lossless: every frame of the file is tracked and
 handed over, in order.
 
@@ -645,7 +647,7 @@ def track_video(path: str, opts: WebcamOptions | None = None) -> list[LandmarkFr
 
 # -- the worker process --------------------------------------------------------------------------
 #
-# The worker is `python -m hw.sources.webcam --worker SLOT_FD CTRL_FD OPTIONS_JSON`, started with
+# The worker is `python -m hw.sources.webcam --worker SLOT_FD CTRL_FD WAKE_FD OPTIONS_JSON`, started with
 # subprocess (not multiprocessing: spawn would re-import the caller's main module, which breaks
 # any unguarded script). Results travel through a shared memory block (an anonymous memfd both
 # map) guarded by a sequence lock, so neither side ever waits on the other, and a killed worker
@@ -983,8 +985,10 @@ def apply_worker_nice(increment: int) -> str:
     return ""
 
 
-def worker_main(opts: WebcamOptions, slot: Slot, ctrl: int, stop: threading.Event, preview: Preview | None = None) -> int:
-    """The worker: open the camera, load the model, track the newest frame, hand it over."""
+def worker_main(opts: WebcamOptions, slot: Slot, ctrl: int, stop: threading.Event, preview: Preview | None = None,
+                wake: int = -1) -> int:
+    """The worker: open the camera, load the model, track the newest frame, hand it over (and
+    write a byte to ``wake``, non-blocking, so the parent takes it at once)."""
     nice_note = "; ".join(n for n in (apply_worker_nice(opts.worker_nice), apply_realtime(opts.realtime_priority)) if n)
     try:
         import cv2
@@ -1035,6 +1039,9 @@ def worker_main(opts: WebcamOptions, slot: Slot, ctrl: int, stop: threading.Even
                 time.sleep(0.001)  # lossless: the parent takes every result
             slot.put(seq, lf)
             seq += 1
+            if wake >= 0:
+                with contextlib.suppress(BlockingIOError):  # full: the parent is already due to wake
+                    os.write(wake, b"\x01")
             if preview is not None:
                 preview.offer(frame, lf)  # after the handoff: the skeleton never waits for it
         while lossless and slot.ack < seq - 1 and not stop.is_set():
@@ -1057,9 +1064,10 @@ def worker_main(opts: WebcamOptions, slot: Slot, ctrl: int, stop: threading.Even
 
 
 def _worker_entry(argv: list[str]) -> int:
-    """``python -m hw.sources.webcam --worker SLOT_FD CTRL_FD OPTIONS_JSON``."""
-    slot_fd, ctrl_fd = int(argv[0]), int(argv[1])
-    opts = msgspec.json.decode(argv[2].encode(), type=WebcamOptions)
+    """``python -m hw.sources.webcam --worker SLOT_FD CTRL_FD WAKE_FD OPTIONS_JSON``."""
+    slot_fd, ctrl_fd, wake_fd = int(argv[0]), int(argv[1]), int(argv[2])
+    os.set_blocking(wake_fd, False)
+    opts = msgspec.json.decode(argv[3].encode(), type=WebcamOptions)
     _set_parent_death_signal()
     stop = threading.Event()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the group; the parent stops us
@@ -1083,7 +1091,7 @@ def _worker_entry(argv: list[str]) -> int:
     threading.Thread(target=watch_stdin, name="webcam-stdin", daemon=True).start()
     slot = Slot.attach(slot_fd)
     try:
-        return worker_main(opts, slot, ctrl_fd, stop, preview)
+        return worker_main(opts, slot, ctrl_fd, stop, preview, wake_fd)
     finally:
         slot.close()
 
@@ -1102,6 +1110,7 @@ class WebcamSource:
         self.converter = Converter(o, self.name)
         self._proc: Any = None
         self._ctrl = -1
+        self._wake = -1
         self._buf = b""
         self._slot: Slot | None = None
         self._seq = -1
@@ -1125,6 +1134,7 @@ class WebcamSource:
         slot, slot_fd = Slot.create()
         self._slot = slot
         r, w = os.pipe()
+        wake_r, wake_w = os.pipe()  # a byte per result: the capture loop wakes on it
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parents[2])
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
@@ -1133,14 +1143,21 @@ class WebcamSource:
         opts_json = msgspec.json.encode(self.options).decode()
         try:
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", "hw.sources.webcam", "--worker", str(slot_fd), str(w), opts_json],
-                stdin=subprocess.PIPE, pass_fds=(slot_fd, w), env=env, cwd=os.getcwd(),
+                [sys.executable, "-m", "hw.sources.webcam", "--worker", str(slot_fd), str(w), str(wake_w),
+                 opts_json],
+                stdin=subprocess.PIPE, pass_fds=(slot_fd, w, wake_w), env=env, cwd=os.getcwd(),
             )
+        except BaseException:
+            os.close(wake_r)
+            raise
         finally:
             os.close(w)
+            os.close(wake_w)
             os.close(slot_fd)
         self._ctrl = r
+        self._wake = wake_r
         os.set_blocking(r, False)
+        os.set_blocking(wake_r, False)
         deadline = time.monotonic() + self.options.open_timeout_s
         msg: dict[str, Any] | None = None
         while msg is None:
@@ -1217,8 +1234,16 @@ class WebcamSource:
         elif msg.get("kind") == "error":
             raise RuntimeError(str(msg.get("payload")))
 
+    def wake_fd(self) -> int | None:
+        """Readable when the worker has handed over a result (:meth:`poll` drains it), or None
+        before :meth:`open`."""
+        return self._wake if self._wake >= 0 else None
+
     def poll(self, now_ns: int) -> list[RawSkeleton]:
         """The newest tracked frame since the last poll, converted (never blocks)."""
+        if self._wake >= 0:
+            with contextlib.suppress(BlockingIOError, OSError):
+                os.read(self._wake, 4096)  # level-triggered: drained before the slot is read
         if self._slot is None or self._done:
             return []
         out: list[RawSkeleton] = []
@@ -1272,14 +1297,18 @@ class WebcamSource:
             with contextlib.suppress(OSError):
                 os.close(self._ctrl)
             self._ctrl = -1
+        if self._wake >= 0:
+            with contextlib.suppress(OSError):
+                os.close(self._wake)
+            self._wake = -1
         if self._slot is not None:
             self._slot.close()
             self._slot = None
 
 
 if __name__ == "__main__":
-    if len(sys.argv) == 5 and sys.argv[1] == "--worker":
+    if len(sys.argv) == 6 and sys.argv[1] == "--worker":
         sys.exit(_worker_entry(sys.argv[2:]))
-    print("usage: python -m hw.sources.webcam --worker SLOT_FD CTRL_FD OPTIONS_JSON (started by WebcamSource)",
+    print("usage: python -m hw.sources.webcam --worker SLOT_FD CTRL_FD WAKE_FD OPTIONS_JSON (started by WebcamSource)",
           file=sys.stderr)
     sys.exit(2)

@@ -417,6 +417,13 @@ class CaptureNode(Node):
             return None
         return self.source.due_ns()
 
+    def wake_fd(self) -> int | None:
+        """The source's own (the webcam: readable when the pose worker has a result), if any."""
+        if self.unavailable is not None:
+            return None  # on_tick never polls an unavailable source, so it would never drain
+        wake = getattr(self.source, "wake_fd", None)
+        return wake() if wake is not None else None
+
     def on_tick(self, now_ns: int) -> list[Output]:
         if self.unavailable is not None:
             return []

@@ -160,8 +160,18 @@ class Node:
         """
         return None
 
+    def wake_fd(self) -> int | None:
+        """A file descriptor that turns readable when the node has work, or None (asked once,
+        after ``start``).
+
+        The loop waits on it with its inputs and runs ``on_tick`` as soon as it is readable, so
+        a node fed by a worker (the webcam's pose model) hands a result on the moment it is
+        done instead of at the next tick. ``on_tick`` must drain it: it is level-triggered.
+        """
+        return None
+
     def on_tick(self, now_ns: int) -> Outputs:
-        """Periodic work at ``Declaration.tick_hz``."""
+        """Periodic work at ``Declaration.tick_hz``, and whenever ``wake_fd`` is readable."""
         return None
 
     def close(self, now_ns: int) -> Outputs:

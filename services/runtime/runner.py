@@ -99,7 +99,9 @@ class Runner:
         self._peers: RateKeeper | None = None
         self._tick: RateKeeper | None = None
         self._last_hb = 0
-        self._poller: Any = None
+        self._pollers: dict[bool, Any] = {}  # with the input socket or not -> its zmq.Poller
+        self._wake: int | None = None  # the node's wake_fd, asked once at begin
+        self._woken = False
 
     def request_stop(self, *_: object) -> None:
         """Signal handler: the first signal asks for an orderly stop; a second one hurries it
@@ -328,6 +330,7 @@ class Runner:
     def begin(self, now: int) -> None:
         """Start the node and its schedule (heartbeat, peer rescans, ticks) at ``now``."""
         self.publish(self.node.start(now), now)
+        self._wake = self.node.wake_fd()
         hb_period = self.spec.heartbeat_s
         self._hb = RateKeeper(1.0 / hb_period, now - int(hb_period * 1e9))  # first one at once
         self._peers = RateKeeper(5.0, now)
@@ -349,13 +352,22 @@ class Runner:
         """Wait up to ``timeout_ns`` for input (``poll``), or sleep that long (tests replace it
         to advance a fake clock)."""
         timeout_ms = max(0.0, timeout_ns / 1e6)
-        if self.bus.inputs and poll:
-            if self._poller is None:
+        # A paced node (poll=False) waits for its schedule, not for input: only its wake fd may
+        # end that wait early.
+        with_input = bool(self.bus.inputs and poll)
+        if with_input or self._wake is not None:
+            poller = self._pollers.get(with_input)
+            if poller is None:
                 import zmq
 
-                self._poller = zmq.Poller()
-                self._poller.register(self.bus.sub, zmq.POLLIN)
-            self._poller.poll(int(timeout_ms))  # what pyzmq does with a float
+                poller = self._pollers[with_input] = zmq.Poller()
+                if with_input:
+                    poller.register(self.bus.sub, zmq.POLLIN)
+                if self._wake is not None:
+                    poller.register(self._wake, zmq.POLLIN)
+            events = dict(poller.poll(int(timeout_ms)))  # what pyzmq does with a float
+            if self._wake is not None and events.get(self._wake):
+                self._woken = True
         elif timeout_ms > 0:
             time.sleep(timeout_ms / 1000.0)
 
@@ -380,7 +392,8 @@ class Runner:
             self.handle_inputs(now, min(now + budget_ns, self.next_due_ns()))
         now = clock()
         node_due = self.node.due_ns()
-        if (tick is not None and tick.due(now)) or (node_due is not None and node_due <= now):
+        woken, self._woken = self._woken, False
+        if ((tick is not None and tick.due(now)) or (node_due is not None and node_due <= now)) or woken:
             self.publish(self.node.on_tick(now), now)
         if peers.due(now):
             self.bus.refresh_peers()
