@@ -94,6 +94,8 @@ class Telemetry:
 
     readings: dict[int, ServoReading] = field(default_factory=dict)
     missing: list[int] = field(default_factory=list)  # no (valid) reply this time
+    #: Not read this time (a staged read, see ``DynamixelBus``): no reading, and no miss either.
+    pending: list[int] = field(default_factory=list)
     method: str = ""  # "fast_sync_read" or "sync_read"
 
 

@@ -17,8 +17,9 @@ What this adapter adds to the SDK, and why:
 - **Group reads that keep partial results**: the SDK's ``GroupSyncRead`` fails the whole read
   when one servo is silent, and its reading of the servo after a silent one can swallow that
   servo's reply; we collect status packets by ID, so one absent servo costs only its own data.
-  The fast sync read is tried first (one reply packet); on failure the same cycle falls back to
-  a sync read. The per-servo ERR byte (alert bit = latched hardware error) is kept, which the
+  The fast sync read is tried first (one reply packet); on failure the same call falls back to
+  a sync read, or, for a control loop's telemetry (``telemetry_defers_fallback``), the next
+  call does, so that no call waits more than one packet timeout. The per-servo ERR byte (alert bit = latched hardware error) is kept, which the
   SDK's group classes discard.
 """
 
@@ -68,6 +69,11 @@ log = logging.getLogger("hw.dynamixel")
 _IO_ERRORS: tuple[type[BaseException], ...] = (OSError, IndexError, TypeError, termios.error)
 
 BROADCAST_ID = 0xFE
+#: Staged telemetry: fast sync reads failed this many times in a row while every servo answered
+#: the sync read after them means servos without Fast Sync Read; it is then tried once in
+#: :data:`FAST_RETRY_EVERY` telemetry reads.
+FAST_GIVE_UP = 3
+FAST_RETRY_EVERY = 50
 _COMM_SUCCESS = 0
 _COMM_NAMES = {
     -1000: "port_busy", -1001: "tx_fail", -1002: "rx_fail", -2000: "tx_error",
@@ -187,14 +193,22 @@ class DynamixelBus(ServoBus):
         telemetry_defers_fallback: bool = False,
     ) -> None:
         self.port = port
-        #: A telemetry read whose fast sync read fails for the first time in a row returns no
-        #: readings instead of falling back to a sync read (and its retries) at once: in a
-        #: control loop, a reply that was merely late (a loaded machine) then costs one loop
-        #: period, not the three packet timeouts (about 100 ms) of the fallback, which the bus
-        #: watchdog would not survive. From the second failure in a row (a servo gone) the
-        #: fallback runs every time, as without it. Position reads never defer.
+        #: Staged telemetry, for a control loop: one telemetry read waits for at most one packet
+        #: timeout. Unstaged, a failed fast sync read falls back to a sync read and its retry in
+        #: the same call, three packet timeouts (about 100 ms at the FTDI default latency), a
+        #: gap between goal writes that the servos' bus watchdog does not survive; a reply that
+        #: was merely late (a loaded machine) caused it. Staged, the fallback runs at the next
+        #: telemetry read instead of the fast read, and its retry of the servos still missing at
+        #: the one after; servos not read in a call are ``Telemetry.pending`` (neither read nor
+        #: missed). After a complete sync read the fast read is tried again, unless it has failed
+        #: :data:`FAST_GIVE_UP` times in a row with every servo answering the sync read (servos
+        #: without Fast Sync Read): then it is tried once in :data:`FAST_RETRY_EVERY` reads.
+        #: Position reads are never staged.
         self.telemetry_defers_fallback = telemetry_defers_fallback
         self.deferred_fallbacks = 0
+        self._tel_next = "fast"  # the next staged telemetry read: "fast", "sync" or "retry"
+        self._tel_retry: list[int] = []  # the servos the "retry" stage reads
+        self._tel_sync_only = 0  # sync-only reads left before the fast read is tried again
         self.baud = baud
         self.latency_timer_ms = latency_timer_ms
         self.retries = retries
@@ -501,9 +515,8 @@ class DynamixelBus(ServoBus):
             if self._fast_failures_in_row == 50:
                 log.warning("%s: fast sync read failed 50 times in a row (%s); still trying it first",
                             self.port, self.stats.last_error)
-            if defer_fallback and self._fast_failures_in_row == 1:
+            if defer_fallback:
                 self.deferred_fallbacks += 1
-                self.stats.errors += 1
                 return {}, "fast_sync_read"
         got = self._sync_group_read(ids, start, length)
         for _ in range(self.retries):
@@ -523,15 +536,56 @@ class DynamixelBus(ServoBus):
         got, _ = self._group_read(ids, *ADDR_PRESENT_POSITION)
         return {sid: _le(data, signed=True) for sid, (_, data) in got.items()}
 
+    def _staged_telemetry(self, ids: list[int]) -> tuple[dict[int, tuple[int, bytes]], str, set[int]]:
+        """One stage of a staged telemetry read (see ``telemetry_defers_fallback``): what was
+        got, how, and which servos were read at all (the rest are pending)."""
+        if self._tel_next == "retry":
+            retry = [i for i in ids if i in set(self._tel_retry)]
+            self._tel_retry = []
+            self._tel_next = "fast" if self._tel_sync_only <= 0 else "sync"
+            if retry:
+                self.stats.retries += 1
+                got = self._sync_group_read(retry, TELEMETRY_START, TELEMETRY_LEN)
+                if len(got) < len(retry):
+                    self.stats.errors += 1
+                    self._tel_next = "sync"  # a servo is gone: a fast read would fail until it is excluded
+                return got, "sync_read", set(retry)
+        stage = self._tel_next
+        if stage == "fast" and self.fast_read:
+            got, method = self._group_read(ids, TELEMETRY_START, TELEMETRY_LEN, defer_fallback=True)
+            if got or not ids:
+                return got, method, set(ids)
+            self._tel_next = "sync"  # the fallback, at the next read
+            return {}, method, set()
+        got = self._sync_group_read(ids, TELEMETRY_START, TELEMETRY_LEN)
+        missing = [i for i in ids if i not in got]
+        if missing and self.retries > 0:
+            self._tel_retry, self._tel_next = missing, "retry"
+            return got, "sync_read", set(got)  # the missing ones get their retry first
+        if missing:
+            self.stats.errors += 1
+        if self._tel_sync_only > 0:
+            self._tel_sync_only -= 1
+        elif not missing and self._fast_failures_in_row >= FAST_GIVE_UP:
+            self._tel_sync_only = FAST_RETRY_EVERY - 2  # this read and the fast one are two of them
+        self._tel_next = "fast" if self._tel_sync_only <= 0 else "sync"
+        return got, "sync_read", set(ids)
+
     def read_telemetry(self, ids: Iterable[int]) -> Telemetry:
         ids = list(ids)
         tel = Telemetry()
         if not ids:
             return tel
-        got, tel.method = self._group_read(ids, TELEMETRY_START, TELEMETRY_LEN,
-                                           defer_fallback=self.telemetry_defers_fallback)
+        if self.telemetry_defers_fallback:
+            got, tel.method, read = self._staged_telemetry(ids)
+        else:
+            got, tel.method = self._group_read(ids, TELEMETRY_START, TELEMETRY_LEN)
+            read = set(ids)
         o = TELEMETRY_START
         for sid in ids:
+            if sid not in read:
+                tel.pending.append(sid)
+                continue
             if sid not in got:
                 tel.missing.append(sid)
                 continue
