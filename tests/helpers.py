@@ -128,3 +128,36 @@ def axis_rot(axis: str, deg: float) -> np.ndarray:
         "Y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
         "Z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]),
     }[axis]
+
+
+class StubBus:
+    """A runner's bus with no sockets: no input unless a subclass gives some, publishes kept in
+    ``published`` as (topic, frame or payload, stamp), peer upkeep a no-op."""
+
+    inputs: frozenset[str] = frozenset()
+
+    def __init__(self) -> None:
+        self.published: list[tuple[str, object, int]] = []
+
+    def stamp(self) -> int:
+        return time.monotonic_ns()
+
+    def recv_all(self, max_messages: int = 10000) -> list[tuple[str, bytes]]:
+        return []
+
+    def publish(self, topic: str, frame: object, *, block_ms: int = 0) -> bool:
+        self.published.append((topic, frame, self.stamp()))
+        return True
+
+    def publish_raw(self, topic: str, payload: bytes, *, block_ms: int = 0) -> bool:
+        self.published.append((topic, payload, self.stamp()))
+        return True
+
+    def refresh_peers(self) -> int:
+        return 0
+
+    def poll_subscriptions(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass

@@ -24,7 +24,7 @@ from services.runtime.config import NodeSpec
 from services.runtime.node import Declaration, Node
 from services.runtime.runner import Runner
 from tests.faultstack import PUPPET
-from tests.helpers import skeleton
+from tests.helpers import StubBus, skeleton
 
 READ_NS = 1_000  # fake cost of taking one message off the socket
 MS = 1_000_000
@@ -41,16 +41,19 @@ class FakeClock:
         self.t += max(0, int(ns))
 
 
-class FloodBus:
+class FloodBus(StubBus):
     """An endless flood: every read returns as many messages as asked for."""
 
     def __init__(self, clock: FakeClock, inputs: Any, messages: list[tuple[str, bytes]]) -> None:
+        super().__init__()
         self.clock = clock
-        self.inputs = set(inputs)
+        self.inputs = frozenset(inputs)
         self.messages = messages
         self.k = 0
         self.reads: list[int] = []
-        self.published: list[tuple[str, Any, int]] = []
+
+    def stamp(self) -> int:
+        return self.clock()
 
     def recv_all(self, max_messages: int = 10000) -> list[tuple[str, bytes]]:
         self.reads.append(max_messages)
@@ -58,23 +61,6 @@ class FloodBus:
         out = [self.messages[(self.k + i) % len(self.messages)] for i in range(max_messages)]
         self.k += max_messages
         return out
-
-    def publish(self, topic: str, frame: Any, *, block_ms: int = 0) -> bool:
-        self.published.append((topic, frame, self.clock()))
-        return True
-
-    def publish_raw(self, topic: str, payload: bytes, *, block_ms: int = 0) -> bool:
-        self.published.append((topic, payload, self.clock()))
-        return True
-
-    def refresh_peers(self) -> int:
-        return 0
-
-    def poll_subscriptions(self) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
 
     def times(self, topic: str) -> list[int]:
         return [t for top, _, t in self.published if top == topic]

@@ -2,7 +2,7 @@
 the descriptor turns readable, not at the next tick, and never for a descriptor that is not.
 
 The loop here is the real :class:`Runner` with its real ZeroMQ poller on a real pipe; only the
-bus is a stand-in (no inputs, publishes recorded)."""
+bus is a stand-in (``StubBus``: no inputs, publishes recorded)."""
 
 from __future__ import annotations
 
@@ -13,29 +13,7 @@ from typing import Any
 from services.runtime.config import NodeSpec
 from services.runtime.node import Declaration, Node
 from services.runtime.runner import Runner
-
-
-class RecordingBus:
-    inputs: frozenset[str] = frozenset()
-
-    def __init__(self) -> None:
-        self.published: list[tuple[str, Any]] = []
-
-    def publish(self, topic: str, frame: Any, *, block_ms: int = 0) -> bool:
-        self.published.append((topic, frame))
-        return True
-
-    def recv_all(self, max_messages: int = 10000) -> list[tuple[str, bytes]]:
-        return []
-
-    def refresh_peers(self) -> int:
-        return 0
-
-    def poll_subscriptions(self) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
+from tests.helpers import StubBus
 
 
 class Woken(Node):
@@ -63,7 +41,7 @@ class Woken(Node):
 def test_a_readable_wake_fd_runs_on_tick_at_once_and_only_then() -> None:
     node = Woken("woken", None)
     runner = Runner(node, NodeSpec(name="woken", type="relay", run_dir="", heartbeat_s=0.05),
-                    bus=RecordingBus())  # type: ignore[arg-type]
+                    bus=StubBus())  # type: ignore[arg-type]
     runner.begin(time.monotonic_ns())
     runner.turn()  # the first heartbeat; nothing to wake for
     assert node.ticks == []

@@ -461,7 +461,7 @@ def test_each_result_wakes_the_capture_loop_instead_of_waiting_for_its_tick(tmp_
     from services.capture.node import CaptureNode
     from services.runtime.config import NodeSpec
     from services.runtime.runner import Runner
-    from tests.test_runner_wake import RecordingBus
+    from tests.helpers import StubBus
 
     need(SQUATS)
     frames = [fr for _, fr in zip(range(20), W.iter_video(str(SQUATS)), strict=False)]
@@ -470,7 +470,7 @@ def test_each_result_wakes_the_capture_loop_instead_of_waiting_for_its_tick(tmp_
     cfg = validate_config("capture", CaptureConfig, {"source": "webcam", "tick_hz": 0.5,
                                                      "webcam": {"video": str(clip), "pace": "every_frame"}})
     node = CaptureNode("capture", cfg)
-    bus = RecordingBus()
+    bus = StubBus()
     runner = Runner(node, NodeSpec(name="capture", type="capture", run_dir=""), bus=bus)  # type: ignore[arg-type]
     try:
         runner.begin(time.monotonic_ns())
@@ -478,7 +478,8 @@ def test_each_result_wakes_the_capture_loop_instead_of_waiting_for_its_tick(tmp_
         deadline = time.monotonic() + 25.0  # far below the 40 s that ticks alone would need
 
         def tracked() -> list[f.Skeleton]:
-            return [fr for top, fr in bus.published if top == "capture.skeleton" and not fr.flags & f.SKEL_LOST]
+            return [fr for top, fr, _ in bus.published if isinstance(fr, f.Skeleton) and top == "capture.skeleton"
+                and not fr.flags & f.SKEL_LOST]
 
         while len(tracked()) < 20 and not node.source.finished and time.monotonic() < deadline:
             runner.turn()
