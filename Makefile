@@ -6,6 +6,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 NPM_STAMP := services/stage/web/node_modules/.installed-stamp
+POSE_STAMP := $(VENV)/.pose-models-stamp
 DEMO_LAUNCH ?= launch/demo.toml
 # The demo's profile and performance are generated, not shipped (a few seconds, first run only),
 # one set per creature: `make demo CREATURE=spider` (dinosaur, mammoth, shark, spider, fox).
@@ -40,7 +41,15 @@ $(NPM_STAMP): services/stage/web/package.json services/stage/web/package-lock.js
 	npm ci --prefix services/stage/web --no-audit --no-fund --loglevel=error
 	touch $(NPM_STAMP)
 
-setup: $(STAMP) $(NPM_STAMP)
+# The webcam's lite and heavy pose models (the wheel has only the full one): MediaPipe's npm
+# package, pinned by package-lock.json, each file checked against its SHA-256 and copied into
+# the venv's mediapipe package (hw/sources/pose_models.py). Nothing is downloaded at run time.
+$(POSE_STAMP): $(STAMP) hw/sources/pose-models/package.json hw/sources/pose-models/package-lock.json hw/sources/pose_models.py
+	npm ci --prefix hw/sources/pose-models --no-audit --no-fund --loglevel=error
+	$(PY) -m hw.sources.pose_models install
+	touch $(POSE_STAMP)
+
+setup: $(STAMP) $(NPM_STAMP) $(POSE_STAMP)
 
 demo: setup $(DEMO_DIR)/profile.puppet
 	$(PUPPET) launch $(DEMO_LAUNCH) $(DEMO_SETS) $(DEMO_ARGS)
