@@ -48,6 +48,15 @@ after, default (8 runs) 85-96 Hz / 50-74 Hz / 70-196 ms / 0-7; after, ``realtime
 (``--servo-realtime 50``, 4 runs) 97-99 Hz / 81-92 Hz / 39-99 ms / 0. No heartbeat missed, no
 restart. The variants are in ``flood.json`` under ``variants``.
 
+Session 11 (2026-12-21): launch/demo.toml now sets ``realtime_priority = 50`` and this bench
+defaults to it. With the helper of another engineer loading one core, 7 runs still showed 0-2
+gaps over the watchdog (99-141 ms); the servo log showed the sync-read fallback and its retry
+behind them (three packet timeouts at 16 ms latency, about 100 ms in one call). With staged
+telemetry (one read on the wire per call, ``hw/dynamixel/sdk_bus.py``), interleaved A/B runs gave
+4 gaps before and 1 after in 3 pairs, and the final 4 runs (load 1.6-7.6) 96.6-98.5 Hz / 82-91 Hz /
+39-92 ms / 0; one recorder heartbeat (nice 10) came 1.6 s after the previous in one run, no
+restart. The run records the scheduling the servo actually got (``servo scheduling``).
+
 Writes ``bench/results/flood.json`` (with every earlier label's runs under ``variants``) and a
 copy of its figures under ``load`` in ``bench/results/hardening.json`` (other keys kept).
 
