@@ -160,6 +160,13 @@ class FastFeatureStep:
         """Frames stepped since the last reset."""
         return self._n
 
+    def recent_body(self, n: int) -> FloatArray:
+        """Body coordinates (n, 45) of the last ``n`` frames, newest last (a view), as
+        :meth:`FeatureExtractor.recent_body`."""
+        if not 0 < n <= self.hist:
+            raise ValueError(f"recent_body: n must be 1..{self.hist}, got {n}")
+        return self._wins[self._head][self.hist - n :]
+
     def step(self, positions: FloatArray) -> FloatArray:
         """Features (D,) of the newest frame (15, 3) (NaN = joint missing), a new array."""
         return self.step_into(positions).copy()
@@ -558,6 +565,13 @@ class Coupler:
             decision = int(self.classifier.svm.predict(x))
             seen = self.classifier.features.frames_seen
         decision = self.classifier.gate_one(x, decision, seen)
+        tg = self.classifier.template_gate
+        if tg is not None and decision >= 0:
+            # The last frames of body coordinates: the fast stepper's ring buffer, or the
+            # extractor's own history (the same values up to rounding).
+            ff = self._fast_features
+            window = ff.recent_body(tg.window) if ff is not None else self.classifier.features.recent_body(tg.window)
+            decision = tg.step(window, decision)
         state = self.queues.update(decision)
         if state.active < 0:
             return CouplingResult(decision, state, -1, None, None)

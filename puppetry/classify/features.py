@@ -309,6 +309,14 @@ class FeatureExtractor:
         (multiply by fps, fps squared for per-second units), as :meth:`step` applies them."""
         return self._wv.copy(), self._wa.copy()
 
+    def recent_body(self, n: int) -> FloatArray:
+        """The body coordinates (n, 15, 3) of the last ``n`` frames stepped, newest last (a
+        view; before ``n`` frames the first frame stands in for the earlier ones, as after a
+        reset); ``n`` at most :attr:`history_frames`."""
+        if not 0 < n <= self._hist:
+            raise ValueError(f"recent_body: n must be 1..{self._hist}, got {n}")
+        return self._buf[self._hist - n :]
+
     def body(self, r: FloatArray) -> FloatArray:
         """Step 3 of the module docs: root coordinates (..., 15, 3) to body coordinates (scaled
         and rest-relative for the robust recipe), with the current calibration."""

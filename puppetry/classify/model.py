@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 
 from puppetry.classify.features import NONE, NONE_LABEL, FeatureExtractor, FeatureSettings
 from puppetry.classify.svm import SvmDecision
+from puppetry.classify.template import TemplateGate
 from puppetry.human import JOINTS, NUM_JOINTS
 
 FloatArray = NDArray[np.float64]
@@ -82,6 +83,10 @@ class MotionClassifier:
     #: that class (K,). None: no gate (the paper recipe, and profiles made before it).
     gate_joints: NDArray[np.bool_] | None = None
     gate_min: FloatArray | None = None
+    #: Template gate (:mod:`puppetry.classify.template`), applied after the motion gate: a
+    #: cycle decision whose recent window of the class's joints looks like none of the
+    #: designer's windows of that cycle becomes None. None: no gate (profiles made before it).
+    template_gate: TemplateGate | None = None
 
     def __post_init__(self) -> None:
         self.features = FeatureExtractor(self.settings, self.reference_scale, self.reference_rest)
@@ -93,6 +98,13 @@ class MotionClassifier:
             self.gate_min = np.asarray(self.gate_min, dtype=np.float64).reshape(self.num_classes)
             if not np.all(np.isfinite(self.gate_min)) or np.any(self.gate_min < 0):
                 raise ValueError("gate_min must be finite and >= 0")
+        tg = self.template_gate
+        if tg is not None:
+            if tg.num_classes != self.num_classes:
+                raise ValueError(f"template gate has {tg.num_classes} classes, the classifier {self.num_classes}")
+            if tg.window > self.features.history_frames:
+                raise ValueError(f"template gate window {tg.window} exceeds the feature history "
+                                 f"({self.features.history_frames} frames)")
 
     @property
     def num_classes(self) -> int:
@@ -130,12 +142,33 @@ class MotionClassifier:
     def step(self, positions: FloatArray) -> int:
         """Decision for one new frame (15, 3)."""
         x = self.features.step(positions)
-        return self.gate_one(x, int(self.svm.predict(x)), self.features.frames_seen)
+        decision = self.gate_one(x, int(self.svm.predict(x)), self.features.frames_seen)
+        return self.template_one(decision)
 
-    def decide(self, features: FloatArray, seen: int | None = None) -> IntArray:
-        """Decisions (T,) for feature rows (T, D); ``seen``: as :meth:`gate`."""
+    def template_one(self, decision: int, window: FloatArray | None = None) -> int:
+        """The template gate on one decision (the live path): ``window`` the last frames of
+        body coordinates, newest last (default: the extractor's own history)."""
+        tg = self.template_gate
+        if decision < 0 or tg is None:
+            return decision
+        return tg.step(self.features.recent_body(tg.window) if window is None else window, decision)
+
+    def decide(self, features: FloatArray, seen: int | None = None,
+               body: FloatArray | None = None) -> IntArray:
+        """Decisions (T,) for feature rows (T, D); ``seen``: as :meth:`gate`; ``body``: the
+        rows' body coordinates (T, 15, 3) (:meth:`FeatureExtractor.body_coordinates`), which
+        the template gate needs (a ValueError without them when the classifier has one). The
+        gate's windows before row 0 repeat row 0, as the extractor's history after a reset."""
         x = np.atleast_2d(features)
-        return self.gate(x, np.asarray(self.svm.predict(x), dtype=np.int64), seen)
+        dec = self.gate(x, np.asarray(self.svm.predict(x), dtype=np.int64), seen)
+        if self.template_gate is None:
+            return dec
+        if body is None:
+            raise ValueError("this classifier has a template gate: decide() needs the body coordinates")
+        b = np.asarray(body, dtype=np.float64).reshape(-1, NUM_JOINTS, 3)
+        if b.shape[0] != dec.shape[0]:
+            raise ValueError(f"body coordinates have {b.shape[0]} frames, the features {dec.shape[0]}")
+        return self.template_gate.apply(b, dec)
 
     def motion_amplitude(self, features: FloatArray) -> FloatArray:
         """Per joint, the window's motion amplitude (T, 15) (or (15,) for one row): the norm of
@@ -179,7 +212,8 @@ class MotionClassifier:
 
     def predict(self, positions: FloatArray) -> IntArray:
         """Decisions (T,) for a whole take (T, 15, 3), as online from a reset."""
-        return self.decide(self.features.transform(positions), seen=0)
+        body = self.features.body_coordinates(positions)
+        return self.decide(self.features.features_of_body(body), seen=0, body=body)
 
     # -- explicit arrays --------------------------------------------------------------------------
 
@@ -217,6 +251,7 @@ class MotionClassifier:
                 "gate_joints": np.asarray(self.gate_joints, dtype=np.int64),
                 "gate_min": np.asarray(self.gate_min, dtype=np.float64),
             }),
+            **({} if self.template_gate is None else self.template_gate.to_arrays()),
         }
 
     @classmethod
@@ -265,4 +300,6 @@ class MotionClassifier:
             gate_joints=(None if "gate_joints" not in d
                          else np.asarray(d["gate_joints"], dtype=np.int64).astype(bool)),
             gate_min=None if "gate_min" not in d else np.asarray(d["gate_min"], dtype=np.float64),
+            # Added after version 1 shipped (optional, like the motion gate): none in older arrays.
+            template_gate=TemplateGate.from_arrays(d),
         )

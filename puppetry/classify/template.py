@@ -1,0 +1,306 @@
+"""Template gate: a cycle decision of the SVM must look like the designer's own motion.
+
+After the SVM (and the motion gate) says cycle ``c``, the last :attr:`TemplateGate.window`
+frames of the joints that class ``c`` moves (in the classifier's calibrated body coordinates:
+what :meth:`~puppetry.classify.features.FeatureExtractor.body_coordinates` computes, scaled to
+the designer and rest-relative) are compared with the designer's windows of that cycle. If the
+nearest one is farther than the class's threshold, the decision becomes None. Causal, pure
+numpy, no state of its own beyond two counters: the window is the feature extractor's history.
+
+**Descriptor** (:func:`descriptors`), of a window (W frames x 3J coordinates of the class's J
+joints): mean-centred, divided by its RMS displacement (plus a floor of :data:`FLOOR_M` = 2 cm,
+so a still limb's jitter is not shape); the velocity of that normalised window
+(``numpy.gradient``) divided by its own RMS (+ 1e-3); then the second-moment matrix
+``Z^T Z / W`` of ``Z = [position, velocity]`` (6J x 6J), its upper triangle weighted so the
+Euclidean distance of descriptors is the Frobenius distance of the matrices. Translation and
+scale of the window leave it unchanged (above the floor); the direction of the motion, which
+joints move together and in which phase, do not: a knock at the place of a wave is far.
+
+**Training** (:func:`puppetry.design.classifier.train_classifier` builds it with
+:func:`build_gate`): per class, the joints whose spread over a repetition (median over the
+repetitions of the norm of the per-axis std) is at least ``joint_fraction`` of the largest;
+the references are every full window inside each repetition; the threshold is
+``max(factor x quantile_q(leave-one-repetition-out distances), quantile_none_q(distances of the
+designer's none-take windows))``. A class with fewer than two repetitions of at least W frames
+has no leave-one-out distances and is not gated.
+
+Stored as explicit arrays in the classifier's (:meth:`TemplateGate.to_arrays`), no pickles.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+from numpy.typing import NDArray
+
+from puppetry.human import NUM_JOINTS
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+NONE = -1
+#: RMS displacement floor of the normalised window (metres, designer size).
+FLOOR_M = 0.02
+#: Floor of the velocity's RMS (per frame, in units of the normalised window).
+VEL_FLOOR = 1e-3
+#: The keys :meth:`TemplateGate.to_arrays` writes (all or none of them are in a classifier's).
+ARRAY_KEYS = ("template_window", "template_floor_m", "template_joints", "template_rows",
+              "template_refs", "template_threshold", "template_gated")
+
+
+def _triu(d: int) -> tuple[IntArray, IntArray, FloatArray]:
+    iu = np.triu_indices(d)
+    return iu[0], iu[1], np.where(iu[0] == iu[1], 1.0, np.sqrt(2.0))
+
+
+def descriptor_size(num_joints: int) -> int:
+    """Length of the descriptor of a window of ``num_joints`` joints."""
+    d = 6 * num_joints
+    return d * (d + 1) // 2
+
+
+def descriptors(windows: FloatArray, floor_m: float = FLOOR_M) -> FloatArray:
+    """Descriptors (N, F) of windows (N, W, 3J) (module docstring)."""
+    win = np.asarray(windows, dtype=np.float64)
+    _, w, d = win.shape
+    c = win - win.mean(axis=1, keepdims=True)
+    rms = np.sqrt(np.mean(np.sum(c * c, axis=2), axis=1))
+    c = c / (rms + floor_m)[:, None, None]
+    v = np.gradient(c, axis=1) if w > 1 else np.zeros_like(c)
+    v = v / (np.sqrt(np.mean(np.sum(v * v, axis=2), axis=1)) + VEL_FLOOR)[:, None, None]
+    z = np.concatenate([c, v], axis=2)
+    m = np.einsum("nwi,nwj->nij", z, z) / w
+    i, j, wgt = _triu(2 * d)
+    return m[:, i, j] * wgt  # type: ignore[no-any-return]
+
+
+def full_windows(x: FloatArray, window: int) -> FloatArray:
+    """Every full window (T - W + 1, W, D) of rows (T, D) (none if T < W)."""
+    if x.shape[0] < window:
+        return np.zeros((0, window, x.shape[1]))
+    return np.moveaxis(sliding_window_view(x, window, axis=0), -1, 1)
+
+
+def padded_windows(x: FloatArray, window: int) -> FloatArray:
+    """The window ending at every frame (T, W, D) of rows (T, D), the first frame repeated
+    before the start (as the feature extractor's history is after a reset)."""
+    pad = np.concatenate([np.repeat(x[:1], window - 1, axis=0), x], axis=0)
+    return full_windows(pad, window)
+
+
+def nearest_distance(q: FloatArray, refs: FloatArray) -> FloatArray:
+    """Euclidean distance (N,) of each row of ``q`` to its nearest row of ``refs``."""
+    if refs.shape[0] == 0:
+        return np.full(q.shape[0], np.inf)
+    d2 = (np.einsum("nf,nf->n", q, q)[:, None] + np.einsum("mf,mf->m", refs, refs)[None, :]
+          - 2.0 * q @ refs.T)
+    return np.sqrt(np.maximum(d2.min(axis=1), 0.0))  # type: ignore[no-any-return]
+
+
+class TemplateGate:
+    """The per-class template gate (module docstring): joints (K, 15) bool, references (per
+    class (M_c, F_c)), thresholds (K,), which classes are gated (K,), the window length."""
+
+    def __init__(self, joints: NDArray[np.bool_], refs: Sequence[FloatArray], threshold: FloatArray,
+                 gated: NDArray[np.bool_], window: int, floor_m: float = FLOOR_M) -> None:
+        self.joints = np.asarray(joints, dtype=bool)
+        k = self.joints.shape[0] if self.joints.ndim == 2 else -1
+        if self.joints.shape != (k, NUM_JOINTS) or k < 1:
+            raise ValueError(f"template gate joints must be (K, {NUM_JOINTS}), got {self.joints.shape}")
+        self.window = int(window)
+        if self.window < 2:
+            raise ValueError(f"template gate window must be at least 2 frames, got {window!r}")
+        self.floor_m = float(floor_m)
+        if not (np.isfinite(self.floor_m) and self.floor_m > 0.0):
+            raise ValueError(f"template gate floor must be positive, got {floor_m!r}")
+        self.threshold = np.asarray(threshold, dtype=np.float64).reshape(-1)
+        self.gated = np.asarray(gated, dtype=bool).reshape(-1)
+        if self.threshold.shape != (k,) or self.gated.shape != (k,) or len(refs) != k:
+            raise ValueError("template gate: joints, references, thresholds and gated disagree in classes")
+        if not np.all(np.isfinite(self.threshold)) or np.any(self.threshold < 0):
+            raise ValueError("template gate thresholds must be finite and >= 0")
+        self.refs: list[FloatArray] = []
+        for c in range(k):
+            nj = int(self.joints[c].sum())
+            r = np.ascontiguousarray(np.asarray(refs[c], dtype=np.float64))
+            if self.gated[c]:
+                if nj == 0 or r.ndim != 2 or r.shape[0] == 0 or r.shape[1] != descriptor_size(nj):
+                    raise ValueError(f"template gate class {c}: references {r.shape} do not fit "
+                                     f"{nj} joints ({descriptor_size(nj)} columns)")
+                if not np.all(np.isfinite(r)):
+                    raise ValueError(f"template gate class {c}: references hold NaN or Inf")
+            self.refs.append(r.reshape(-1, descriptor_size(nj)) if nj else np.zeros((0, 0)))
+        # Per class: flat coordinate indices of its joints, |r|^2 of its references, and the
+        # flat upper-triangle indices and weights of its (6J x 6J) moment matrix.
+        self._cols = [np.flatnonzero(np.repeat(j, 3)) for j in self.joints]
+        self._ref_sq = [np.einsum("mf,mf->m", r, r) for r in self.refs]
+        self._tri = []
+        for c in range(k):
+            d = 6 * int(self.joints[c].sum())
+            i, j, wgt = _triu(d)
+            self._tri.append((i * d + j, wgt / self.window))
+        #: Cycle decisions looked at and turned into None since construction (live statistics).
+        self.checked = 0
+        self.vetoed = 0
+
+    @property
+    def num_classes(self) -> int:
+        return int(self.joints.shape[0])
+
+    # -- batch ----------------------------------------------------------------------------------
+
+    def distances(self, body: FloatArray, cls: int, windows: str = "padded") -> FloatArray:
+        """Distance of the window ending at every frame of body coordinates (T, 15, 3) to class
+        ``cls``'s references (``windows="full"``: only full windows, T - W + 1 of them)."""
+        x = np.asarray(body, dtype=np.float64).reshape(-1, 3 * NUM_JOINTS)[:, self._cols[cls]]
+        win = padded_windows(x, self.window) if windows == "padded" else full_windows(x, self.window)
+        if win.shape[0] == 0:
+            return np.zeros(0)
+        return nearest_distance(descriptors(win, self.floor_m), self.refs[cls])
+
+    def apply(self, body: FloatArray, decisions: IntArray) -> IntArray:
+        """Batch gate: decisions (T,) of a take whose body coordinates are (T, 15, 3), the
+        window of frame t padded with frame 0 before the start (:func:`padded_windows`)."""
+        dec = np.asarray(decisions, dtype=np.int64).copy()
+        x = np.asarray(body, dtype=np.float64).reshape(-1, 3 * NUM_JOINTS)
+        for c in range(self.num_classes):
+            t = np.flatnonzero(dec == c)
+            if t.size == 0 or not self.gated[c]:
+                continue
+            win = padded_windows(x[:, self._cols[c]], self.window)[t]
+            far = nearest_distance(descriptors(win, self.floor_m), self.refs[c]) > self.threshold[c]
+            dec[t[far]] = NONE
+        return dec
+
+    # -- online ---------------------------------------------------------------------------------
+
+    def distance_one(self, window: FloatArray, cls: int) -> float:
+        """Distance of one window (W, 15, 3) or (W, 45) to class ``cls``'s references."""
+        x = np.asarray(window).reshape(self.window, 3 * NUM_JOINTS)[:, self._cols[cls]]
+        c = x - x.mean(axis=0)
+        c *= 1.0 / (np.sqrt(float(np.sum(c * c)) / self.window) + self.floor_m)
+        v = np.gradient(c, axis=0)
+        v *= 1.0 / (np.sqrt(float(np.sum(v * v)) / self.window) + VEL_FLOOR)
+        z = np.concatenate([c, v], axis=1)
+        idx, wgt = self._tri[cls]
+        f = z.T.dot(z).reshape(-1)[idx] * wgt
+        r = self.refs[cls]
+        d2 = self._ref_sq[cls] - 2.0 * r.dot(f)
+        return float(np.sqrt(max(float(d2.min()) + float(f.dot(f)), 0.0)))
+
+    def step(self, window: FloatArray, decision: int) -> int:
+        """The gated decision of one frame: ``window`` the last W frames of body coordinates
+        (W, 15, 3) or (W, 45), newest last; ``decision`` the SVM's (after the motion gate)."""
+        if decision < 0 or not self.gated[decision]:
+            return decision
+        self.checked += 1
+        if self.distance_one(window, decision) > self.threshold[decision]:
+            self.vetoed += 1
+            return NONE
+        return decision
+
+    # -- explicit arrays ------------------------------------------------------------------------
+
+    def to_arrays(self) -> dict[str, Any]:
+        """The gate's entries of :meth:`MotionClassifier.to_arrays` (:data:`ARRAY_KEYS`)."""
+        return {
+            "template_window": int(self.window),
+            "template_floor_m": float(self.floor_m),
+            "template_joints": self.joints.astype(np.int64),
+            "template_rows": np.array([r.shape[0] for r in self.refs], dtype=np.int64),
+            "template_refs": np.concatenate([r.reshape(-1) for r in self.refs]).astype(np.float64),
+            "template_threshold": self.threshold.copy(),
+            "template_gated": self.gated.astype(np.int64),
+        }
+
+    @classmethod
+    def from_arrays(cls, d: Mapping[str, Any]) -> TemplateGate | None:
+        """Inverse of :meth:`to_arrays`; None when ``d`` holds no gate (classifiers made
+        before it); a ValueError when it holds part of one or the parts disagree."""
+        present = [k for k in ARRAY_KEYS if k in d]
+        if not present:
+            return None
+        if len(present) != len(ARRAY_KEYS):
+            missing = [k for k in ARRAY_KEYS if k not in d]
+            raise ValueError(f"template gate incomplete: missing {', '.join(missing)}")
+        joints = np.asarray(d["template_joints"], dtype=np.int64)
+        if joints.ndim != 2 or joints.shape[1] != NUM_JOINTS or not np.all((joints == 0) | (joints == 1)):
+            raise ValueError(f"template_joints must be (K, {NUM_JOINTS}) of 0/1, got shape {joints.shape}")
+        rows = np.asarray(d["template_rows"], dtype=np.int64).reshape(-1)
+        flat = np.asarray(d["template_refs"], dtype=np.float64).reshape(-1)
+        if rows.shape != (joints.shape[0],) or np.any(rows < 0):
+            raise ValueError("template_rows must hold one count >= 0 per class")
+        sizes = [int(n) * descriptor_size(int(j.sum())) for n, j in zip(rows, joints)]
+        if sum(sizes) != flat.size:
+            raise ValueError(f"template_refs has {flat.size} values, the rows and joints need {sum(sizes)}")
+        refs, at = [], 0
+        for n, j, size in zip(rows, joints, sizes):
+            refs.append(flat[at : at + size].reshape(int(n), descriptor_size(int(j.sum()))))
+            at += size
+        return cls(joints.astype(bool), refs, np.asarray(d["template_threshold"], dtype=np.float64),
+                   np.asarray(d["template_gated"], dtype=np.int64).astype(bool),
+                   int(np.asarray(d["template_window"])), float(np.asarray(d["template_floor_m"])))
+
+
+def class_joints(reps: Sequence[FloatArray], fraction: float) -> NDArray[np.bool_]:
+    """Joints (15,) whose spread in the repetitions (median over them of the norm of the
+    per-axis std, body coordinates) is at least ``fraction`` of the largest joint's."""
+    amp = np.median([np.linalg.norm(r.std(axis=0), axis=-1) for r in reps], axis=0)
+    return np.asarray(amp >= fraction * float(amp.max())) if float(amp.max()) > 0 else np.zeros(NUM_JOINTS, bool)
+
+
+def build_gate(reps_by_class: Sequence[Sequence[FloatArray]], none_takes: Sequence[FloatArray],
+               window: int, joint_fraction: float, quantile: float, factor: float,
+               none_quantile: float, floor_m: float = FLOOR_M) -> tuple[TemplateGate, dict[str, Any]]:
+    """The gate from the designer's repetitions of each class (body coordinates, each
+    (T_r, 15, 3); class i = entry i) and none takes (body coordinates), with what it found
+    per class (joints, leave-one-out and none quantiles, threshold) for the training info."""
+    k = len(reps_by_class)
+    joints = np.zeros((k, NUM_JOINTS), dtype=bool)
+    refs: list[FloatArray] = []
+    thr = np.zeros(k)
+    gated = np.zeros(k, dtype=bool)
+    info: dict[str, Any] = {"loro_quantile": [], "none_quantile": [], "reference_windows": []}
+    none_flat = [np.asarray(b, dtype=np.float64).reshape(-1, 3 * NUM_JOINTS) for b in none_takes]
+    for c, reps in enumerate(reps_by_class):
+        reps = [np.asarray(r, dtype=np.float64) for r in reps if r.shape[0] > 0]
+        if not reps:
+            refs.append(np.zeros((0, 0)))
+            for values in info.values():
+                values.append(None)
+            continue
+        joints[c] = class_joints(reps, joint_fraction)
+        cols = np.flatnonzero(np.repeat(joints[c], 3))
+        size = descriptor_size(int(joints[c].sum()))
+        per = []
+        for r in reps:
+            w = full_windows(r.reshape(-1, 3 * NUM_JOINTS)[:, cols], window)
+            per.append(descriptors(w, floor_m) if w.shape[0] else np.zeros((0, size)))
+        ref = np.concatenate(per)
+        loo = []
+        for i, d in enumerate(per):
+            others = np.concatenate([p for j, p in enumerate(per) if j != i])
+            if d.shape[0] and others.shape[0]:
+                loo.append(nearest_distance(d, others))
+        q_loro = q_none = None
+        if loo and ref.shape[0]:
+            q_loro = float(np.quantile(np.concatenate(loo), quantile))
+            thr[c] = factor * q_loro
+            nw = [full_windows(b[:, cols], window) for b in none_flat]
+            nw = [w for w in nw if w.shape[0]]
+            if nw:
+                q_none = float(np.quantile(nearest_distance(descriptors(np.concatenate(nw), floor_m), ref),
+                                           none_quantile))
+                thr[c] = max(thr[c], q_none)
+            gated[c] = bool(np.isfinite(thr[c]))
+            thr[c] = thr[c] if gated[c] else 0.0
+        refs.append(ref if gated[c] else np.zeros((0, size)))
+        info["loro_quantile"].append(None if q_loro is None else round(q_loro, 4))
+        info["none_quantile"].append(None if q_none is None else round(q_none, 4))
+        info["reference_windows"].append(int(ref.shape[0]) if gated[c] else 0)
+    info["threshold"] = [round(float(t), 4) if g else None for t, g in zip(thr, gated)]
+    info["joints"] = [np.flatnonzero(j).tolist() for j in joints]
+    return TemplateGate(joints, refs, thr, gated, window, floor_m), info
