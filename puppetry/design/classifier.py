@@ -79,6 +79,7 @@ runtime decision is :class:`puppetry.classify.svm.SvmDecision` (numpy only).
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import time
 from collections.abc import Iterable, Mapping, Sequence
@@ -106,15 +107,29 @@ from puppetry.classify.model import (
     window_amplitude,
 )
 from puppetry.classify.svm import SvmDecision, arrays_from_sklearn
+from puppetry.classify.template import TemplateGate, build_gate
 from puppetry.human import INDEX, JOINTS, NUM_JOINTS
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 __all__ = [
-    "ARRAYS_FORMAT", "ARRAYS_VERSION", "NONE", "NONE_LABEL", "RECIPES", "ClassifierConfig",
-    "FeatureExtractor", "FeatureSettings", "MotionClassifier", "body_scale", "estimate_period",
-    "fill_missing", "hold_last", "train_classifier",
+    "ARRAYS_FORMAT",
+    "ARRAYS_VERSION",
+    "NONE",
+    "NONE_LABEL",
+    "RECIPES",
+    "ClassifierConfig",
+    "FeatureExtractor",
+    "FeatureSettings",
+    "MotionClassifier",
+    "TemplateGate",
+    "body_scale",
+    "estimate_period",
+    "fill_missing",
+    "gate_repetitions",
+    "hold_last",
+    "train_classifier",
 ]
 
 RECIPES: tuple[str, ...] = ("paper", "robust")
@@ -162,6 +177,7 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         "augment_joint_gain": 0.0,
         "max_frames_per_take": 240,
         "motion_gate": 0.0,
+        "template_gate": False,
     },
     "robust": {
         "derivative_window": 15,
@@ -264,6 +280,14 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         # designer's own held-out repetitions (0 / 0.15 / 0.2 / 0.25) 92.6 / 92.6 / 92.3 /
         # 91.4 %. The rule: the largest gate costing at most half a point on either accuracy.
         "motion_gate": 0.2,
+        # Template gate (puppetry.classify.template), on since 2026-12-21. Chosen on UTD-MHAD
+        # s1-s4 (arms and legs sets, three training seeds) with ReActIdle 000/002 as idle
+        # standing, the development people only; the benchmark's other people never took part.
+        # Mean per-class / false triggers on other actions / idle: arms 76.8 / 15.5 / 2.6 ->
+        # 78.1 / 7.6 / 1.0 %, legs 93.8 / 7.4 / 0.9 -> 93.7 / 1.1 / 0.1 % (boxing 87.7 -> 81.5).
+        # Window 15, joint fraction 0.3, threshold max(1.5 x p95 of the leave-one-repetition-out
+        # distances, p10 of the none takes' distances) (the template_* fields below).
+        "template_gate": True,
     },
 }
 
@@ -360,6 +384,20 @@ class ClassifierConfig:
     #: Per-joint amplitude spread of the augmentation (sd of the log gain; 0 = one gain for
     #: the whole body): a naive user's limbs do not all exaggerate alike.
     augment_joint_gain: float | None = None
+    #: Template gate (:mod:`puppetry.classify.template`): after the SVM and the motion gate, a
+    #: cycle decision becomes None when the last ``template_window`` frames of the class's
+    #: joints look like none of the designer's windows of that cycle.
+    template_gate: bool | None = None
+    #: Frames of the template gate's window (at most the feature history).
+    template_window: int = 15
+    #: The gate looks at the joints moving at least this fraction of the class's most moving one.
+    template_joint_fraction: float = 0.3
+    #: Threshold: ``template_factor`` times this quantile of the designer's leave-one-repetition-
+    #: out distances ...
+    template_quantile: float = 0.95
+    template_factor: float = 1.5
+    #: ... and never below this quantile of the designer's none takes' distances to the class.
+    template_none_quantile: float = 0.1
     c_grid: tuple[float, ...] = (3.0, 30.0)
     gamma_grid: tuple[float, ...] = (0.5, 1.0, 2.0)
     cv_folds: int = 3
@@ -387,6 +425,18 @@ class ClassifierConfig:
             raise ValueError(f"near_miss_none: unknown plane {bad[0]!r}; use any of "
                              f"{', '.join(map(repr, NEAR_MISS_PLANES))} (body axes: x side to side, "
                              "y up, z front to back)")
+        w = self.template_window
+        if isinstance(w, bool) or not isinstance(w, int) or w < 2:
+            raise ValueError(f"template_window must be an integer of at least 2 frames, got {w!r}")
+        for name, lo, hi, lo_open in (("template_joint_fraction", 0.0, 1.0, True),
+                                      ("template_quantile", 0.0, 1.0, False),
+                                      ("template_none_quantile", 0.0, 1.0, False)):
+            value = float(getattr(self, name))
+            if not (math.isfinite(value) and (lo < value if lo_open else lo <= value) and value <= hi):
+                raise ValueError(f"{name} must be in {'(' if lo_open else '['}{lo:g}, {hi:g}], got {value!r}")
+        factor = float(self.template_factor)
+        if not (math.isfinite(factor) and factor > 0.0):
+            raise ValueError(f"template_factor must be finite and greater than 0, got {factor!r}")
         if self.cv_folds < 2 and (len(self.c_grid) > 1 or len(self.gamma_grid) > 1):
             raise ValueError("a grid search needs cv_folds >= 2")
 
@@ -754,6 +804,8 @@ def train_classifier(
     rng: np.random.Generator | None = None,
     none_takes: list[Any] | None = None,
     performer_takes: Sequence[tuple[Mapping[str, Any], Any]] | None = None,
+    cycle_repetitions: Mapping[str, Sequence[int]] | None = None,
+    none_repetitions: Sequence[Sequence[int] | None] | None = None,
 ) -> MotionClassifier:
     """Train the motion classifier from the designer's takes.
 
@@ -771,6 +823,12 @@ def train_classifier(
             ``(cycles, rest)``, their own short take of some cycles (class name -> (T, 15, 3))
             and their rest take. Each is seen through the performer's own calibration, as the
             live classifier sees them once calibrated on that rest take.
+        cycle_repetitions: optional, per class name, the frame counts of the repetitions the
+            cycle take joins, in order (they must add up to the take's frames): the template
+            gate's references and leave-one-out (:func:`gate_repetitions`). A class without
+            them is cut into equal chunks.
+        none_repetitions: optional, per none take (in order), the frame counts of the separate
+            recordings it joins: the template gate's none windows stay inside each.
 
     Returns:
         the classifier; ``info`` holds the chosen C and gamma, the CV scores, sample counts and
@@ -860,6 +918,10 @@ def train_classifier(
             dst.add(feats[idx], NONE, _blocks(src[idx], n_src, folds))
 
     none_bodies = [ext.body_coordinates(_positions(extra)) for extra in none_takes or []]
+    # The template gate's none windows (not the near misses), inside each recording.
+    designer_none = [piece for k, b in enumerate(none_bodies)
+                     for piece in gate_repetitions(b, (none_repetitions or [None] * len(none_bodies))[k]
+                                                   or [b.shape[0]], 1, f"none take {k}")]
     # Near misses: the same limbs at the same place, moving another way (a knock for a wave).
     none_bodies += [near_miss(b, plane) for plane in cfg.near_miss_none or () for b in bodies.values()]
     for body in none_bodies:
@@ -990,6 +1052,18 @@ def train_classifier(
         scale=scale,
     )
     gate_joints, gate_min = _motion_gate(ext, bodies, names, float(cfg.motion_gate or 0.0))
+    template = None
+    template_info: dict[str, Any] | None = None
+    if cfg.template_gate:
+        if cfg.template_window > ext.history_frames:
+            raise ValueError(f"template_window {cfg.template_window} exceeds the feature history of "
+                             f"this recipe ({ext.history_frames} frames)")
+        reps = [gate_repetitions(bodies[c], (cycle_repetitions or {}).get(name), cfg.template_window, name)
+                for c, name in enumerate(names)]
+        template, template_info = build_gate(
+            reps, designer_none, cfg.template_window, float(cfg.template_joint_fraction),
+            float(cfg.template_quantile), float(cfg.template_factor), float(cfg.template_none_quantile))
+        template_info["repetitions"] = [[int(r.shape[0]) for r in rs] for rs in reps]
     info = {
         "C": best[0],
         "gamma_per_dim": best[1],
@@ -1001,6 +1075,7 @@ def train_classifier(
         "n_support": int(svm.support_vectors.shape[0]),
         "still_joints": [JOINTS[j] for j in np.flatnonzero(still)],
         "ignored_joints": [JOINTS[j] for j in np.flatnonzero(ignored)],
+        **({} if template_info is None else {"template_gate": template_info}),
         "train_s": round(time.perf_counter() - t_start, 3),
         "config": {k: (list(v) if isinstance(v, tuple) else v)
                    for k, v in dataclasses.asdict(cfg).items()},
@@ -1016,7 +1091,31 @@ def train_classifier(
         sklearn_model=svc,
         gate_joints=gate_joints,
         gate_min=gate_min,
+        template_gate=template,
     )
+
+
+def gate_repetitions(body: FloatArray, lengths: Sequence[int] | None, window: int,
+                     name: str = "") -> list[FloatArray]:
+    """The repetitions (body coordinates) of one cycle take for the template gate.
+
+    ``lengths``: the frame counts of the repetitions the take joins (the real-people designer
+    takes know them: one clip's core each; ``puppet design fit`` knows them for a take aligned
+    to whole clip cycles). Without them the take is cut into equal chunks, as many as fit two
+    windows each, between 2 and 4: a take holds a few repetitions of the cycle, so a chunk
+    holds about one, and leaving one out measures how the designer's motion varies over the
+    take. Windows never straddle a boundary (joined repetitions are separate recordings).
+    """
+    n = body.shape[0]
+    if lengths is None:
+        k = max(2, min(4, n // (2 * window)))
+        edges = np.linspace(0, n, k + 1).round().astype(np.int64)
+    else:
+        lens = [int(v) for v in lengths]
+        if any(v < 0 for v in lens) or sum(lens) != n:
+            raise ValueError(f"cycle_repetitions of {name!r}: {lens} do not add up to the take's {n} frames")
+        edges = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
+    return [body[a:b] for a, b in itertools.pairwise(edges.tolist()) if b > a]
 
 
 def _motion_gate(ext: FeatureExtractor, bodies: Mapping[int, FloatArray], names: Sequence[str],

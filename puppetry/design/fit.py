@@ -681,9 +681,17 @@ def fit_profile(
     # 5. classifier -------------------------------------------------------------------------
     pg.start("classifier")
     rng = np.random.default_rng(spec.seed)
+    # The template gate's repetitions: the aligned take's clip cycles when each is at least
+    # two gate windows long, else (None) train_classifier's equal chunks.
+    cycle_reps: dict[str, list[int]] = {}
+    for name, pos in cycle_pos.items():
+        m = clips[name].num_frames
+        if m >= 2 * spec.classifier.template_window and pos.shape[0] >= 2 * m and pos.shape[0] % m == 0:
+            cycle_reps[name] = [m] * (pos.shape[0] // m)
     try:
         clf = train_classifier(cycle_pos, rest_pos, fps, spec.classifier, rng,
-                               none_takes=none_pos or None, performer_takes=performer_pos or None)
+                               none_takes=none_pos or None, performer_takes=performer_pos or None,
+                               cycle_repetitions=cycle_reps or None)
     except ValueError as exc:
         raise DesignError(f"classifier: {exc}") from None
     pg.end()

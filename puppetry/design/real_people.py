@@ -281,6 +281,11 @@ class DesignerTakes:
     none: list[FloatArray]
     #: Enrolment (optional): per performer, their short take of each cycle and their rest take.
     performers: list[tuple[dict[str, FloatArray], FloatArray]] = field(default_factory=list)
+    #: Per cycle: the frame counts of the repetition cores its take joins (the template gate's
+    #: repetitions, ``train_classifier(cycle_repetitions=...)``).
+    cycle_reps: dict[str, list[int]] = field(default_factory=dict)
+    #: Per none take: the frame counts of the clips it joins (``none_repetitions``).
+    none_reps: list[list[int]] = field(default_factory=list)
 
 
 def _in_fold(ds: Dataset, person: str, action: str, fold: int | None, keep: bool) -> list[Clip]:
@@ -295,6 +300,7 @@ def designer_takes(ds: Dataset, cset: CycleSet, person: str,
     """The designer's takes (module docstring); ``exclude_fold`` leaves one repetition fold
     (:data:`REP_FOLDS`) of every action out."""
     cycles = {}
+    reps_of: dict[str, list[int]] = {}
     for action, cls in cset.cycles.items():
         reps = _in_fold(ds, person, action, exclude_fold, keep=False)
         cores = [c.positions[slice(*core_span(c.positions, FPS, cset.margin_s))] for c in reps]
@@ -302,12 +308,16 @@ def designer_takes(ds: Dataset, cset: CycleSet, person: str,
         if not cores:
             raise ValueError(f"{ds.name}: designer {person} has no usable {action!r} repetition")
         cycles[cls] = np.concatenate(cores)
+        reps_of[cls] = [int(p.shape[0]) for p in cores]
     none: list[FloatArray] = []
+    none_reps: list[list[int]] = []
     for action in cset.designer_none:
         takes = [c.positions for c in _in_fold(ds, person, action, exclude_fold, keep=False)]
         if takes:
             none.append(np.concatenate(takes))
-    return DesignerTakes(cycles, rest_take(ds, person, cset.rest_actions), none)
+            none_reps.append([int(p.shape[0]) for p in takes])
+    return DesignerTakes(cycles, rest_take(ds, person, cset.rest_actions), none, cycle_reps=reps_of,
+                         none_reps=none_reps)
 
 
 @dataclass
@@ -373,7 +383,9 @@ def default_trainer(config: ClassifierConfig | None = None, seed: int = 0) -> Tr
 
     def train(t: DesignerTakes) -> MotionClassifier:
         return train_classifier(t.cycles, t.rest, FPS, config, np.random.default_rng(seed),
-                                none_takes=t.none or None, performer_takes=t.performers or None)
+                                none_takes=t.none or None, performer_takes=t.performers or None,
+                                cycle_repetitions=t.cycle_reps or None,
+                                none_repetitions=t.none_reps or None)
 
     return train
 
