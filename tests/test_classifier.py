@@ -346,14 +346,16 @@ def test_near_miss_none_keeps_the_cycles_and_rejects_them_turned() -> None:
     """``near_miss_none``: the cycle takes turned to another direction join None. Another
     session of the designer's cycles is still recognised as well as without it, and the same
     session turned (the same limbs at the same place, moving another way) falls into None far
-    more often. Off (empty) in both recipes; planes are checked by name."""
+    more often. Off (empty) in both recipes; planes are checked by name. (Without the template
+    gate, which rejects turned motions by itself: test_template_gate_vetoes_a_near_miss_...)"""
     from puppetry.design.classifier import near_miss
 
     _, takes, rest = _designer("mammoth")
     _, later, _ = _designer("mammoth", seed=7, seconds=6.0)
     recall, rejected, generated = {}, {}, {}
     for planes in ((), ("xz",)):
-        cfg = ClassifierConfig(recipe="robust", near_miss_none=planes, c_grid=(3.0,), gamma_grid=(1.0,))
+        cfg = ClassifierConfig(recipe="robust", near_miss_none=planes, c_grid=(3.0,), gamma_grid=(1.0,),
+                               template_gate=False)
         clf = train_classifier(takes, rest, FPS, cfg, np.random.default_rng(2))
         clf.calibrate(rest)
         recall[planes] = [float(np.mean(clf.predict(later[c]) == k)) for k, c in enumerate(clf.classes)]
@@ -420,7 +422,8 @@ def test_old_arrays_without_new_keys_still_load() -> None:
 
 def test_motion_gate_only_removes_cycles_where_their_joints_stand_still() -> None:
     cr, trained = _trained("dinosaur", "robust")
-    d = trained.to_arrays()
+    # The motion gate alone (the template gate, after it, has its own tests).
+    d = {k: v for k, v in trained.to_arrays().items() if not k.startswith("template_")}
     clf = MotionClassifier.from_arrays(d)  # a copy: the cached one stays uncalibrated
     assert clf.gate_joints is not None and clf.gate_min is not None
     assert clf.gate_joints.shape == (clf.num_classes, 15) and clf.gate_joints.any(axis=1).all()

@@ -245,19 +245,26 @@ class TemplateGate:
                    int(np.asarray(d["template_window"])), float(np.asarray(d["template_floor_m"])))
 
 
-def class_joints(reps: Sequence[FloatArray], fraction: float) -> NDArray[np.bool_]:
+def class_joints(reps: Sequence[FloatArray], fraction: float,
+                 ignored: NDArray[np.bool_] | None = None) -> NDArray[np.bool_]:
     """Joints (15,) whose spread in the repetitions (median over them of the norm of the
-    per-axis std, body coordinates) is at least ``fraction`` of the largest joint's."""
+    per-axis std, body coordinates) is at least ``fraction`` of the largest joint's; joints
+    ``ignored`` (15,) never count (the classifier's ``ignore_joints``)."""
     amp = np.median([np.linalg.norm(r.std(axis=0), axis=-1) for r in reps], axis=0)
-    return np.asarray(amp >= fraction * float(amp.max())) if float(amp.max()) > 0 else np.zeros(NUM_JOINTS, bool)
+    if ignored is not None:
+        amp = np.where(ignored, 0.0, amp)
+    top = float(amp.max())
+    return np.asarray(amp >= fraction * top) if top > 0 else np.zeros(NUM_JOINTS, dtype=bool)
 
 
 def build_gate(reps_by_class: Sequence[Sequence[FloatArray]], none_takes: Sequence[FloatArray],
                window: int, joint_fraction: float, quantile: float, factor: float,
-               none_quantile: float, floor_m: float = FLOOR_M) -> tuple[TemplateGate, dict[str, Any]]:
+               none_quantile: float, floor_m: float = FLOOR_M,
+               ignored: NDArray[np.bool_] | None = None) -> tuple[TemplateGate, dict[str, Any]]:
     """The gate from the designer's repetitions of each class (body coordinates, each
     (T_r, 15, 3); class i = entry i) and none takes (body coordinates), with what it found
-    per class (joints, leave-one-out and none quantiles, threshold) for the training info."""
+    per class (joints, leave-one-out and none quantiles, threshold) for the training info.
+    ``ignored`` (15,): joints the gate never looks at (the classifier's ``ignore_joints``)."""
     k = len(reps_by_class)
     joints = np.zeros((k, NUM_JOINTS), dtype=bool)
     refs: list[FloatArray] = []
@@ -272,7 +279,12 @@ def build_gate(reps_by_class: Sequence[Sequence[FloatArray]], none_takes: Sequen
             for values in info.values():
                 values.append(None)
             continue
-        joints[c] = class_joints(reps, joint_fraction)
+        joints[c] = class_joints(reps, joint_fraction, ignored)
+        if not joints[c].any():  # every joint it moves is ignored: nothing to compare
+            refs.append(np.zeros((0, 0)))
+            for values in info.values():
+                values.append(None)
+            continue
         cols = np.flatnonzero(np.repeat(joints[c], 3))
         size = descriptor_size(int(joints[c].sum()))
         per = []

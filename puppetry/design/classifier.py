@@ -899,12 +899,14 @@ def train_classifier(
     for _ in range(int(cfg.augment_copies or 0)):
         x, src = _augment(rest_body_take, rest_body, cfg, fps, gen, tempo=False)
         add(samples, x, src, n, NONE)
+    gesture_bodies: list[FloatArray] = []
     for _ in range(int(cfg.gesture_takes or 0)):
         n = round(8.0 * fps)
         x = _gestures(ref_rest, n, fps, gen)
         x = x - ref_rest if settings.subtract_rest else x
         x, src = _augment(x, rest_body, cfg, fps, gen, tempo=False)
         add(generated if cfg.gesture_filter else samples, x, src, n, NONE)
+        gesture_bodies.append(x)
     def add_chunks(body: FloatArray, src: FloatArray, n_src: int, cap: int) -> None:
         # Features over the whole take (no warm-up per chunk), kept per 3 s chunk: the frame
         # cap is per source take, and a long free-motion take is worth more than 90 frames.
@@ -918,10 +920,11 @@ def train_classifier(
             dst.add(feats[idx], NONE, _blocks(src[idx], n_src, folds))
 
     none_bodies = [ext.body_coordinates(_positions(extra)) for extra in none_takes or []]
-    # The template gate's none windows (not the near misses), inside each recording.
+    # The template gate's none windows (not the near misses), inside each recording; without
+    # any none take of the designer, the generated gesture takes stand in for them.
     designer_none = [piece for k, b in enumerate(none_bodies)
                      for piece in gate_repetitions(b, (none_repetitions or [None] * len(none_bodies))[k]
-                                                   or [b.shape[0]], 1, f"none take {k}")]
+                                                   or [b.shape[0]], 1, f"none take {k}")] or gesture_bodies
     # Near misses: the same limbs at the same place, moving another way (a knock for a wave).
     none_bodies += [near_miss(b, plane) for plane in cfg.near_miss_none or () for b in bodies.values()]
     for body in none_bodies:
@@ -1062,7 +1065,8 @@ def train_classifier(
                 for c, name in enumerate(names)]
         template, template_info = build_gate(
             reps, designer_none, cfg.template_window, float(cfg.template_joint_fraction),
-            float(cfg.template_quantile), float(cfg.template_factor), float(cfg.template_none_quantile))
+            float(cfg.template_quantile), float(cfg.template_factor), float(cfg.template_none_quantile),
+            ignored=ignored)
         template_info["repetitions"] = [[int(r.shape[0]) for r in rs] for rs in reps]
     info = {
         "C": best[0],
