@@ -360,8 +360,9 @@ def test_free_motion_takes_reach_the_classifier(
     seen: dict[str, object] = {}
 
     def fake_train(cycle_takes, rest_take, fps, config=None, rng=None, none_takes=None,  # type: ignore[no-untyped-def]
-                   performer_takes=None):
+                   performer_takes=None, cycle_repetitions=None):
         seen["cycles"] = list(cycle_takes)
+        seen["reps"] = cycle_repetitions
         seen["none"] = none_takes
         seen["performers"] = performer_takes
         raise _StopAtClassifier
@@ -370,6 +371,9 @@ def test_free_motion_takes_reach_the_classifier(
     with pytest.raises(_StopAtClassifier):
         fit_profile(spec, cv=False)
     assert seen["cycles"] == ["walk"]
+    # the template gate's repetitions: whole clip cycles of the aligned take, or none given
+    reps = seen["reps"]
+    assert reps is None or (isinstance(reps, dict) and list(reps) == ["walk"] and len(set(reps["walk"])) == 1)
     none = seen["none"]
     assert isinstance(none, list) and len(none) == 2
     # At the clip rate (30 fps): 4 s -> 120 frames; the 60 fps take cropped to 2 s -> 61 frames.
