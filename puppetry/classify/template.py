@@ -294,7 +294,7 @@ def build_gate(reps_by_class: Sequence[Sequence[FloatArray]], none_takes: Sequen
         ref = np.concatenate(per)
         loo = []
         for i, d in enumerate(per):
-            others = np.concatenate([p for j, p in enumerate(per) if j != i])
+            others = np.concatenate([p for j, p in enumerate(per) if j != i] or [np.zeros((0, size))])
             if d.shape[0] and others.shape[0]:
                 loo.append(nearest_distance(d, others))
         q_loro = q_none = None

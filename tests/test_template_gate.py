@@ -1,0 +1,316 @@
+"""The template gate (puppetry.classify.template): descriptor, training, batch and live paths,
+the profile arrays."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from puppetry.classify.model import MotionClassifier
+from puppetry.classify.template import (
+    ARRAY_KEYS,
+    TemplateGate,
+    build_gate,
+    descriptors,
+    full_windows,
+    nearest_distance,
+)
+from puppetry.coupling import Coupler
+from puppetry.creatures import load_creature
+from puppetry.design.classifier import (
+    ClassifierConfig,
+    gate_repetitions,
+    near_miss,
+    train_classifier,
+)
+from puppetry.design.evaluate import naive_session
+from puppetry.human import INDEX, NUM_JOINTS
+from puppetry.profile import ProfileError, load_profile
+from puppetry.synth import designer_takes, preset, rest_take
+
+FPS = 30.0
+PROFILE = Path(__file__).parent / "data" / "puppetry" / "mammoth.puppet"
+
+
+def _designer(name: str, seed: int = 1, seconds: float = 10.0):  # as test_classifier's
+    cr = load_creature(name)
+    rng = np.random.default_rng(seed)
+    des = preset("designer")
+    takes = {}
+    for clip in cr.cycles:
+        reps = max(4, math.ceil(seconds * clip.fps / clip.num_frames))
+        takes[clip.name] = designer_takes(cr, des, rng, repetitions=reps)[clip.name].positions
+    return cr, takes, rest_take(des, 10.0, rng).positions
+
+
+@pytest.fixture(scope="module")
+def mammoth() -> tuple[object, dict[str, np.ndarray], np.ndarray, MotionClassifier]:
+    cr, takes, rest = _designer("mammoth")
+    cfg = ClassifierConfig(c_grid=(3.0,), gamma_grid=(1.0,))
+    return cr, takes, rest, train_classifier(takes, rest, FPS, cfg, np.random.default_rng(2))
+
+
+def _without_gate(clf: MotionClassifier) -> MotionClassifier:
+    return MotionClassifier.from_arrays({k: v for k, v in clf.to_arrays().items() if not k.startswith("template_")})
+
+
+# -- descriptor --------------------------------------------------------------------------------
+
+
+def _hand_window(axis: int, amp: float = 0.25, w: int = 15) -> np.ndarray:
+    """Two joints (6 coordinates) over w frames: a hand swinging along ``axis`` about a point,
+    its elbow following at half the amplitude and a quarter period later."""
+    t = np.arange(w) / FPS
+    x = np.zeros((w, 2, 3))
+    x[:, 0] = [0.3, 1.2, 0.1]
+    x[:, 1] = [0.25, 1.0, 0.05]
+    x[:, 0, axis] += amp * np.sin(2 * np.pi * 1.2 * t)
+    x[:, 1, axis] += 0.5 * amp * np.sin(2 * np.pi * 1.2 * t - 0.5 * np.pi)
+    x[:, 0, 1] += 0.05 * np.cos(2 * np.pi * 2.4 * t)  # a little up and down as well
+    return x.reshape(1, w, 6)
+
+
+def test_descriptor_ignores_where_and_how_big_but_not_which_way() -> None:
+    side = _hand_window(axis=0)
+    ref = descriptors(side)
+    # Translation: exact (mean-centred).
+    moved = side + np.array([0.4, -0.3, 1.1] * 2)
+    np.testing.assert_allclose(descriptors(moved), ref, atol=1e-12)
+    # Scale: exact without the RMS floor, nearly so with it for a motion of tens of centimetres.
+    for k in (0.5, 2.0):
+        np.testing.assert_allclose(descriptors(side * k, floor_m=1e-12), descriptors(side, floor_m=1e-12), atol=1e-9)
+    scaled = float(nearest_distance(descriptors(side * 2.0), ref)[0])
+    # The same motion forward and back instead of side to side (the axes swapped): far.
+    forward = descriptors(_hand_window(axis=2))
+    swapped = float(nearest_distance(forward, ref)[0])
+    assert swapped > 1.0 and scaled < 0.1 * swapped, (scaled, swapped)
+    # Time reversed: the position-velocity moments change sign (a circle drawn the other way).
+    backward = float(nearest_distance(descriptors(side[:, ::-1]), ref)[0])
+    assert backward > 0.3, backward
+    # Euclidean distance of descriptors = Frobenius distance of the moment matrices.
+    a, b = side, _hand_window(axis=2)
+
+    def moments(x: np.ndarray) -> np.ndarray:
+        c = x[0] - x[0].mean(axis=0)
+        c = c / (np.sqrt(np.mean(np.sum(c * c, axis=1))) + 0.02)
+        v = np.gradient(c, axis=0)
+        v = v / (np.sqrt(np.mean(np.sum(v * v, axis=1))) + 1e-3)
+        z = np.concatenate([c, v], axis=1)
+        return z.T @ z / z.shape[0]
+
+    assert swapped == pytest.approx(float(np.linalg.norm(moments(a) - moments(b))), rel=1e-9)
+
+
+def test_build_gate_threshold_joints_and_ungated_classes() -> None:
+    rng = np.random.default_rng(3)
+    t = np.arange(60) / FPS
+    hand = INDEX["right_hand"]
+
+    def rep(phase: float, noise: float) -> np.ndarray:
+        x = 0.01 * rng.standard_normal((t.size, NUM_JOINTS, 3))
+        x[:, hand, 0] += 0.3 * np.sin(2 * np.pi * 1.1 * t + phase) + noise * rng.standard_normal(t.size)
+        return x
+
+    reps = [rep(p, 0.02) for p in (0.0, 0.7, 1.9)]
+    nones = [0.01 * rng.standard_normal((90, NUM_JOINTS, 3))]
+    gate, info = build_gate([reps, reps[:1], [r[:10] for r in reps]], nones, 15, 0.3, 0.95, 1.5, 0.1)
+    # Class 0: only the hand moves; threshold = max(1.5 x p95 of leave-one-repetition-out, none p10).
+    assert np.flatnonzero(gate.joints[0]).tolist() == [hand]
+    per = [descriptors(full_windows(r[:, hand], 15)) for r in reps]
+    loo = np.concatenate([nearest_distance(per[i], np.concatenate([p for j, p in enumerate(per) if j != i]))
+                          for i in range(3)])
+    none_d = nearest_distance(descriptors(full_windows(nones[0][:, hand], 15)), np.concatenate(per))
+    assert gate.threshold[0] == pytest.approx(max(1.5 * np.quantile(loo, 0.95), np.quantile(none_d, 0.1)))
+    assert gate.refs[0].shape == (3 * 46, 21) and gate.gated[0]
+    # One repetition, or none as long as the window: no leave-one-out, no gate.
+    assert not gate.gated[1] and not gate.gated[2] and info["threshold"][1:] == [None, None]
+    far = rep(0.0, 0.02)
+    far[:, hand] = far[:, hand][:, [2, 1, 0]]  # forward and back instead
+    for c in (1, 2):
+        assert gate.step(far[:15], c) == c  # ungated classes pass whatever comes
+    assert gate.step(far[:15], 0) == -1 and gate.step(reps[1][20:35], 0) == 0
+    assert (gate.checked, gate.vetoed) == (2, 1)
+    # Ignored joints are never the gate's: with the hand ignored the class has no joints left
+    # that move (everything else is jitter: the largest of those is the new reference).
+    ignored = np.zeros(NUM_JOINTS, dtype=bool)
+    ignored[hand] = True
+    g2, _ = build_gate([reps], nones, 15, 0.3, 0.95, 1.5, 0.1, ignored=ignored)
+    assert not g2.joints[0, hand]
+
+
+def test_repetitions_given_or_cut_into_chunks() -> None:
+    body = np.zeros((200, NUM_JOINTS, 3))
+    assert [r.shape[0] for r in gate_repetitions(body, [50, 70, 80], 15)] == [50, 70, 80]
+    assert [r.shape[0] for r in gate_repetitions(body, None, 15)] == [50, 50, 50, 50]  # 4 chunks at most
+    assert [r.shape[0] for r in gate_repetitions(body[:40], None, 15)] == [20, 20]  # 2 at least
+    with pytest.raises(ValueError, match="do not add up to the take's 200 frames"):
+        gate_repetitions(body, [50, 70], 15, "walk")
+
+
+# -- the classifier's gate ---------------------------------------------------------------------
+
+
+def test_config_defaults_and_bad_values() -> None:
+    robust, paper = ClassifierConfig(), ClassifierConfig(recipe="paper")
+    assert robust.template_gate is True and paper.template_gate is False
+    assert (robust.template_window, robust.template_joint_fraction, robust.template_quantile,
+            robust.template_factor, robust.template_none_quantile) == (15, 0.3, 0.95, 1.5, 0.1)
+    for kw, msg in (({"template_window": 1}, "template_window must be an integer of at least 2"),
+                    ({"template_window": 15.0}, "template_window must be an integer"),
+                    ({"template_joint_fraction": 0.0}, r"template_joint_fraction must be in \(0, 1\]"),
+                    ({"template_joint_fraction": 1.5}, "template_joint_fraction must be in"),
+                    ({"template_quantile": -0.1}, r"template_quantile must be in \[0, 1\]"),
+                    ({"template_none_quantile": float("nan")}, "template_none_quantile must be in"),
+                    ({"template_factor": 0.0}, "template_factor must be finite and greater than 0"),
+                    ({"template_factor": float("inf")}, "template_factor must be finite")):
+        with pytest.raises(ValueError, match=msg):
+            ClassifierConfig(**kw)  # type: ignore[arg-type]
+
+
+def test_window_longer_than_the_feature_history_is_refused() -> None:
+    _, takes, rest = _designer("mammoth", seconds=4.0)
+    cfg = ClassifierConfig(recipe="paper", template_gate=True, c_grid=(3.0,), gamma_grid=(1.0,))
+    with pytest.raises(ValueError, match="template_window 15 exceeds the feature history of this recipe"):
+        train_classifier(takes, rest, FPS, cfg, np.random.default_rng(0))
+    off = train_classifier(takes, rest, FPS, ClassifierConfig(recipe="paper", c_grid=(3.0,), gamma_grid=(1.0,)),
+                           np.random.default_rng(0))
+    assert off.template_gate is None and "template_gate" not in off.info
+
+
+def test_training_uses_the_given_repetitions(mammoth) -> None:
+    _, takes, rest, clf = mammoth
+    assert clf.template_gate is not None and clf.template_gate.gated.all()
+    info = clf.info["template_gate"]
+    assert info["repetitions"] == [[90] * 4, [90] * 4, [84] * 4]  # no repetitions given: 4 chunks
+    name = clf.classes[0]
+    n = takes[name].shape[0]
+    given = {name: [n // 3, n // 3, n - 2 * (n // 3)]}
+    cfg = ClassifierConfig(c_grid=(3.0,), gamma_grid=(1.0,))
+    other = train_classifier(takes, rest, FPS, cfg, np.random.default_rng(2), cycle_repetitions=given)
+    assert other.info["template_gate"]["repetitions"][0] == given[name]
+    with pytest.raises(ValueError, match="cycle_repetitions of"):
+        train_classifier(takes, rest, FPS, cfg, np.random.default_rng(2), cycle_repetitions={name: [n - 1]})
+
+
+def test_gate_vetoes_a_near_miss_and_passes_the_designers_held_out_cycles(mammoth) -> None:
+    """The same limbs at the same place moving another way (near_miss: two body axes of the
+    moving joints swapped), which the SVM alone takes for the cycle, become None; another
+    session of the designer's own cycles keeps its recall."""
+    _, _, rest, clf = mammoth
+    bare = _without_gate(clf)
+    _, later, _ = _designer("mammoth", seed=7, seconds=6.0)
+    for m in (clf, bare):
+        m.calibrate(rest)
+    for name, plane in (("walk", "yz"), ("trunk_swing", "xy")):
+        k = clf.classes.index(name)
+        turned = near_miss(later[name], plane)
+        assert np.mean(bare.predict(turned) == k) >= 0.7  # a near miss the SVM falls for
+        assert np.mean(clf.predict(turned) == k) <= 0.1
+    for k, name in enumerate(clf.classes):
+        gated, svm = clf.predict(later[name]), bare.predict(later[name])
+        assert np.mean(gated == k) >= max(0.9, np.mean(svm == k) - 0.03), name
+        assert np.all((gated == svm) | (gated == -1))  # the gate only ever says None
+
+
+def test_online_gate_equals_batch_and_counts_its_vetoes(mammoth) -> None:
+    cr, _, _, clf = mammoth
+    tg = clf.template_gate
+    assert tg is not None
+    bare = _without_gate(clf)
+    s = naive_session(cr, "child", np.random.default_rng(5))
+    for m in (clf, bare):
+        m.calibrate(s.rest)
+    batch = clf.predict(s.positions)
+    svm = bare.predict(s.positions)
+    vetoed = (svm >= 0) & (batch == -1)
+    assert vetoed.sum() >= 10 and np.all((batch == svm) | vetoed)  # the session exercises it
+    # Distances: the live window (the extractor's history) is the batch window, frame by frame.
+    body = clf.features.body_coordinates(s.positions)
+    clf.reset()
+    tg.checked = tg.vetoed = 0
+    online = []
+    for t, p in enumerate(s.positions):
+        online.append(clf.step(p))
+        if t % 7 == 0:
+            c = t % clf.num_classes
+            assert tg.distance_one(clf.features.recent_body(tg.window), c) == pytest.approx(
+                float(tg.distances(body[: t + 1], c)[-1]), rel=1e-9, abs=1e-9)
+    assert online == batch.tolist()
+    assert tg.vetoed == int(vetoed.sum()) and tg.checked == int(np.sum(svm >= 0))
+
+
+# -- profile -----------------------------------------------------------------------------------
+
+
+def _gated_profile(tmp_path: Path):
+    """The stored mammoth profile (made before the gate) with a gate built from a synthetic
+    designer's takes in its classifier's body coordinates, saved and loaded again."""
+    profile = load_profile(PROFILE)
+    clf = MotionClassifier.from_arrays(profile.classifier)
+    _, takes, _ = _designer("mammoth")
+    reps = [gate_repetitions(clf.features.body_coordinates(takes[name]), None, 15) for name in clf.classes]
+    gate, _ = build_gate(reps, [], 15, 0.3, 0.95, 1.5, 0.1)
+    profile.classifier = {**profile.classifier, **gate.to_arrays()}
+    return load_profile(profile.save(tmp_path / "gated.puppet")), gate
+
+
+def test_profile_round_trip_with_and_without_a_gate(tmp_path: Path) -> None:
+    old = load_profile(PROFILE)
+    assert not any(k in old.classifier for k in ARRAY_KEYS)  # made before the gate
+    assert MotionClassifier.from_arrays(old.classifier).template_gate is None
+    assert Coupler(old).classifier.template_gate is None  # and runs without one
+    again = load_profile(old.save(tmp_path / "old.puppet"))
+    assert not any(k in again.classifier for k in ARRAY_KEYS)
+
+    loaded, gate = _gated_profile(tmp_path)
+    back = MotionClassifier.from_arrays(loaded.classifier).template_gate
+    assert back is not None
+    np.testing.assert_array_equal(back.joints, gate.joints)
+    np.testing.assert_array_equal(back.threshold, gate.threshold)
+    np.testing.assert_array_equal(back.gated, gate.gated)
+    assert back.window == gate.window and back.floor_m == gate.floor_m
+    for a, b in zip(back.refs, gate.refs):
+        np.testing.assert_array_equal(a, b)
+    # Parts missing or disagreeing: refused, naming what.
+    broken = {k: v for k, v in loaded.classifier.items() if k != "template_threshold"}
+    with pytest.raises(ValueError, match="template gate incomplete: missing template_threshold"):
+        MotionClassifier.from_arrays(broken)
+    short = dict(loaded.classifier, template_refs=np.asarray(loaded.classifier["template_refs"])[:-1])
+    with pytest.raises(ValueError, match="template_refs has"):
+        MotionClassifier.from_arrays(short)
+    bad = dict(loaded.classifier, template_threshold=-np.abs(np.asarray(loaded.classifier["template_threshold"])) - 1)
+    with pytest.raises(ValueError, match="thresholds must be finite and >= 0"):
+        MotionClassifier.from_arrays(bad)
+    # A saved profile's thresholds are finite (ungated classes store 0 and gated = 0).
+    assert np.all(np.isfinite(np.asarray(loaded.classifier["template_threshold"])))
+    loaded.classifier["template_joints"] = np.asarray(loaded.classifier["template_joints"])[:1]
+    with pytest.raises(ProfileError):
+        Coupler(loaded)
+
+
+def test_coupler_gates_as_the_classifier_does(tmp_path: Path) -> None:
+    """Coupler.step (fast path and reference path) decides what MotionClassifier.predict
+    decides with the profile's gate, and counts the vetoes the classify service reports."""
+    profile, _ = _gated_profile(tmp_path)
+    cr = load_creature("mammoth")
+    s = naive_session(cr, "slim", np.random.default_rng(11))
+    clf = MotionClassifier.from_arrays(profile.classifier)
+    clf.calibrate(s.rest)
+    batch = clf.predict(s.positions).tolist()
+    bare = _without_gate(clf)
+    bare.calibrate(s.rest)
+    assert sum(a != b for a, b in zip(batch, bare.predict(s.positions).tolist())) >= 10
+    for fast in (True, False):
+        coupler = Coupler(profile, rest_pose=None)
+        coupler.calibrate(s.rest)
+        if not fast:
+            coupler._fast_features = coupler._fast_svm = None  # the reference path
+        assert coupler.fast == fast
+        tg = coupler.classifier.template_gate
+        assert tg is not None
+        got = [coupler.step(p).decision for p in s.positions]
+        assert got == batch, fast
+        assert tg.vetoed == sum(a == -1 and b >= 0 for a, b in zip(batch, bare.predict(s.positions).tolist()))
