@@ -94,6 +94,19 @@ def test_runtime_services_reproduce_the_fit(fitted: tuple[Profile, FitReport, Pa
     online = np.array([coupler.step(p).decision for p in sess.positions])
     np.testing.assert_array_equal(online, batch)
     assert np.mean(batch >= 0) > 0.2  # it does recognise cycles, not a constant None
+    # The template gate (robust default) is in the file and the same after loading.
+    gate = MotionClassifier.from_arrays(loaded.classifier).template_gate
+    assert gate is not None and clf.template_gate is not None and gate.gated.any()
+    np.testing.assert_array_equal(gate.threshold, clf.template_gate.threshold)
+    for a, b in zip(gate.refs, clf.template_gate.refs):
+        np.testing.assert_array_equal(a, b)
+    assert coupler.classifier.template_gate is not None
+    live = coupler.classifier.template_gate
+    assert live.checked == int(np.sum(np.isin(batch, np.flatnonzero(live.gated)))) + live.vetoed
+    # Repetitions: the aligned take's clip cycles (walk, run, roar of the example).
+    info = profile.classifier["info_json"]
+    reps = json.loads(info)["template_gate"]["repetitions"]
+    assert len(reps) == 3 and all(len(r) >= 2 for r in reps)
 
 
 def _creature():  # type: ignore[no-untyped-def]
@@ -287,6 +300,14 @@ mimics = "cycle:walk"
         ('[classifier]\nignore_joints = ["legz"]\n', r"\[classifier\]: ignore_joints: unknown joint or group 'legz'"),
         ('[classifier]\nignore_joints = "legs"\n', "ignore_joints must be a list"),
         ('[classifier]\nnear_miss_none = ["xw"]\n', r"\[classifier\]: near_miss_none: unknown plane 'xw'"),
+        ('[classifier]\ntemplate_gate = "yes"\n', r"\[classifier\]: template_gate must be true or false"),
+        ("[classifier]\ntemplate_window = 1\n", r"\[classifier\]: template_window must be an integer of at least 2"),
+        ("[classifier]\ntemplate_window = 15.5\n", "template_window must be an integer"),
+        ("[classifier]\ntemplate_quantile = 1.5\n", r"\[classifier\]: template_quantile must be in \[0, 1\]"),
+        ("[classifier]\ntemplate_none_quantile = -0.1\n", "template_none_quantile must be in"),
+        ("[classifier]\ntemplate_joint_fraction = 0\n", "template_joint_fraction must be in"),
+        ("[classifier]\ntemplate_factor = 0\n", "template_factor must be finite and greater than 0"),
+        ("[classifier]\ntemplate_gates = true\n", r"\[classifier\]: unknown key 'template_gates'"),
         ("[mapping]\nsolver = \"cvx\"\n", "solver must be one of"),
         ("colour = 1\n", "unknown key 'colour'"),
         ('[[take]]\nfile = "@cycle-walk.mcap"\nmimics = "cycle:walk"\n', "'cycle:walk' already has a take"),
@@ -330,6 +351,15 @@ def test_design_coverage_and_creature_errors(tmp_path: Path, example: dict[str, 
     assert legs.classifier.ignore_joints == ("legs", "head")
     turned = load_design(_design(tmp_path, example, BASE + '[classifier]\nnear_miss_none = ["xz", "xy"]\n'))
     assert turned.classifier.near_miss_none == ("xz", "xy")
+    assert spec.classifier.template_gate is True  # the robust default
+    gate = load_design(_design(tmp_path, example, BASE + "[classifier]\ntemplate_gate = false\n"
+                                                          "template_window = 12\ntemplate_joint_fraction = 0.5\n"
+                                                          "template_quantile = 0.9\ntemplate_factor = 2\n"
+                                                          "template_none_quantile = 0.2\n"))
+    c = gate.classifier
+    assert (c.template_gate, c.template_window, c.template_joint_fraction, c.template_quantile,
+            c.template_factor, c.template_none_quantile) == (False, 12, 0.5, 0.9, 2.0, 0.2)
+    assert gate.with_recipe("paper").classifier.template_window == 12
     paper = spec.with_recipe("paper")
     assert paper.classifier.recipe == "paper" and paper.classifier.c_grid == (5.0,)
     assert paper.classifier.summary_s == 0.0 and spec.classifier.summary_s > 0

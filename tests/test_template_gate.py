@@ -12,7 +12,6 @@ import pytest
 from puppetry.classify.model import MotionClassifier
 from puppetry.classify.template import (
     ARRAY_KEYS,
-    TemplateGate,
     build_gate,
     descriptors,
     full_windows,
@@ -185,6 +184,9 @@ def test_training_uses_the_given_repetitions(mammoth) -> None:
     assert clf.template_gate is not None and clf.template_gate.gated.all()
     info = clf.info["template_gate"]
     assert info["repetitions"] == [[90] * 4, [90] * 4, [84] * 4]  # no repetitions given: 4 chunks
+    back = MotionClassifier.from_arrays(clf.to_arrays()).template_gate  # the classifier's arrays
+    assert back is not None and np.array_equal(back.threshold, clf.template_gate.threshold)
+    assert all(np.array_equal(a, b) for a, b in zip(back.refs, clf.template_gate.refs))
     name = clf.classes[0]
     n = takes[name].shape[0]
     given = {name: [n // 3, n // 3, n - 2 * (n // 3)]}
