@@ -12,6 +12,7 @@ service does the same on the same frames), and again after the performer is lost
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -105,6 +106,12 @@ class ClassifyCore:
         )
         return coupled, state
 
+    def template_counts(self) -> tuple[int, int] | None:
+        """The profile's template gate (:mod:`puppetry.classify.template`) since start: (cycle
+        decisions it looked at, those it turned into None); None for a profile without one."""
+        tg = self.coupler.classifier.template_gate
+        return None if tg is None else (tg.checked, tg.vetoed)
+
 
 class ClassifyNode(Node):
     """Wires :class:`ClassifyCore` to the bus."""
@@ -141,3 +148,12 @@ class ClassifyNode(Node):
 
     def status(self) -> str:
         return "classifying"
+
+    def close(self, now_ns: int) -> list[Output]:
+        counts = self.core.template_counts()
+        if counts is not None:
+            checked, vetoed = counts
+            logging.getLogger("services.ClassifyNode").info(
+                "template gate: %d of %d cycle decisions turned into None (%.1f %%)",
+                vetoed, checked, 100.0 * vetoed / checked if checked else 0.0)
+        return []
