@@ -29,6 +29,7 @@ Stored as explicit arrays in the classifier's (:meth:`TemplateGate.to_arrays`), 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -46,6 +47,8 @@ NONE = -1
 FLOOR_M = 0.02
 #: Floor of the velocity's RMS (per frame, in units of the normalised window).
 VEL_FLOOR = 1e-3
+#: References either side of the last match that :meth:`TemplateGate.step` tries first.
+_NEAR = 8
 #: The keys :meth:`TemplateGate.to_arrays` writes (all or none of them are in a classifier's).
 ARRAY_KEYS = ("template_window", "template_floor_m", "template_joints", "template_rows",
               "template_refs", "template_threshold", "template_gated")
@@ -145,6 +148,18 @@ class TemplateGate:
         #: Cycle decisions looked at and turned into None since construction (live statistics).
         self.checked = 0
         self.vetoed = 0
+        self._last = [-1] * k  # per class: the reference nearest to the last window checked
+        # Centring (I - 1/W) and numpy.gradient's first differences (central inside, one-sided
+        # at the ends) of the centred window, stacked: one (2W, W) product per frame.
+        w = self.window
+        centre = np.eye(w) - 1.0 / w
+        grad = np.zeros((w, w))
+        grad[0, :2] = (-1.0, 1.0)
+        grad[-1, -2:] = (-1.0, 1.0)
+        for i in range(1, w - 1):
+            grad[i, i - 1], grad[i, i + 1] = -0.5, 0.5
+        self._ops = np.vstack([centre, grad @ centre])
+        self._z = [np.zeros((w, 6 * int(j.sum()))) for j in self.joints]
 
     @property
     def num_classes(self) -> int:
@@ -177,27 +192,59 @@ class TemplateGate:
 
     # -- online ---------------------------------------------------------------------------------
 
+    def descriptor_one(self, window: FloatArray, cls: int) -> FloatArray:
+        """The descriptor (F_c,) of one window (W, 15, 3) or (W, 45) for class ``cls``: as
+        :func:`descriptors`, with the centring and the gradient (both linear) as one product
+        (the same values up to rounding)."""
+        w = self.window
+        x = np.asarray(window).reshape(w, 3 * NUM_JOINTS)[:, self._cols[cls]]
+        cg = self._ops.dot(x)  # rows 0..W-1: x centred; W..2W-1: its gradient in time
+        d = x.shape[1]
+        flat = cg.reshape(-1)
+        c0 = flat[: w * d]
+        a = 1.0 / (math.sqrt(float(c0.dot(c0)) / w) + self.floor_m)
+        g0 = flat[w * d :]
+        b = 1.0 / (a * math.sqrt(float(g0.dot(g0)) / w) + VEL_FLOOR)
+        z = self._z[cls]
+        np.multiply(cg[:w], a, out=z[:, :d])
+        np.multiply(cg[w:], a * b, out=z[:, d:])
+        idx, wgt = self._tri[cls]
+        return z.T.dot(z).reshape(-1)[idx] * wgt  # type: ignore[no-any-return]
+
     def distance_one(self, window: FloatArray, cls: int) -> float:
         """Distance of one window (W, 15, 3) or (W, 45) to class ``cls``'s references."""
-        x = np.asarray(window).reshape(self.window, 3 * NUM_JOINTS)[:, self._cols[cls]]
-        c = x - x.mean(axis=0)
-        c *= 1.0 / (np.sqrt(float(np.sum(c * c)) / self.window) + self.floor_m)
-        v = np.gradient(c, axis=0)
-        v *= 1.0 / (np.sqrt(float(np.sum(v * v)) / self.window) + VEL_FLOOR)
-        z = np.concatenate([c, v], axis=1)
-        idx, wgt = self._tri[cls]
-        f = z.T.dot(z).reshape(-1)[idx] * wgt
-        r = self.refs[cls]
-        d2 = self._ref_sq[cls] - 2.0 * r.dot(f)
+        f = self.descriptor_one(window, cls)
+        d2 = self._ref_sq[cls] - 2.0 * self.refs[cls].dot(f)
         return float(np.sqrt(max(float(d2.min()) + float(f.dot(f)), 0.0)))
 
     def step(self, window: FloatArray, decision: int) -> int:
         """The gated decision of one frame: ``window`` the last W frames of body coordinates
-        (W, 15, 3) or (W, 45), newest last; ``decision`` the SVM's (after the motion gate)."""
+        (W, 15, 3) or (W, 45), newest last; ``decision`` the SVM's (after the motion gate).
+
+        The decision is whether *any* reference lies within the threshold, so the references
+        next to the one that matched last time (consecutive windows of a cycle match
+        consecutive references) are tried first; only when none of them is near enough are
+        all of them searched (the same outcome as :meth:`distance_one` > threshold, at a
+        tenth of the cost on most frames)."""
         if decision < 0 or not self.gated[decision]:
             return decision
         self.checked += 1
-        if self.distance_one(window, decision) > self.threshold[decision]:
+        c = decision
+        f = self.descriptor_one(window, c)
+        ff, thr = float(f.dot(f)), float(self.threshold[c])
+        r, sq = self.refs[c], self._ref_sq[c]
+        last = self._last[c]
+        if last >= 0:
+            lo, hi = max(0, last - _NEAR), min(r.shape[0], last + _NEAR + 1)
+            d2 = sq[lo:hi] - 2.0 * r[lo:hi].dot(f)
+            k = int(d2.argmin())
+            if math.sqrt(max(float(d2[k]) + ff, 0.0)) <= thr:  # distance_one's arithmetic
+                self._last[c] = lo + k
+                return decision
+        d2 = sq - 2.0 * r.dot(f)
+        k = int(d2.argmin())
+        self._last[c] = k
+        if math.sqrt(max(float(d2[k]) + ff, 0.0)) > thr:
             self.vetoed += 1
             return NONE
         return decision
