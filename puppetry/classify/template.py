@@ -156,8 +156,8 @@ class TemplateGate:
         grad = np.zeros((w, w))
         grad[0, :2] = (-1.0, 1.0)
         grad[-1, -2:] = (-1.0, 1.0)
-        for i in range(1, w - 1):
-            grad[i, i - 1], grad[i, i + 1] = -0.5, 0.5
+        for row in range(1, w - 1):
+            grad[row, row - 1], grad[row, row + 1] = -0.5, 0.5
         self._ops = np.vstack([centre, grad @ centre])
         self._z = [np.zeros((w, 6 * int(j.sum()))) for j in self.joints]
 
