@@ -423,6 +423,12 @@ def _check_usable(profile: Profile, where: str) -> None:
         decision = int(classifier.svm.predict(x))
         if not -1 <= decision < len(classifier.classes):
             raise ValueError(f"classifier decides {decision} for {len(classifier.classes)} classes")
+        tg = classifier.template_gate
+        if tg is not None:  # its parts fit (checked when built); one window through each class
+            window = classifier.features.recent_body(tg.window)
+            for k in np.flatnonzero(tg.gated).tolist():
+                if not math.isfinite(tg.distance_one(window, k)):
+                    raise ValueError(f"the template gate's distance of class {k} is not finite")
         for c in profile.cycles:
             if c.human_features.shape[1] != x.shape[0]:
                 raise ValueError(f"cycle {c.name!r} features have {c.human_features.shape[1]} columns, the classifier {x.shape[0]}")
