@@ -63,6 +63,13 @@ distance need no augmentation: steps 2-3 normalise them away. Training frames ar
 down to ``max_frames_per_take`` per source take (paper 240, robust 90) to keep training (with
 the CV) to a few seconds for 3 cycles + None.
 
+**Template gate** (``template_gate``, robust default; :mod:`puppetry.classify.template`): per
+class, the designer's windows of the cycle's moving joints, from the take's repetitions
+(``cycle_repetitions``, else 2-4 equal chunks: :func:`gate_repetitions`) and a threshold from
+the leave-one-repetition-out distances and the none takes' (or, without any, the gesture
+takes'); ignored joints are never the gate's. At runtime a cycle decision farther than that
+from every window becomes None.
+
 **Hyper-parameters.** ``C`` and ``gamma`` (in units of 1/D, scikit-learn's "scale" for
 standardized data) by a small grid search with *contiguous-segment* folds: every source take is
 cut into ``cv_folds`` contiguous time blocks and fold k holds out block k of every take (and
