@@ -8,7 +8,11 @@ passes; every ``step`` call is timed on its own (``perf_counter_ns``): mapping `
 ``add_direct`` + ``add_coupled`` (join, Eq. 7, smoothing, clamp, the CreaturePose). No bus
 and no codec: what a service spends per frame besides its socket I/O.
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_services.py [--quick]
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_services.py [--quick] [--profile P]
+
+``--profile``: another mammoth profile (a fresh ``puppet design fit`` of the example, say, to
+time the classifier options the stored one predates, such as the template gate); its results
+go to ``services-<name>.json``.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
 import time
+from pathlib import Path
 
 import common
 from common import print_table, summarize, write_result
@@ -26,13 +31,13 @@ from common import print_table, summarize, write_result
 from tests import process_replay as pr
 
 
-def measure(passes: int) -> dict[str, list[float]]:
+def measure(passes: int, profile: Path = pr.PROFILE) -> dict[str, list[float]]:
     """Per-call times (us) of each core over ``passes`` lockstep passes of the input."""
     frames = pr.load_input()
     times: dict[str, list[float]] = {"mapping": [], "classify": [], "blend": []}
     clock = time.perf_counter_ns
     for _ in range(passes):
-        mapping, classify, blend = pr.make_cores()
+        mapping, classify, blend = pr.make_cores(profile)
         for sk in frames:
             t0 = clock()
             d = mapping.step(sk)
@@ -52,10 +57,12 @@ def measure(passes: int) -> dict[str, list[float]]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="2 passes instead of 8")
+    ap.add_argument("--profile", type=Path, default=pr.PROFILE,
+                    help="a mammoth profile to run (default: the stored test profile)")
     args = ap.parse_args()
     passes = 2 if args.quick else 8
-    measure(1)  # warm-up: imports, caches, the classifier's start-up self-check
-    times = measure(passes)
+    measure(1, args.profile)  # warm-up: imports, caches, the classifier's start-up self-check
+    times = measure(passes, args.profile)
     figures = {}
     for name, t in times.items():
         s = summarize(t)
@@ -66,10 +73,12 @@ def main() -> None:
     figures["all three"] = {"p50_us": s["p50"], "p90_us": s["p90"], "p99_us": s["p99"], "mean_us": s["mean"],
                             "max_us": s["max"]}
     print_table(figures, f"per-frame compute of the service cores ({len(total)} frames, us)")
-    write_result("services", {
+    stored = args.profile.resolve() == pr.PROFILE.resolve()
+    write_result("services" if stored else f"services-{args.profile.stem}", {
         "title": "per-frame compute of mapping, classify and blend cores (us)",
         "figures": figures,
-        "params": {"input": str(pr.INPUT.relative_to(common.REPO_DIR)), "passes": passes,
+        "params": {"input": str(pr.INPUT.relative_to(common.REPO_DIR)), "profile": str(args.profile),
+                   "passes": passes,
                    "frames_per_pass": len(total) // passes},
     })
 
