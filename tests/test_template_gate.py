@@ -316,3 +316,27 @@ def test_coupler_gates_as_the_classifier_does(tmp_path: Path) -> None:
         got = [coupler.step(p).decision for p in s.positions]
         assert got == batch, fast
         assert tg.vetoed == sum(a == -1 and b >= 0 for a, b in zip(batch, bare.predict(s.positions).tolist()))
+
+
+def test_enrolled_performers_cycles_join_the_references_not_the_threshold(mammoth) -> None:
+    """An enrolled performer's own cycle takes (seen through their calibration) are windows the
+    gate accepts; the threshold stays the designer's."""
+    cr, takes, rest, clf = mammoth
+    rng = np.random.default_rng(4)
+    child = preset("child")
+    name = clf.classes[1]
+    mine = {name: designer_takes(cr, child, rng, repetitions=2)[name].positions}
+    cfg = ClassifierConfig(c_grid=(3.0,), gamma_grid=(1.0,))
+    # A none take of the designer, so the none floor does not hang on the generated gestures
+    # (the training's random stream, which the performer's augmented copies move on).
+    free = {k: near_miss(v, "xy") for k, v in takes.items()}
+    none = [np.concatenate(list(free.values()))]
+    plain = train_classifier(takes, rest, FPS, cfg, np.random.default_rng(2), none_takes=none)
+    enrolled = train_classifier(takes, rest, FPS, cfg, np.random.default_rng(2), none_takes=none,
+                                performer_takes=[(mine, rest_take(child, 3.0, rng).positions)])
+    a, b = plain.template_gate, enrolled.template_gate
+    assert a is not None and b is not None
+    np.testing.assert_array_equal(a.threshold, b.threshold)
+    for c in range(clf.num_classes):
+        assert b.refs[c].shape[0] > a.refs[c].shape[0] if c == 1 else b.refs[c].shape[0] == a.refs[c].shape[0]
+    np.testing.assert_array_equal(b.refs[1][: a.refs[1].shape[0]], a.refs[1])

@@ -307,11 +307,15 @@ def class_joints(reps: Sequence[FloatArray], fraction: float,
 def build_gate(reps_by_class: Sequence[Sequence[FloatArray]], none_takes: Sequence[FloatArray],
                window: int, joint_fraction: float, quantile: float, factor: float,
                none_quantile: float, floor_m: float = FLOOR_M,
-               ignored: NDArray[np.bool_] | None = None) -> tuple[TemplateGate, dict[str, Any]]:
+               ignored: NDArray[np.bool_] | None = None,
+               extra: Sequence[Sequence[FloatArray]] | None = None) -> tuple[TemplateGate, dict[str, Any]]:
     """The gate from the designer's repetitions of each class (body coordinates, each
     (T_r, 15, 3); class i = entry i) and none takes (body coordinates), with what it found
     per class (joints, leave-one-out and none quantiles, threshold) for the training info.
-    ``ignored`` (15,): joints the gate never looks at (the classifier's ``ignore_joints``)."""
+    ``ignored`` (15,): joints the gate never looks at (the classifier's ``ignore_joints``).
+    ``extra``: per class, more takes (body coordinates) whose windows join the references of a
+    gated class once its threshold is set from the designer's (an enrolled performer's own
+    cycles)."""
     k = len(reps_by_class)
     joints = np.zeros((k, NUM_JOINTS), dtype=bool)
     refs: list[FloatArray] = []
@@ -356,6 +360,11 @@ def build_gate(reps_by_class: Sequence[Sequence[FloatArray]], none_takes: Sequen
                 thr[c] = max(thr[c], q_none)
             gated[c] = bool(np.isfinite(thr[c]))
             thr[c] = thr[c] if gated[c] else 0.0
+            more = [full_windows(np.asarray(b, dtype=np.float64).reshape(-1, 3 * NUM_JOINTS)[:, cols], window)
+                    for b in (extra[c] if extra is not None else ())]
+            more = [w for w in more if w.shape[0]]
+            if more:
+                ref = np.concatenate([ref, descriptors(np.concatenate(more), floor_m)])
         refs.append(ref if gated[c] else np.zeros((0, size)))
         info["loro_quantile"].append(None if q_loro is None else round(q_loro, 4))
         info["none_quantile"].append(None if q_none is None else round(q_none, 4))

@@ -67,7 +67,8 @@ the CV) to a few seconds for 3 cycles + None.
 class, the designer's windows of the cycle's moving joints, from the take's repetitions
 (``cycle_repetitions``, else 2-4 equal chunks: :func:`gate_repetitions`) and a threshold from
 the leave-one-repetition-out distances and the none takes' (or, without any, the gesture
-takes'); ignored joints are never the gate's. At runtime a cycle decision farther than that
+takes'); ignored joints are never the gate's; an enrolled performer's cycle takes join the
+references (not the threshold). At runtime a cycle decision farther than that
 from every window becomes None.
 
 **Hyper-parameters.** ``C`` and ``gamma`` (in units of 1/D, scikit-learn's "scale" for
@@ -882,6 +883,7 @@ def train_classifier(
             hold = max(settings.summary_frames, settings.derivative_window)
             for x, src in _perturbed(body, rest_body, fps, hold, gen, cfg.scrambled_none):
                 add(generated, x, src, n, NONE)
+    performer_bodies: list[list[FloatArray]] = [[] for _ in names]  # the template gate's extra windows
     for p_cycles, p_rest in performer_takes or []:
         # The performer calibrated on their own rest take: their cycles in the designer's body
         # coordinates, exactly what the live extractor computes for them after calibration.
@@ -892,6 +894,7 @@ def train_classifier(
                 raise ValueError(f"enrolment take {name!r} is not a cycle ({', '.join(names)})")
             c = names.index(name)
             body = other.body_coordinates(_positions(take))
+            performer_bodies[c].append(body)
             n = body.shape[0]
             add(samples, body, np.arange(n, dtype=np.float64), n, c)
             for _ in range(int(cfg.augment_copies or 0)):
@@ -1073,7 +1076,7 @@ def train_classifier(
         template, template_info = build_gate(
             reps, designer_none, cfg.template_window, float(cfg.template_joint_fraction),
             float(cfg.template_quantile), float(cfg.template_factor), float(cfg.template_none_quantile),
-            ignored=ignored)
+            ignored=ignored, extra=performer_bodies)
         template_info["repetitions"] = [[int(r.shape[0]) for r in rs] for rs in reps]
     info = {
         "C": best[0],
