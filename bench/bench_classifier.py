@@ -33,7 +33,6 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
-import math
 import sys
 import time
 from collections.abc import Sequence
@@ -53,7 +52,7 @@ from puppetry.design.evaluate import (
     naive_session,
     table5_takes,
 )
-from puppetry.synth import designer_takes, preset, rest_take
+from puppetry.synth import designer_cycle_takes
 
 CREATURES = ("dinosaur", "mammoth", "shark", "spider")
 USERS = ("child", "tall", "short", "broad", "slim")
@@ -71,13 +70,7 @@ DATA = REPO_DIR.parent / "shared" / "data"
 def designer_data(creature_name: str, seed: int, seconds: float = 10.0):
     """The designer's cycle takes (about ``seconds`` each) and a 10 s rest take."""
     cr = load_creature(creature_name)
-    rng = np.random.default_rng(seed)
-    des = preset("designer")
-    takes = {}
-    for clip in cr.cycles:
-        reps = max(4, math.ceil(seconds * clip.fps / clip.num_frames))
-        takes[clip.name] = designer_takes(cr, des, rng, repetitions=reps)[clip.name].positions
-    rest = rest_take(des, 10.0, rng).positions
+    takes, rest = designer_cycle_takes(cr, seed, seconds)
     return cr, takes, rest
 
 

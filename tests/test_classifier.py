@@ -31,20 +31,20 @@ from puppetry.design.evaluate import (
 )
 from puppetry.features.kinematics import to_root
 from puppetry.human import INDEX, PARENT_INDEX
-from puppetry.synth import NoiseConfig, designer_takes, naive_user_take, preset, rest_take
+from puppetry.synth import (
+    NoiseConfig,
+    designer_cycle_takes,
+    naive_user_take,
+    preset,
+    rest_take,
+)
 
 FPS = 30.0
 
 
 def _designer(name: str, seed: int = 1, seconds: float = 10.0):
     cr = load_creature(name)
-    rng = np.random.default_rng(seed)
-    des = preset("designer")
-    takes = {}
-    for clip in cr.cycles:
-        reps = max(4, math.ceil(seconds * clip.fps / clip.num_frames))
-        takes[clip.name] = designer_takes(cr, des, rng, repetitions=reps)[clip.name].positions
-    return cr, takes, rest_take(des, 10.0, rng).positions
+    return (cr, *designer_cycle_takes(cr, seed, seconds))
 
 
 _CACHE: dict[tuple[str, str], tuple[object, MotionClassifier]] = {}

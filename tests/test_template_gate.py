@@ -3,7 +3,6 @@ the profile arrays."""
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +27,7 @@ from puppetry.design.classifier import (
 from puppetry.design.evaluate import naive_session
 from puppetry.human import INDEX, NUM_JOINTS
 from puppetry.profile import ProfileError, load_profile
-from puppetry.synth import designer_takes, preset, rest_take
+from puppetry.synth import designer_cycle_takes, designer_takes, preset, rest_take
 
 FPS = 30.0
 PROFILE = Path(__file__).parent / "data" / "puppetry" / "mammoth.puppet"
@@ -36,13 +35,7 @@ PROFILE = Path(__file__).parent / "data" / "puppetry" / "mammoth.puppet"
 
 def _designer(name: str, seed: int = 1, seconds: float = 10.0):  # as test_classifier's
     cr = load_creature(name)
-    rng = np.random.default_rng(seed)
-    des = preset("designer")
-    takes = {}
-    for clip in cr.cycles:
-        reps = max(4, math.ceil(seconds * clip.fps / clip.num_frames))
-        takes[clip.name] = designer_takes(cr, des, rng, repetitions=reps)[clip.name].positions
-    return cr, takes, rest_take(des, 10.0, rng).positions
+    return (cr, *designer_cycle_takes(cr, seed, seconds))
 
 
 @pytest.fixture(scope="module")

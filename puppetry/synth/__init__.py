@@ -13,7 +13,13 @@ All randomness comes from a ``numpy.random.Generator`` passed in.
 
 from puppetry.synth.body import PRESETS, Body, Pose, preset
 from puppetry.synth.noise import NoiseConfig, apply_noise
-from puppetry.synth.takes import designer_takes, free_motion_take, naive_user_take, rest_take
+from puppetry.synth.takes import (
+    designer_cycle_takes,
+    designer_takes,
+    free_motion_take,
+    naive_user_take,
+    rest_take,
+)
 
 __all__ = [
     "PRESETS",
@@ -21,6 +27,7 @@ __all__ = [
     "NoiseConfig",
     "Pose",
     "apply_noise",
+    "designer_cycle_takes",
     "designer_takes",
     "free_motion_take",
     "naive_user_take",

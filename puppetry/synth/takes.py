@@ -28,12 +28,15 @@ choice comes from the generator passed in; the same seed gives the same take, bi
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from numpy.typing import NDArray
 
 from puppetry.performance import Performance
 from puppetry.rig.model import Creature
 from puppetry.synth import motion
-from puppetry.synth.body import DEFAULT_DISTANCE_M, SIDES, Body, Pose
+from puppetry.synth.body import DEFAULT_DISTANCE_M, SIDES, Body, Pose, preset
 from puppetry.synth.noise import NoiseConfig, NoiseLog, apply_noise
 
 
@@ -88,6 +91,20 @@ def designer_takes(
                   "repetitions": str(reps)},
         )
     return out
+
+
+def designer_cycle_takes(creature: Creature, seed: int, seconds: float = 10.0,
+                         body: str = "designer") -> tuple[dict[str, NDArray[np.float64]], NDArray[np.float64]]:
+    """A synthetic designer's session from one seed: per cycle clip, a take of at least 4
+    repetitions and about ``seconds`` (positions, frames x 15 x 3), and a 10 s rest take's
+    positions. What the classifier's tests and ``bench_classifier`` train on."""
+    rng = np.random.default_rng(seed)
+    des = preset(body)
+    takes: dict[str, NDArray[np.float64]] = {}
+    for clip in creature.cycles:
+        reps = max(4, math.ceil(seconds * clip.fps / clip.num_frames))
+        takes[clip.name] = designer_takes(creature, des, rng, repetitions=reps)[clip.name].positions
+    return takes, rest_take(des, 10.0, rng).positions
 
 
 def naive_user_take(
