@@ -46,6 +46,7 @@ def test_a_failed_fast_read_is_followed_by_the_sync_read_at_the_next_call_not_in
     assert len(bus.read_telemetry(IDS).readings) == 3 and calls == ["fast"]
     tel = bus.read_telemetry(IDS)  # a late reply: nothing read, nobody missed, no fallback now
     assert not tel.readings and not tel.missing and tel.pending == IDS and calls[1:] == ["fast"]
+    assert bus.stats.errors == 1  # a faulty bus shows in servo.state's bus_errors
     tel = bus.read_telemetry(IDS)  # the fallback, alone
     assert len(tel.readings) == 3 and calls[2:] == ["sync[1, 2, 3]"]
     assert len(bus.read_telemetry(IDS).readings) == 3 and calls[3:] == ["fast"]  # back to fast

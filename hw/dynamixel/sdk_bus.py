@@ -516,7 +516,10 @@ class DynamixelBus(ServoBus):
                 log.warning("%s: fast sync read failed 50 times in a row (%s); still trying it first",
                             self.port, self.stats.last_error)
             if defer_fallback:
+                # Counted as a failed transaction, as before staging: a faulty bus shows in
+                # servo.state's bus_errors whether or not the fallback's read then succeeds.
                 self.deferred_fallbacks += 1
+                self.stats.errors += 1
                 return {}, "fast_sync_read"
         got = self._sync_group_read(ids, start, length)
         for _ in range(self.retries):
