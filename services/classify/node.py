@@ -27,6 +27,8 @@ from puppetry.performer import load_rest_pose
 from puppetry.profile import load_profile
 from services.runtime.node import Declaration, Node, Output
 
+log = logging.getLogger("services.classify")
+
 
 class ClassifyConfig(msgspec.Struct, forbid_unknown_fields=True):
     """``[services.<name>.config]`` of a classify service."""
@@ -153,7 +155,7 @@ class ClassifyNode(Node):
         counts = self.core.template_counts()
         if counts is not None:
             checked, vetoed = counts
-            logging.getLogger("services.ClassifyNode").info(
+            log.info(
                 "template gate: %d of %d cycle decisions turned into None (%.1f %%)",
                 vetoed, checked, 100.0 * vetoed / checked if checked else 0.0)
         return []
