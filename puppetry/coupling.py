@@ -566,7 +566,7 @@ class Coupler:
             seen = self.classifier.features.frames_seen
         decision = self.classifier.gate_one(x, decision, seen)
         tg = self.classifier.template_gate
-        if tg is not None and decision >= 0:
+        if tg is not None and (decision >= 0 or tg.rescues):
             # The last frames of body coordinates: the fast stepper's ring buffer, or the
             # extractor's own history (the same values up to rounding).
             ff = self._fast_features

@@ -509,10 +509,10 @@ def test_none_bias_is_a_dial_in_evaluate_coupler_and_classify_service(
     core = ClassifyCore(ClassifyConfig(profile=str(path), none_bias=-1.0))
     assert core.coupler.classifier.none_bias == -1.0
     # The template gate's counters, as the service reports them at close.
-    assert core.template_counts() == (0, 0)
+    assert core.template_counts() == (0, 0, 0)
     tg = core.coupler.classifier.template_gate
     assert tg is not None
-    tg.checked, tg.vetoed = 7, 3
-    assert core.template_counts() == (7, 3)
+    tg.checked, tg.vetoed, tg.rescued = 7, 3, 2
+    assert core.template_counts() == (7, 3, 2)
     with pytest.raises(ValueError, match="none_bias"):
         ClassifyCore(ClassifyConfig(profile=str(path), none_bias=50.0))

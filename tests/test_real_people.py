@@ -112,12 +112,16 @@ def test_real_people_regression(lopo: rp.LopoResult) -> None:
 #: 99.7, clap 75.0, curl 97.1, none 71.4), fast 85.3 %, false triggers 23.7 %; with the none
 #: takes augmented too 86.7 % (wave 100, clap 75.5, curl 98.1, none 73.1), fast 86.1 %, false
 #: triggers 22.2 %.
+#: With the template gate 89.6 % (none 88.7), fast 88.4 %, false triggers 9.4 %; with its
+#: rescue (session 12) 89.4 % (wave 96.0, clap 75.5, curl 98.1, none 88.0), fast 88.3 %, false
+#: triggers 9.9 % (this subset's cycles are already found: the rescue's own tests are in
+#: test_template_gate.py).
 #: Deterministic (fixed seeds, one BLAS thread), so the margin is for BLAS builds, not for
 #: chance. With the perturbed None motions (the former default) the same subset measured
 #: 75.5 % and 17.8 %.
-ACC_MIN = 82.0
+ACC_MIN = 87.0
 CLASS_MIN = 70.0
-FALSE_MAX = 25.0
+FALSE_MAX = 12.0
 
 
 def test_performer_enrolment_gains_on_the_same_sessions(utd: rp.Dataset) -> None:
@@ -127,7 +131,8 @@ def test_performer_enrolment_gains_on_the_same_sessions(utd: rp.Dataset) -> None
     Measured on this subset (designers s1, s2; 2026-12-20, with the motion gate): zero-shot
     79.4 %, enrolled 84.5 % (clap 53.4 -> 68.5, curl 87.3 -> 95.8); with the axis shares and
     none_bias 0.2, 82.8 % and 86.7 %; with pair correlations and none_bias 0.3, 85.8 % and
-    90.2 %; with the none takes augmented too, 86.8 % and 88.7 % (zero-shot closer to enrolled).
+    90.2 %; with the none takes augmented too, 86.8 % and 88.7 % (zero-shot closer to enrolled);
+    with the template gate 89.9 % and 92.1 %; with its rescue 89.7 % and 92.0 %.
     """
     cset = rp.CYCLE_SETS["utd-arms"]
     enrol = rp.enrolment_takes(utd, cset, "s2")
@@ -139,9 +144,9 @@ def test_performer_enrolment_gains_on_the_same_sessions(utd: rp.Dataset) -> None
     assert e >= ENROLLED_MIN and e >= z + ENROL_GAIN_MIN, f"enrolled {e:.1f} % vs zero-shot {z:.1f} %"
 
 
-#: Bounds of :func:`test_performer_enrolment_gains_on_the_same_sessions` (measured 88.7 % and
-#: +1.9 points).
-ENROLLED_MIN = 87.0
+#: Bounds of :func:`test_performer_enrolment_gains_on_the_same_sessions` (measured 92.0 % and
+#: +2.3 points).
+ENROLLED_MIN = 90.0
 ENROL_GAIN_MIN = 1.0
 
 

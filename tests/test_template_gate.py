@@ -11,6 +11,7 @@ import pytest
 from puppetry.classify.model import MotionClassifier
 from puppetry.classify.template import (
     ARRAY_KEYS,
+    RESCUE_KEYS,
     build_gate,
     descriptors,
     full_windows,
@@ -47,6 +48,11 @@ def mammoth() -> tuple[object, dict[str, np.ndarray], np.ndarray, MotionClassifi
 
 def _without_gate(clf: MotionClassifier) -> MotionClassifier:
     return MotionClassifier.from_arrays({k: v for k, v in clf.to_arrays().items() if not k.startswith("template_")})
+
+
+def _without_rescue(clf: MotionClassifier) -> MotionClassifier:
+    """The classifier with its template gate's veto only (as profiles made before the rescue)."""
+    return MotionClassifier.from_arrays({k: v for k, v in clf.to_arrays().items() if k not in RESCUE_KEYS})
 
 
 # -- descriptor --------------------------------------------------------------------------------
@@ -194,38 +200,42 @@ def test_gate_vetoes_a_near_miss_and_passes_the_designers_held_out_cycles(mammot
     """The same limbs at the same place moving another way (near_miss: two body axes of the
     moving joints swapped), which the SVM alone takes for the cycle, become None; another
     session of the designer's own cycles keeps its recall."""
-    _, _, rest, clf = mammoth
-    bare = _without_gate(clf)
+    _, _, rest, full = mammoth
+    clf, bare = _without_rescue(full), _without_gate(full)
     _, later, _ = _designer("mammoth", seed=7, seconds=6.0)
-    for m in (clf, bare):
+    for m in (full, clf, bare):
         m.calibrate(rest)
     for name, plane in (("walk", "yz"), ("trunk_swing", "xy")):
         k = clf.classes.index(name)
         turned = near_miss(later[name], plane)
         assert np.mean(bare.predict(turned) == k) >= 0.7  # a near miss the SVM falls for
         assert np.mean(clf.predict(turned) == k) <= 0.1
+        assert np.mean(full.predict(turned) == k) <= 0.1  # and the rescue does not bring it back
     for k, name in enumerate(clf.classes):
         gated, svm = clf.predict(later[name]), bare.predict(later[name])
         assert np.mean(gated == k) >= max(0.9, np.mean(svm == k) - 0.03), name
-        assert np.all((gated == svm) | (gated == -1))  # the gate only ever says None
+        assert np.all((gated == svm) | (gated == -1))  # the veto only ever says None
 
 
 def test_online_gate_equals_batch_and_counts_its_vetoes(mammoth) -> None:
     cr, _, _, clf = mammoth
     tg = clf.template_gate
-    assert tg is not None
-    bare = _without_gate(clf)
+    assert tg is not None and tg.rescues
+    bare, veto_only = _without_gate(clf), _without_rescue(clf)
     s = naive_session(cr, "child", np.random.default_rng(5))
-    for m in (clf, bare):
+    for m in (clf, bare, veto_only):
         m.calibrate(s.rest)
     batch = clf.predict(s.positions)
     svm = bare.predict(s.positions)
-    vetoed = (svm >= 0) & (batch == -1)
-    assert vetoed.sum() >= 10 and np.all((batch == svm) | vetoed)  # the session exercises it
+    vetoes = veto_only.predict(s.positions)
+    vetoed = (svm >= 0) & (vetoes == -1)
+    assert vetoed.sum() >= 10 and np.all((vetoes == svm) | vetoed)  # the session exercises it
+    rescued = (vetoes == -1) & (batch >= 0)
+    assert np.all((batch == vetoes) | rescued)  # the rescue only ever changes a None
     # Distances: the live window (the extractor's history) is the batch window, frame by frame.
     body = clf.features.body_coordinates(s.positions)
     clf.reset()
-    tg.checked = tg.vetoed = 0
+    tg.checked = tg.vetoed = tg.rescued = 0
     online = []
     for t, p in enumerate(s.positions):
         online.append(clf.step(p))
@@ -235,6 +245,7 @@ def test_online_gate_equals_batch_and_counts_its_vetoes(mammoth) -> None:
                 float(tg.distances(body[: t + 1], c)[-1]), rel=1e-9, abs=1e-9)
     assert online == batch.tolist()
     assert tg.vetoed == int(vetoed.sum()) and tg.checked == int(np.sum(svm >= 0))
+    assert tg.rescued == int(rescued.sum())
 
 
 # -- profile -----------------------------------------------------------------------------------

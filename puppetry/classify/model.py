@@ -85,7 +85,8 @@ class MotionClassifier:
     gate_min: FloatArray | None = None
     #: Template gate (:mod:`puppetry.classify.template`), applied after the motion gate: a
     #: cycle decision whose recent window of the class's joints looks like none of the
-    #: designer's windows of that cycle becomes None. None: no gate (profiles made before it).
+    #: designer's windows of that cycle becomes None (and, with its rescue, a None decision
+    #: whose window is very like one becomes that cycle). None: no gate (profiles made before it).
     template_gate: TemplateGate | None = None
 
     def __post_init__(self) -> None:
@@ -133,8 +134,11 @@ class MotionClassifier:
         self.info["none_bias"] = bias
 
     def calibrate(self, rest_positions: FloatArray) -> None:
-        """Rest-pose tuning for a new performer (body scale and rest pose, no retraining)."""
+        """Rest-pose tuning for a new performer (body scale and rest pose, no retraining; the
+        template gate's rescue also measures their rest jitter)."""
         self.features.calibrate(rest_positions)
+        if self.template_gate is not None and self.template_gate.rescues:
+            self.template_gate.calibrate(self.features.body_coordinates(rest_positions))
 
     def reset(self) -> None:
         self.features.reset()
@@ -149,7 +153,7 @@ class MotionClassifier:
         """The template gate on one decision (the live path): ``window`` the last frames of
         body coordinates, newest last (default: the extractor's own history)."""
         tg = self.template_gate
-        if decision < 0 or tg is None:
+        if tg is None or (decision < 0 and not tg.rescues):
             return decision
         return tg.step(self.features.recent_body(tg.window) if window is None else window, decision)
 

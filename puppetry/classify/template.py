@@ -24,6 +24,19 @@ the references are every full window inside each repetition; the threshold is
 designer's none-take windows))``. A class with fewer than two repetitions of at least W frames
 has no leave-one-out distances and is not gated.
 
+**Rescue** (optional, :attr:`TemplateGate.rescue`): the other way round. A frame the SVM, the
+motion gate or the veto left at None becomes cycle ``c`` when its window is closer to ``c``'s
+references than the class's rescue threshold and the class's joints move at least
+:attr:`TemplateGate.rescue_rms` (RMS displacement of the window, metres at the designer's
+size), and at least :attr:`TemplateGate.rescue_noise` times the median RMS of the performer's
+rest take's windows (:meth:`TemplateGate.calibrate`: a noisy sensor's standing jitter is not a
+small cycle); of several such classes, the one with the smallest distance relative to its threshold.
+The rescue threshold is a low quantile of the distances of windows the designer gave as *not*
+that cycle (their none takes, and their repetitions of the other cycles) to its references, so
+the designer's own None motion is almost never rescued. Another person's cycle that the SVM
+misses (their wave is bigger, or lower, than the designer's) but whose shape is the designer's
+is recognised (measured on the development people: bench/bench_real_people.py, issue 13).
+
 Stored as explicit arrays in the classifier's (:meth:`TemplateGate.to_arrays`), no pickles.
 """
 
@@ -52,6 +65,8 @@ _NEAR = 8
 #: The keys :meth:`TemplateGate.to_arrays` writes (all or none of them are in a classifier's).
 ARRAY_KEYS = ("template_window", "template_floor_m", "template_joints", "template_rows",
               "template_refs", "template_threshold", "template_gated")
+#: The rescue's keys (optional, both or neither: gates made before the rescue have none).
+RESCUE_KEYS = ("template_rescue", "template_rescue_rms", "template_rescue_noise")
 
 
 def _triu(d: int) -> tuple[IntArray, IntArray, FloatArray]:
@@ -63,6 +78,13 @@ def descriptor_size(num_joints: int) -> int:
     """Length of the descriptor of a window of ``num_joints`` joints."""
     d = 6 * num_joints
     return d * (d + 1) // 2
+
+
+def window_rms(windows: FloatArray) -> FloatArray:
+    """RMS displacement (N,) of windows (N, W, D) about their own mean (metres)."""
+    win = np.asarray(windows, dtype=np.float64)
+    c = win - win.mean(axis=1, keepdims=True)
+    return np.sqrt(np.mean(np.sum(c * c, axis=2), axis=1))  # type: ignore[no-any-return]
 
 
 def descriptors(windows: FloatArray, floor_m: float = FLOOR_M) -> FloatArray:
@@ -105,10 +127,14 @@ def nearest_distance(q: FloatArray, refs: FloatArray) -> FloatArray:
 
 class TemplateGate:
     """The per-class template gate (module docstring): joints (K, 15) bool, references (per
-    class (M_c, F_c)), thresholds (K,), which classes are gated (K,), the window length."""
+    class (M_c, F_c)), thresholds (K,), which classes are gated (K,), the window length; the
+    rescue's thresholds (K,; 0: the class is never rescued) and least RMS displacements (K,),
+    or None for no rescue."""
 
     def __init__(self, joints: NDArray[np.bool_], refs: Sequence[FloatArray], threshold: FloatArray,
-                 gated: NDArray[np.bool_], window: int, floor_m: float = FLOOR_M) -> None:
+                 gated: NDArray[np.bool_], window: int, floor_m: float = FLOOR_M,
+                 rescue: FloatArray | None = None, rescue_rms: FloatArray | None = None,
+                 rescue_noise: float = 0.0) -> None:
         self.joints = np.asarray(joints, dtype=bool)
         k = self.joints.shape[0] if self.joints.ndim == 2 else -1
         if self.joints.shape != (k, NUM_JOINTS) or k < 1:
@@ -136,6 +162,30 @@ class TemplateGate:
                 if not np.all(np.isfinite(r)):
                     raise ValueError(f"template gate class {c}: references hold NaN or Inf")
             self.refs.append(r.reshape(-1, descriptor_size(nj)) if nj else np.zeros((0, 0)))
+        if (rescue is None) != (rescue_rms is None):
+            raise ValueError("template gate rescue needs both its thresholds and its least RMS")
+        self.rescue: FloatArray | None = None
+        self.rescue_rms: FloatArray | None = None
+        if rescue is not None and rescue_rms is not None:
+            self.rescue = np.asarray(rescue, dtype=np.float64).reshape(-1)
+            self.rescue_rms = np.asarray(rescue_rms, dtype=np.float64).reshape(-1)
+            if self.rescue.shape != (k,) or self.rescue_rms.shape != (k,):
+                raise ValueError(f"template gate rescue: {self.rescue.shape[0]} thresholds and "
+                                 f"{self.rescue_rms.shape[0]} RMS for {k} classes")
+            for name, v in (("thresholds", self.rescue), ("RMS", self.rescue_rms)):
+                if not np.all(np.isfinite(v)) or np.any(v < 0):
+                    raise ValueError(f"template gate rescue {name} must be finite and >= 0")
+            # A class without references (not gated) has nothing to be rescued to.
+            self.rescue = np.where(self.gated, self.rescue, 0.0)
+        self.rescue_noise = float(rescue_noise)
+        if not (math.isfinite(self.rescue_noise) and self.rescue_noise >= 0.0):
+            raise ValueError(f"template gate rescue noise factor must be finite and >= 0, got {rescue_noise!r}")
+        #: Per class, the least RMS the rescue needs now: rescue_rms, raised by the performer's
+        #: rest jitter (:meth:`calibrate`).
+        self.rescue_min = None if self.rescue_rms is None else self.rescue_rms.copy()
+        #: Classes a None frame may be rescued to, in order (ties go to the first).
+        self._rescuable = ([] if self.rescue is None else
+                           [c for c in range(k) if self.rescue[c] > 0.0 and self.refs[c].shape[0] > 0])
         # Per class: flat coordinate indices of its joints, |r|^2 of its references, and the
         # flat upper-triangle indices and weights of its (6J x 6J) moment matrix.
         self._cols = [np.flatnonzero(np.repeat(j, 3)) for j in self.joints]
@@ -148,6 +198,8 @@ class TemplateGate:
         #: Cycle decisions looked at and turned into None since construction (live statistics).
         self.checked = 0
         self.vetoed = 0
+        #: None decisions turned into a cycle by the rescue since construction.
+        self.rescued = 0
         self._last = [-1] * k  # per class: the reference nearest to the last window checked
         # Centring (I - 1/W) and numpy.gradient's first differences (central inside, one-sided
         # at the ends) of the centred window, stacked: one (2W, W) product per frame.
@@ -164,6 +216,24 @@ class TemplateGate:
     @property
     def num_classes(self) -> int:
         return int(self.joints.shape[0])
+
+    def calibrate(self, rest_body: FloatArray) -> None:
+        """The rescue's noise floor from the performer's rest take in body coordinates
+        (T, 15, 3): per class, :attr:`rescue_noise` times the median RMS of its full windows
+        (none when the take is shorter than a window); never below :attr:`rescue_rms`."""
+        if self.rescue_rms is None:
+            return
+        x = np.asarray(rest_body, dtype=np.float64).reshape(-1, 3 * NUM_JOINTS)
+        floor = np.zeros(self.num_classes)
+        for c in self._rescuable:
+            r = window_rms(full_windows(x[:, self._cols[c]], self.window))
+            floor[c] = self.rescue_noise * float(np.median(r)) if r.size else 0.0
+        self.rescue_min = np.maximum(self.rescue_rms, floor)
+
+    @property
+    def rescues(self) -> bool:
+        """Whether a None decision may be rescued (so :meth:`step` wants None decisions too)."""
+        return bool(self._rescuable)
 
     # -- batch ----------------------------------------------------------------------------------
 
@@ -188,7 +258,27 @@ class TemplateGate:
             win = padded_windows(x[:, self._cols[c]], self.window)[t]
             far = nearest_distance(descriptors(win, self.floor_m), self.refs[c]) > self.threshold[c]
             dec[t[far]] = NONE
+        if self._rescuable:
+            t = np.flatnonzero(dec == NONE)
+            if t.size:
+                dec[t] = self._rescue_batch(x, t)
         return dec
+
+    def _rescue_batch(self, x: FloatArray, t: IntArray) -> IntArray:
+        """The rescue's decisions (len(t),) for the frames ``t`` of coordinate rows (T, 45)."""
+        assert self.rescue is not None and self.rescue_min is not None
+        best = np.full(t.size, NONE, dtype=np.int64)
+        best_ratio = np.full(t.size, np.inf)
+        for c in self._rescuable:
+            win = padded_windows(x[:, self._cols[c]], self.window)[t]
+            moving = np.flatnonzero(window_rms(win) >= self.rescue_min[c])
+            if moving.size == 0:
+                continue
+            ratio = nearest_distance(descriptors(win[moving], self.floor_m), self.refs[c]) / self.rescue[c]
+            take = (ratio < 1.0) & (ratio < best_ratio[moving])
+            best[moving[take]] = c
+            best_ratio[moving[take]] = ratio[take]
+        return best
 
     # -- online ---------------------------------------------------------------------------------
 
@@ -226,7 +316,9 @@ class TemplateGate:
         consecutive references) are tried first; only when none of them is near enough are
         all of them searched (the same outcome as :meth:`distance_one` > threshold, at a
         tenth of the cost on most frames)."""
-        if decision < 0 or not self.gated[decision]:
+        if decision < 0:
+            return self._rescue_one(window) if self._rescuable else decision
+        if not self.gated[decision]:
             return decision
         self.checked += 1
         c = decision
@@ -246,8 +338,27 @@ class TemplateGate:
         self._last[c] = k
         if math.sqrt(max(float(d2[k]) + ff, 0.0)) > thr:
             self.vetoed += 1
-            return NONE
+            return self._rescue_one(window) if self._rescuable else NONE
         return decision
+
+    def _rescue_one(self, window: FloatArray) -> int:
+        """The rescue's decision for one window (W, 15, 3) or (W, 45) whose decision is None
+        (as :meth:`_rescue_batch`)."""
+        assert self.rescue is not None and self.rescue_min is not None
+        w = self.window
+        flat = np.asarray(window).reshape(w, 3 * NUM_JOINTS)
+        best, best_ratio = NONE, 1.0
+        for c in self._rescuable:
+            x = flat[:, self._cols[c]]
+            cen = x - x.mean(axis=0)
+            if math.sqrt(float(np.einsum("ij,ij->", cen, cen)) / w) < self.rescue_min[c]:
+                continue  # the class's joints barely move: no rescue to it (cheap, most frames)
+            ratio = self.distance_one(flat, c) / float(self.rescue[c])
+            if ratio < best_ratio:
+                best, best_ratio = c, ratio
+        if best >= 0:
+            self.rescued += 1
+        return best
 
     # -- explicit arrays ------------------------------------------------------------------------
 
@@ -261,6 +372,9 @@ class TemplateGate:
             "template_refs": np.concatenate([r.reshape(-1) for r in self.refs]).astype(np.float64),
             "template_threshold": self.threshold.copy(),
             "template_gated": self.gated.astype(np.int64),
+            **({} if self.rescue is None or self.rescue_rms is None else {
+                "template_rescue": self.rescue.copy(), "template_rescue_rms": self.rescue_rms.copy(),
+                "template_rescue_noise": float(self.rescue_noise)}),
         }
 
     @classmethod
@@ -287,9 +401,16 @@ class TemplateGate:
         for n, j, size in zip(rows, joints, sizes):
             refs.append(flat[at : at + size].reshape(int(n), descriptor_size(int(j.sum()))))
             at += size
+        rescue = [k for k in RESCUE_KEYS if k in d]
+        if rescue and len(rescue) != len(RESCUE_KEYS):
+            missing = [k for k in RESCUE_KEYS if k not in d]
+            raise ValueError(f"template gate rescue incomplete: missing {', '.join(missing)}")
         return cls(joints.astype(bool), refs, np.asarray(d["template_threshold"], dtype=np.float64),
                    np.asarray(d["template_gated"], dtype=np.int64).astype(bool),
-                   int(np.asarray(d["template_window"])), float(np.asarray(d["template_floor_m"])))
+                   int(np.asarray(d["template_window"])), float(np.asarray(d["template_floor_m"])),
+                   rescue=np.asarray(d["template_rescue"], dtype=np.float64) if rescue else None,
+                   rescue_rms=np.asarray(d["template_rescue_rms"], dtype=np.float64) if rescue else None,
+                   rescue_noise=float(np.asarray(d["template_rescue_noise"])) if rescue else 0.0)
 
 
 def class_joints(reps: Sequence[FloatArray], fraction: float,
@@ -308,7 +429,10 @@ def build_gate(reps_by_class: Sequence[Sequence[FloatArray]], none_takes: Sequen
                window: int, joint_fraction: float, quantile: float, factor: float,
                none_quantile: float, floor_m: float = FLOOR_M,
                ignored: NDArray[np.bool_] | None = None,
-               extra: Sequence[Sequence[FloatArray]] | None = None) -> tuple[TemplateGate, dict[str, Any]]:
+               extra: Sequence[Sequence[FloatArray]] | None = None,
+               rescue_quantile: float | None = None,
+               rescue_motion: float = 1.0, rescue_noise: float = 0.0,
+               rest: FloatArray | None = None) -> tuple[TemplateGate, dict[str, Any]]:
     """The gate from the designer's repetitions of each class (body coordinates, each
     (T_r, 15, 3); class i = entry i) and none takes (body coordinates), with what it found
     per class (joints, leave-one-out and none quantiles, threshold) for the training info.
@@ -321,6 +445,7 @@ def build_gate(reps_by_class: Sequence[Sequence[FloatArray]], none_takes: Sequen
     refs: list[FloatArray] = []
     thr = np.zeros(k)
     gated = np.zeros(k, dtype=bool)
+    rescue, rescue_rms = np.zeros(k), np.zeros(k)
     info: dict[str, Any] = {"loro_quantile": [], "none_quantile": [], "reference_windows": []}
     none_flat = [np.asarray(b, dtype=np.float64).reshape(-1, 3 * NUM_JOINTS) for b in none_takes]
     for c, reps in enumerate(reps_by_class):
@@ -354,12 +479,30 @@ def build_gate(reps_by_class: Sequence[Sequence[FloatArray]], none_takes: Sequen
             thr[c] = factor * q_loro
             nw = [full_windows(b[:, cols], window) for b in none_flat]
             nw = [w for w in nw if w.shape[0]]
+            none_d = (nearest_distance(descriptors(np.concatenate(nw), floor_m), ref) if nw else np.zeros(0))
             if nw:
-                q_none = float(np.quantile(nearest_distance(descriptors(np.concatenate(nw), floor_m), ref),
-                                           none_quantile))
+                q_none = float(np.quantile(none_d, none_quantile))
                 thr[c] = max(thr[c], q_none)
             gated[c] = bool(np.isfinite(thr[c]))
             thr[c] = thr[c] if gated[c] else 0.0
+            if rescue_quantile is not None and gated[c]:
+                # Not this cycle: the none takes and the other cycles' repetitions, seen on
+                # this class's joints.
+                ow = [full_windows(np.asarray(r, dtype=np.float64).reshape(-1, 3 * NUM_JOINTS)[:, cols], window)
+                      for c2, rs in enumerate(reps_by_class) if c2 != c for r in rs]
+                ow = [w for w in ow if w.shape[0]]
+                neg = np.concatenate([none_d] + ([nearest_distance(descriptors(np.concatenate(ow), floor_m), ref)]
+                                                 if ow else []))
+                if neg.size:
+                    rescue[c] = float(np.quantile(neg, rescue_quantile))
+                own = np.concatenate([window_rms(full_windows(r.reshape(-1, 3 * NUM_JOINTS)[:, cols], window))
+                                      for r in reps])
+                rescue_rms[c] = float(rescue_motion) * float(np.quantile(own, 0.05)) if own.size else 0.0
+                if rest is not None:
+                    still = window_rms(full_windows(np.asarray(rest, dtype=np.float64)
+                                                    .reshape(-1, 3 * NUM_JOINTS)[:, cols], window))
+                    if still.size:
+                        rescue_rms[c] = max(rescue_rms[c], float(rescue_noise) * float(np.median(still)))
             more = [full_windows(np.asarray(b, dtype=np.float64).reshape(-1, 3 * NUM_JOINTS)[:, cols], window)
                     for b in (extra[c] if extra is not None else ())]
             more = [w for w in more if w.shape[0]]
@@ -371,4 +514,9 @@ def build_gate(reps_by_class: Sequence[Sequence[FloatArray]], none_takes: Sequen
         info["reference_windows"].append(int(ref.shape[0]) if gated[c] else 0)
     info["threshold"] = [round(float(t), 4) if g else None for t, g in zip(thr, gated)]
     info["joints"] = [np.flatnonzero(j).tolist() for j in joints]
-    return TemplateGate(joints, refs, thr, gated, window, floor_m), info
+    if rescue_quantile is None:
+        return TemplateGate(joints, refs, thr, gated, window, floor_m), info
+    info["rescue_threshold"] = [round(float(t), 4) if t > 0 else None for t in rescue]
+    info["rescue_rms_m"] = [round(float(r), 4) for r in rescue_rms]
+    return (TemplateGate(joints, refs, thr, gated, window, floor_m, rescue=rescue, rescue_rms=rescue_rms,
+                         rescue_noise=rescue_noise), info)

@@ -186,6 +186,7 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         "max_frames_per_take": 240,
         "motion_gate": 0.0,
         "template_gate": False,
+        "template_rescue": False,
     },
     "robust": {
         "derivative_window": 15,
@@ -296,6 +297,16 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         # Window 15, joint fraction 0.3, threshold max(1.5 x p95 of the leave-one-repetition-out
         # distances, p10 of the none takes' distances) (the template_* fields below).
         "template_gate": True,
+        # Its rescue, on since 2026-12-21 (session 12), chosen the same way (development people
+        # only, seed 0, then seeds 1-2 to confirm): a None frame whose window is nearer a
+        # cycle's windows than the 1st percentile of the designer's not-that-cycle windows (none
+        # takes, other cycles) and that moves the cycle's joints at least as much as the 5th
+        # percentile of the designer's repetitions becomes that cycle. Arms 78.1 / 7.6 / 1.0
+        # -> 82.0 / 8.6 / 1.2 %, legs 93.7 / 1.1 / 0.1 -> 94.0 / 1.3 / 0.2 % (3 seeds). Tried
+        # and dropped: the 2nd / 5th percentile (more false triggers, +1-5 points), half the
+        # motion (idle 1.6 %), and requiring 4-8 frames in a row or the same cycle within the
+        # last 15 frames (most of the gain gone: the frames rescued are short gaps).
+        "template_rescue": True,
     },
 }
 
@@ -406,6 +417,18 @@ class ClassifierConfig:
     template_factor: float = 1.5
     #: ... and never below this quantile of the designer's none takes' distances to the class.
     template_none_quantile: float = 0.1
+    #: The template gate's rescue (:mod:`puppetry.classify.template`; only with
+    #: ``template_gate``): a None decision whose window is very like a cycle's becomes it.
+    template_rescue: bool | None = None
+    #: Rescue threshold: this quantile of the distances of the designer's windows that are not
+    #: the cycle (none takes, other cycles' repetitions) to its references ...
+    template_rescue_quantile: float = 0.01
+    #: ... and the cycle's joints must move at least this times the 5th percentile of the RMS
+    #: displacement of the designer's windows of it.
+    template_rescue_motion: float = 1.0
+    #: ... and at least this times the median RMS of the rest take's windows (the designer's
+    #: when trained, the performer's when calibrated): standing jitter is not a small cycle.
+    template_rescue_noise: float = 3.0
     c_grid: tuple[float, ...] = (3.0, 30.0)
     gamma_grid: tuple[float, ...] = (0.5, 1.0, 2.0)
     cv_folds: int = 3
@@ -438,13 +461,18 @@ class ClassifierConfig:
             raise ValueError(f"template_window must be an integer of at least 2 frames, got {w!r}")
         for name, lo, hi, lo_open in (("template_joint_fraction", 0.0, 1.0, True),
                                       ("template_quantile", 0.0, 1.0, False),
-                                      ("template_none_quantile", 0.0, 1.0, False)):
+                                      ("template_none_quantile", 0.0, 1.0, False),
+                                      ("template_rescue_quantile", 0.0, 1.0, False)):
             value = float(getattr(self, name))
             if not (math.isfinite(value) and (lo < value if lo_open else lo <= value) and value <= hi):
                 raise ValueError(f"{name} must be in {'(' if lo_open else '['}{lo:g}, {hi:g}], got {value!r}")
         factor = float(self.template_factor)
         if not (math.isfinite(factor) and factor > 0.0):
             raise ValueError(f"template_factor must be finite and greater than 0, got {factor!r}")
+        for name in ("template_rescue_motion", "template_rescue_noise"):
+            value = float(getattr(self, name))
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name} must be finite and 0 or more, got {value!r}")
         if self.cv_folds < 2 and (len(self.c_grid) > 1 or len(self.gamma_grid) > 1):
             raise ValueError("a grid search needs cv_folds >= 2")
 
@@ -1076,7 +1104,10 @@ def train_classifier(
         template, template_info = build_gate(
             reps, designer_none, cfg.template_window, float(cfg.template_joint_fraction),
             float(cfg.template_quantile), float(cfg.template_factor), float(cfg.template_none_quantile),
-            ignored=ignored, extra=performer_bodies)
+            ignored=ignored, extra=performer_bodies,
+            rescue_quantile=float(cfg.template_rescue_quantile) if cfg.template_rescue else None,
+            rescue_motion=float(cfg.template_rescue_motion), rescue_noise=float(cfg.template_rescue_noise),
+            rest=rest_body_take)
         template_info["repetitions"] = [[int(r.shape[0]) for r in rs] for rs in reps]
     info = {
         "C": best[0],

@@ -108,11 +108,12 @@ class ClassifyCore:
         )
         return coupled, state
 
-    def template_counts(self) -> tuple[int, int] | None:
+    def template_counts(self) -> tuple[int, int, int] | None:
         """The profile's template gate (:mod:`puppetry.classify.template`) since start: (cycle
-        decisions it looked at, those it turned into None); None for a profile without one."""
+        decisions it looked at, those it turned into None, None decisions its rescue turned
+        into a cycle); None for a profile without one."""
         tg = self.coupler.classifier.template_gate
-        return None if tg is None else (tg.checked, tg.vetoed)
+        return None if tg is None else (tg.checked, tg.vetoed, tg.rescued)
 
 
 class ClassifyNode(Node):
@@ -154,8 +155,9 @@ class ClassifyNode(Node):
     def close(self, now_ns: int) -> list[Output]:
         counts = self.core.template_counts()
         if counts is not None:
-            checked, vetoed = counts
+            checked, vetoed, rescued = counts
             log.info(
-                "template gate: %d of %d cycle decisions turned into None (%.1f %%)",
-                vetoed, checked, 100.0 * vetoed / checked if checked else 0.0)
+                "template gate: %d of %d cycle decisions turned into None (%.1f %%), %d None "
+                "decisions rescued as a cycle",
+                vetoed, checked, 100.0 * vetoed / checked if checked else 0.0, rescued)
         return []
