@@ -16,6 +16,8 @@ from puppetry.classify.template import (
     descriptors,
     full_windows,
     nearest_distance,
+    padded_windows,
+    window_rms,
 )
 from puppetry.coupling import Coupler
 from puppetry.creatures import load_creature
@@ -139,6 +141,64 @@ def test_build_gate_threshold_joints_and_ungated_classes() -> None:
     assert not g2.joints[0, hand]
 
 
+def test_rescue_thresholds_and_what_it_turns_into_a_cycle() -> None:
+    """The rescue (a None decision whose window is very like a cycle's becomes it): thresholds
+    from the designer's not-that-cycle windows, the motion floors (the designer's repetitions,
+    the rest jitter, a performer's rest), and the decisions, batch and live alike."""
+    rng = np.random.default_rng(8)
+    hand, foot = INDEX["right_hand"], INDEX["left_foot"]
+
+    def swing(phase: float, amp: float = 0.3, axis: int = 0, joint: int = hand, n: int = 60,
+              jitter: float = 0.005) -> np.ndarray:
+        tt = np.arange(n) / FPS
+        x = jitter * rng.standard_normal((n, NUM_JOINTS, 3))
+        x[:, joint, axis] += amp * np.sin(2 * np.pi * 1.1 * tt + phase)
+        x[:, joint, 1] += 0.3 * amp * np.cos(2 * np.pi * 2.2 * tt + phase)  # a figure of eight
+        return x
+
+    waves = [swing(p) for p in (0.0, 0.8, 2.0)]
+    kicks = [swing(p, 0.25, axis=2, joint=foot) for p in (0.3, 1.5)]
+    nones = [swing(0.0, axis=2)]  # the hand forward and back: not the wave
+    rest = swing(0.0, amp=0.0, n=90)
+    gate, info = build_gate([waves, kicks], nones, 15, 0.3, 0.95, 1.5, 0.1, rescue_quantile=0.01,
+                            rescue_motion=1.0, rescue_noise=3.0, rest=rest)
+    assert gate.rescues and gate.rescue is not None and gate.rescue_rms is not None
+    # Class 0's threshold: the 1st percentile of the distances to its references of the none
+    # take's and the kicks' windows, on its joints (the hand).
+    ref = np.concatenate([descriptors(full_windows(w[:, hand], 15)) for w in waves])
+    neg = np.concatenate([
+        nearest_distance(descriptors(full_windows(nones[0][:, hand], 15)), ref),
+        nearest_distance(descriptors(np.concatenate([full_windows(k[:, hand], 15) for k in kicks])), ref)])
+    assert gate.rescue[0] == pytest.approx(np.quantile(neg, 0.01))
+    own = np.concatenate([window_rms(full_windows(w[:, hand], 15)) for w in waves])
+    still = window_rms(full_windows(rest[:, hand], 15))
+    assert gate.rescue_rms[0] == pytest.approx(max(np.quantile(own, 0.05), 3.0 * np.median(still)))
+    assert info["rescue_threshold"][0] == round(float(gate.rescue[0]), 4)
+
+    big = swing(0.4, amp=0.5)  # another person's wave: bigger, elsewhere
+    big[:, hand] += [0.2, -0.1, 0.1]
+    turned = swing(0.4, amp=0.5, axis=2)
+    quiet = swing(0.0, amp=0.0, n=40)
+    assert gate.step(big[20:35], -1) == 0 and gate.rescued == 1
+    assert gate.step(turned[20:35], -1) == -1  # another motion of the hand
+    assert gate.step(quiet[:15], -1) == -1  # standing: below the motion floor
+    assert gate.step(turned[20:35], 0) == -1 and gate.vetoed == 1  # a veto is not undone
+    # A performer whose sensor jitters 10 cm at rest: their "wave" of that size is noise.
+    gate.calibrate(swing(0.0, amp=0.0, n=90, jitter=0.1))
+    assert gate.rescue_min is not None and gate.rescue_min[0] > window_rms(big[None, 20:35, hand])[0]
+    assert gate.step(big[20:35], -1) == -1
+    gate.calibrate(rest)
+    assert gate.step(big[20:35], -1) == 0
+    # Batch = live, frame by frame, over a take that holds all of it (decisions all None).
+    take = np.concatenate([quiet, big, turned, waves[1]])
+    live = [gate.step(w, -1) for w in padded_windows(take.reshape(take.shape[0], -1), 15)]
+    batch = gate.apply(take, np.full(take.shape[0], -1))
+    assert live == batch.tolist()
+    assert np.mean(batch[40:100] == 0) > 0.8 and np.all(batch[:40] == -1)
+    # (windows reaching back into the wave before it still are one)
+    assert np.mean(batch[114:160] == -1) > 0.9 and np.mean(batch[174:] == 0) > 0.9
+
+
 def test_repetitions_given_or_cut_into_chunks() -> None:
     body = np.zeros((200, NUM_JOINTS, 3))
     assert [r.shape[0] for r in gate_repetitions(body, [50, 70, 80], 15)] == [50, 70, 80]
@@ -154,6 +214,9 @@ def test_repetitions_given_or_cut_into_chunks() -> None:
 def test_config_defaults_and_bad_values() -> None:
     robust, paper = ClassifierConfig(), ClassifierConfig(recipe="paper")
     assert robust.template_gate is True and paper.template_gate is False
+    assert robust.template_rescue is True and paper.template_rescue is False
+    assert (robust.template_rescue_quantile, robust.template_rescue_motion, robust.template_rescue_noise) == (
+        0.01, 1.0, 3.0)
     assert (robust.template_window, robust.template_joint_fraction, robust.template_quantile,
             robust.template_factor, robust.template_none_quantile) == (15, 0.3, 0.95, 1.5, 0.1)
     for kw, msg in (({"template_window": 1}, "template_window must be an integer of at least 2"),
@@ -163,7 +226,10 @@ def test_config_defaults_and_bad_values() -> None:
                     ({"template_quantile": -0.1}, r"template_quantile must be in \[0, 1\]"),
                     ({"template_none_quantile": float("nan")}, "template_none_quantile must be in"),
                     ({"template_factor": 0.0}, "template_factor must be finite and greater than 0"),
-                    ({"template_factor": float("inf")}, "template_factor must be finite")):
+                    ({"template_factor": float("inf")}, "template_factor must be finite"),
+                    ({"template_rescue_quantile": 1.5}, r"template_rescue_quantile must be in \[0, 1\]"),
+                    ({"template_rescue_motion": -1.0}, "template_rescue_motion must be finite and 0 or more"),
+                    ({"template_rescue_noise": float("nan")}, "template_rescue_noise must be finite")):
         with pytest.raises(ValueError, match=msg):
             ClassifierConfig(**kw)  # type: ignore[arg-type]
 
@@ -232,6 +298,12 @@ def test_online_gate_equals_batch_and_counts_its_vetoes(mammoth) -> None:
     assert vetoed.sum() >= 10 and np.all((vetoes == svm) | vetoed)  # the session exercises it
     rescued = (vetoes == -1) & (batch >= 0)
     assert np.all((batch == vetoes) | rescued)  # the rescue only ever changes a None
+    # Calibrating on the performer's rest take set the rescue's floor from their jitter.
+    rest_body = clf.features.body_coordinates(s.rest).reshape(-1, 3 * NUM_JOINTS)
+    assert tg.rescue_min is not None and tg.rescue_rms is not None
+    for c in range(clf.num_classes):
+        jitter = 3.0 * float(np.median(window_rms(full_windows(rest_body[:, tg._cols[c]], tg.window))))
+        assert tg.rescue_min[c] == pytest.approx(max(float(tg.rescue_rms[c]), jitter))
     # Distances: the live window (the extractor's history) is the batch window, frame by frame.
     body = clf.features.body_coordinates(s.positions)
     clf.reset()
@@ -258,7 +330,8 @@ def _gated_profile(tmp_path: Path):
     clf = MotionClassifier.from_arrays(profile.classifier)
     _, takes, _ = _designer("mammoth")
     reps = [gate_repetitions(clf.features.body_coordinates(takes[name]), None, 15) for name in clf.classes]
-    gate, _ = build_gate(reps, [], 15, 0.3, 0.95, 1.5, 0.1)
+    # With the rescue, no noise floor (so that a naive session exercises it often).
+    gate, _ = build_gate(reps, [], 15, 0.3, 0.95, 1.5, 0.1, rescue_quantile=0.01, rescue_noise=0.0)
     profile.classifier = {**profile.classifier, **gate.to_arrays()}
     return load_profile(profile.save(tmp_path / "gated.puppet")), gate
 
@@ -280,7 +353,22 @@ def test_profile_round_trip_with_and_without_a_gate(tmp_path: Path) -> None:
     assert back.window == gate.window and back.floor_m == gate.floor_m
     for a, b in zip(back.refs, gate.refs):
         np.testing.assert_array_equal(a, b)
+    assert back.rescue is not None and gate.rescue is not None and back.rescue_rms is not None
+    np.testing.assert_array_equal(back.rescue, gate.rescue)
+    np.testing.assert_array_equal(back.rescue_rms, np.asarray(gate.rescue_rms))
+    assert back.rescue_noise == gate.rescue_noise and back.rescues
+    # A gate made before the rescue (no rescue keys) loads and only vetoes.
+    veto = MotionClassifier.from_arrays({k: v for k, v in loaded.classifier.items() if k not in RESCUE_KEYS})
+    assert veto.template_gate is not None and not veto.template_gate.rescues
     # Parts missing or disagreeing: refused, naming what.
+    part = {k: v for k, v in loaded.classifier.items() if k != "template_rescue_noise"}
+    with pytest.raises(ValueError, match="template gate rescue incomplete: missing template_rescue_noise"):
+        MotionClassifier.from_arrays(part)
+    for key, value, msg in (("template_rescue", np.zeros(2), "template gate rescue: 2 thresholds"),
+                            ("template_rescue_rms", np.full(3, np.nan), "rescue RMS must be finite"),
+                            ("template_rescue_noise", -1.0, "rescue noise factor must be finite and >= 0")):
+        with pytest.raises(ValueError, match=msg):
+            MotionClassifier.from_arrays(dict(loaded.classifier, **{key: value}))
     broken = {k: v for k, v in loaded.classifier.items() if k != "template_threshold"}
     with pytest.raises(ValueError, match="template gate incomplete: missing template_threshold"):
         MotionClassifier.from_arrays(broken)
@@ -306,9 +394,13 @@ def test_coupler_gates_as_the_classifier_does(tmp_path: Path) -> None:
     clf = MotionClassifier.from_arrays(profile.classifier)
     clf.calibrate(s.rest)
     batch = clf.predict(s.positions).tolist()
-    bare = _without_gate(clf)
+    bare, veto_only = _without_gate(clf), _without_rescue(clf)
     bare.calibrate(s.rest)
-    assert sum(a != b for a, b in zip(batch, bare.predict(s.positions).tolist())) >= 10
+    veto_only.calibrate(s.rest)
+    svm, vetoes = bare.predict(s.positions).tolist(), veto_only.predict(s.positions).tolist()
+    assert sum(a != b for a, b in zip(vetoes, svm)) >= 10
+    rescued = sum(a >= 0 and b == -1 for a, b in zip(batch, vetoes))
+    assert rescued >= 5
     for fast in (True, False):
         coupler = Coupler(profile, rest_pose=None)
         coupler.calibrate(s.rest)
@@ -319,7 +411,8 @@ def test_coupler_gates_as_the_classifier_does(tmp_path: Path) -> None:
         assert tg is not None
         got = [coupler.step(p).decision for p in s.positions]
         assert got == batch, fast
-        assert tg.vetoed == sum(a == -1 and b >= 0 for a, b in zip(batch, bare.predict(s.positions).tolist()))
+        assert tg.vetoed == sum(a == -1 and b >= 0 for a, b in zip(vetoes, svm))
+        assert tg.rescued == rescued
 
 
 def test_enrolled_performers_cycles_join_the_references_not_the_threshold(mammoth) -> None:

@@ -69,7 +69,9 @@ class, the designer's windows of the cycle's moving joints, from the take's repe
 the leave-one-repetition-out distances and the none takes' (or, without any, the gesture
 takes'); ignored joints are never the gate's; an enrolled performer's cycle takes join the
 references (not the threshold). At runtime a cycle decision farther than that
-from every window becomes None.
+from every window becomes None. Its rescue (``template_rescue``, robust default) turns a None
+decision into cycle c when the window is nearer c's windows than the designer's windows that
+are not c ever come (a low quantile) and c's joints move clearly more than standing jitter.
 
 **Hyper-parameters.** ``C`` and ``gamma`` (in units of 1/D, scikit-learn's "scale" for
 standardized data) by a small grid search with *contiguous-segment* folds: every source take is
