@@ -34,8 +34,9 @@ newest). No camera is needed; a real camera adds its own exposure and USB delay 
 Parts 2 and 3 run for each variant of ``--variants`` (XNNPACK threads : worker nice : SCHED_FIFO
 : model complexity),
 ``--repeat`` times each, interleaved (the machine may be shared: the result keeps every trial
-and the spread, min..max, of the p50s and p99s over the trials, and the load average before
-each run).
+and the spread, min..max, of the p50s and p99s over the trials, the load average before
+each run, and per trial the machine's busy and steal time: on a VM, steal (the host running
+someone else while this machine wanted to run) is a tail no setting here removes).
 
     .venv/bin/python bench/bench_webcam.py [--quick] [--variants 1:0,2:0,1:0:10,1:0:0:0] [--repeat 2]
 """
@@ -344,9 +345,11 @@ def main() -> None:
         for _ in range(repeat):  # interleaved, so a busy spell of the machine hits every variant alike
             for v in variants:
                 load.append(os.getloadavg()[0])
-                sources[v].append(run_source(video, source_s, *v))
+                before = common.cpu_times()
+                sources[v].append({**run_source(video, source_s, *v), **common.cpu_share(before, common.cpu_times())})
                 load.append(os.getloadavg()[0])
-                stacks[v].append(run_stack(video, stack_s, *v))
+                before = common.cpu_times()
+                stacks[v].append({**run_stack(video, stack_s, *v), **common.cpu_share(before, common.cpu_times())})
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     figures: dict[str, dict[str, Any]] = {"decode (cap.read, 640x480 MJPG)": decode}
@@ -358,7 +361,8 @@ def main() -> None:
     stage_keys = ["wait_ms_p50", "wait_ms_p99", "model_ms_p50", "model_ms_p99", "handoff_ms_p50", "handoff_ms_p99",
                   "convert_ms_p50", "convert_ms_p99", "total_ms_p50", "total_ms_p99", "model_cpu_ms_p50"]
     stack_keys = ["capture_fps", "grab_to_published_ms_p50", "grab_to_published_ms_p99",
-                  "frame_to_creature_pose_ms_p50", "frame_to_creature_pose_ms_p99", "worker_cpu_ms_per_skeleton"]
+                  "frame_to_creature_pose_ms_p50", "frame_to_creature_pose_ms_p99", "worker_cpu_ms_per_skeleton",
+                  "busy_pct", "steal_pct"]
     trials: dict[str, Any] = {}
     for v in variants:
         lb = label(*v)

@@ -104,6 +104,33 @@ def machine_info() -> dict[str, Any]:
     return info
 
 
+def cpu_times() -> list[int] | None:
+    """The machine's aggregate CPU counters from /proc/stat (jiffies: user, nice, system, idle,
+    iowait, irq, softirq, steal), or None where there is no /proc/stat."""
+    try:
+        with open("/proc/stat") as fh:
+            fields = fh.readline().split()
+    except OSError:
+        return None
+    if not fields or fields[0] != "cpu":
+        return None
+    return [int(x) for x in fields[1:9]] + [0] * max(0, 9 - len(fields))
+
+
+def cpu_share(before: list[int] | None, after: list[int] | None) -> dict[str, float]:
+    """Over the span between two :func:`cpu_times`: ``busy_pct`` (not idle or iowait) and
+    ``steal_pct`` (the hypervisor ran someone else while this VM wanted to run), in % of all
+    CPUs' time; NaN without counters. Steal is what a VM's latency tail cannot be tuned out of."""
+    if before is None or after is None:
+        return {"busy_pct": float("nan"), "steal_pct": float("nan")}
+    d = [b - a for a, b in zip(before, after)]
+    total = sum(d)
+    if total <= 0:
+        return {"busy_pct": float("nan"), "steal_pct": float("nan")}
+    idle = d[3] + d[4]
+    return {"busy_pct": round(100.0 * (total - idle - d[7]) / total, 1), "steal_pct": round(100.0 * d[7] / total, 2)}
+
+
 def write_result(name: str, result: Mapping[str, Any]) -> Path:
     """Write ``result`` plus machine info to ``bench/results/<name>.json``; returns the path.
 

@@ -62,6 +62,8 @@ FLOOR_M = 0.02
 VEL_FLOOR = 1e-3
 #: References either side of the last match that :meth:`TemplateGate.step` tries first.
 _NEAR = 8
+#: Principal directions of a class's references the rescue's lower bound projects onto.
+_PROJ_DIMS = 16
 #: The keys :meth:`TemplateGate.to_arrays` writes (all or none of them are in a classifier's).
 ARRAY_KEYS = ("template_window", "template_floor_m", "template_joints", "template_rows",
               "template_refs", "template_threshold", "template_gated")
@@ -186,6 +188,18 @@ class TemplateGate:
         #: Classes a None frame may be rescued to, in order (ties go to the first).
         self._rescuable = ([] if self.rescue is None else
                            [c for c in range(k) if self.rescue[c] > 0.0 and self.refs[c].shape[0] > 0])
+        # Per rescuable class, an exact lower bound on the distance to every reference at a
+        # fraction of the full search's cost (most None frames are far from every cycle): the
+        # references' first principal directions P, their projections, and their residuals off
+        # P. |f - r|^2 = |P(f - r)|^2 + |res(f) - res(r)|^2 >= |P(f - r)|^2 + (|res f| - |res r|)^2.
+        self._proj: dict[int, tuple[FloatArray, FloatArray, FloatArray]] = {}
+        for c in self._rescuable:
+            r = self.refs[c]
+            _, _, vt = np.linalg.svd(r, full_matrices=False)
+            basis = np.ascontiguousarray(vt[: min(_PROJ_DIMS, vt.shape[0])])
+            proj = np.ascontiguousarray(r @ basis.T)
+            res = np.sqrt(np.maximum(np.einsum("mf,mf->m", r, r) - np.einsum("mk,mk->m", proj, proj), 0.0))
+            self._proj[c] = (basis, proj, res)
         # Per class: flat coordinate indices of its joints, |r|^2 of its references, and the
         # flat upper-triangle indices and weights of its (6J x 6J) moment matrix.
         self._cols = [np.flatnonzero(np.repeat(j, 3)) for j in self.joints]
@@ -347,13 +361,24 @@ class TemplateGate:
         assert self.rescue is not None and self.rescue_min is not None
         w = self.window
         flat = np.asarray(window).reshape(w, 3 * NUM_JOINTS)
+        cen = flat - flat.mean(axis=0)
+        spread = np.einsum("ij,ij->j", cen, cen)  # per coordinate, its squared spread in the window
         best, best_ratio = NONE, 1.0
         for c in self._rescuable:
-            x = flat[:, self._cols[c]]
-            cen = x - x.mean(axis=0)
-            if math.sqrt(float(np.einsum("ij,ij->", cen, cen)) / w) < self.rescue_min[c]:
+            if math.sqrt(float(spread[self._cols[c]].sum()) / w) < self.rescue_min[c]:
                 continue  # the class's joints barely move: no rescue to it (cheap, most frames)
-            ratio = self.distance_one(flat, c) / float(self.rescue[c])
+            f = self.descriptor_one(flat, c)
+            ff = float(f.dot(f))
+            reach = float(self.rescue[c]) * best_ratio  # a distance under this beats the best so far
+            basis, proj, res = self._proj[c]
+            pf = basis.dot(f)
+            rf = math.sqrt(max(ff - float(pf.dot(pf)), 0.0))
+            off = proj - pf
+            low = np.einsum("mk,mk->m", off, off) + np.square(np.maximum(rf - res, 0.0))
+            if float(low.min()) >= reach * reach * (1.0 + 1e-9):
+                continue  # even the lower bound is too far: no reference can be near enough
+            d2 = self._ref_sq[c] - 2.0 * self.refs[c].dot(f)
+            ratio = math.sqrt(max(float(d2.min()) + ff, 0.0)) / float(self.rescue[c])
             if ratio < best_ratio:
                 best, best_ratio = c, ratio
         if best >= 0:
