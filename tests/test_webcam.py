@@ -20,6 +20,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -762,6 +763,19 @@ def test_realtime_priority_is_applied_or_warned(tmp_path: Path) -> None:
         wait_for(lambda: bool(src.poll(time.monotonic_ns())) or src.finished, 60.0, "a tracked frame")
     finally:
         src.close()
+
+
+def test_launch_webcam_toml_ships_the_latency_settings() -> None:
+    """launch/webcam.toml is what bench_webcam measured meeting grab -> published p99 <= 50 ms on
+    2 cores: the lite model, one XNNPACK thread, the worker under SCHED_FIFO 10 (issue 14)."""
+    import tomllib
+
+    spec = tomllib.loads((REPO / "launch" / "webcam.toml").read_text())
+    cfg = spec["services"]["capture"]["config"]["webcam"]
+    assert (cfg["model_complexity"], cfg["model_threads"], cfg["realtime_priority"]) == (0, 1, 10)
+    opts = msgspec.convert(cfg, W.WebcamOptions)  # every key a real option
+    assert opts.model_complexity == 0 and opts.realtime_priority == 10
+    assert not W.package_problems(opts.model_complexity)[0], "make setup installs the lite model"
 
 
 def test_two_model_threads_track_the_same_landmarks(squats: list[W.LandmarkFrame]) -> None:
