@@ -1,4 +1,4 @@
-"""The soak in CI: one minute of the whole pipeline (``bench/soak.py`` runs it for 30).
+"""The soak in CI: half a minute of the whole pipeline (``bench/soak.py`` runs it for 30).
 
 Replay looping -> mapping, classify, blend -> recorder, with the servo service on the fake bus
 and the stage, under the supervisor. After the warm-up (the first 20 %), no process's RSS grows
@@ -15,8 +15,10 @@ from bench.soak import MAX_GROWTH_PCT, WATCHED, run_soak
 
 
 @pytest.mark.slow
-def test_one_minute_soak_memory_flat_and_no_uncounted_loss() -> None:
-    res = run_soak(1.0, sample_s=2.0, warmup_frac=0.2, servo=True, stage=True, log=lambda _: None)
+def test_half_minute_soak_memory_flat_and_no_uncounted_loss() -> None:
+    # Half a minute (CI's 15 minutes on 2 cores are tight); `make bench` runs the long soak.
+    minutes = 0.5
+    res = run_soak(minutes, sample_s=1.0, warmup_frac=0.2, servo=True, stage=True, log=lambda _: None)
     assert res["ok"], "; ".join(res["failures"])
     # The verdict rests on real data: every process sampled all along, every stream flowing.
     mem = res["memory"]
@@ -26,7 +28,7 @@ def test_one_minute_soak_memory_flat_and_no_uncounted_loss() -> None:
     assert "servo.child" in mem  # the fake bus emulator, sampled too
     loss = res["loss"]
     for topic in WATCHED:
-        assert loss[topic]["received"] > 0.9 * 30 * 60 * 0.9, (topic, loss[topic])
+        assert loss[topic]["received"] > 0.9 * 30 * 60 * minutes * 0.9, (topic, loss[topic])
         assert loss[topic]["missing"] <= loss[topic]["counted_drops"], (topic, loss[topic])
     for service in ("replay", "mapping", "classify", "blend", "servo"):
         assert loss[service]["published"] == loss[service]["recorded"] > 0, (service, loss[service])

@@ -456,8 +456,10 @@ def test_two_pages_receive_and_a_stalled_client_does_not_slow_them(browser: Any,
             # A server blocked on the stalled socket would hold these pages' poses back for up to
             # stall_timeout_s (2 s). What is left is the page's own main thread: a message waits
             # for the frame being rendered (two software-GL pages share 2 cores with the test),
-            # a few tens of ms (CI measured a 65 ms median once), so the bound is several frames.
-            assert deliver[len(deliver) // 2] < 200.0, deliver
+            # a few tens of ms (CI measured a 65 ms median once, 224 ms in a slow spell of the
+            # VM), so the bound is a quarter of the stall timeout: a server blocked on the
+            # stalled socket would put most of these poses near 2 s.
+            assert deliver[len(deliver) // 2] < 500.0, deliver
             arrivals = sorted(e["arrive"] for e in log)
             gaps = [b - a for a, b in itertools.pairwise(arrivals)]
             assert max(gaps) < 1000.0, max(gaps)  # poses kept arriving through the stall
