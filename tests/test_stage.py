@@ -86,7 +86,9 @@ class Stage:
         self.skel_seq = 0
 
     def start(self, port: int = 0) -> None:
-        config: dict[str, Any] = {"creature": self.creature_name, "port": port, "stall_timeout_s": 2.0}
+        # 4 s: a server held up by a stalled client would hold every page's poses about that long,
+        # well clear of what a slow spell of the VM does to a software-GL page (gaps up to 1.3 s).
+        config: dict[str, Any] = {"creature": self.creature_name, "port": port, "stall_timeout_s": 4.0}
         if self.use_url_file:
             url_file = self.run_dir / "stage.url"
             config["url_file"] = str(url_file)
@@ -257,11 +259,17 @@ def test_poses_arrive_and_are_applied(browser: Any, stage: Stage) -> None:
     before = page.evaluate("stageStats.posesApplied")
     rest = stage.creature.rest_values()
     last = -1
-    for i in range(40):
+    # 40 poses at 60 Hz, then on until the page has applied 5 of them (bounded): how many a page
+    # applies in a given time is its software-GL render rate, which a slow spell of the VM cut to
+    # a few a second (4 in 0.7 s once), not what this test is about.
+    i = 0
+    t0 = time.monotonic()
+    while i < 40 or (page.evaluate("stageStats.posesApplied") - before < 5 and time.monotonic() - t0 < 20.0):
         v = rest.copy()
         v[1] += 0.2 * np.sin(i / 5)
         last = stage.pose(v)
         stage.skeleton(i / 5)
+        i += 1
         time.sleep(1 / 60)
     page.wait_for_function(f"stageStats.lastAppliedSeq === {last}", timeout=10000)
     st = page.evaluate("({a: stageStats.posesApplied, s: stageStats.lastSeq, k: stageStats.skeletonsApplied, l: stageStats.poseLog.slice(-5)})")
@@ -454,17 +462,19 @@ def test_two_pages_receive_and_a_stalled_client_does_not_slow_them(browser: Any,
             deliver = sorted(e["arrive"] - e["relay"] for e in log)
             assert relay[len(relay) // 2] < 5.0, relay  # the service side stays fast
             # A server blocked on the stalled socket would hold these pages' poses back for up to
-            # stall_timeout_s (2 s). What is left is the page's own main thread: a message waits
+            # stall_timeout_s (4 s). What is left is the page's own main thread: a message waits
             # for the frame being rendered (two software-GL pages share 2 cores with the test),
             # a few tens of ms (CI measured a 65 ms median once, 224 ms in a slow spell of the
-            # VM), so the bound is a quarter of the stall timeout: a server blocked on the
-            # stalled socket would put most of these poses near 2 s.
+            # VM), so the bound is an eighth of the stall timeout: a server blocked on the
+            # stalled socket would put most of these poses near 4 s.
             assert deliver[len(deliver) // 2] < 500.0, deliver
             arrivals = sorted(e["arrive"] for e in log)
             gaps = [b - a for a, b in itertools.pairwise(arrivals)]
-            assert max(gaps) < 1000.0, max(gaps)  # poses kept arriving through the stall
-        # The stalled client is cut off after stall_timeout_s (2 s here); the pages stay.
-        wait_for(lambda: stage.api("/api/stats")["dropped_clients"] >= 1, timeout_s=6, what="stalled client dropped")
+            # Poses kept arriving through the stall: a blocked server's gap would be the 4 s
+            # stall timeout; a page busy rendering in a slow spell of the VM measured 1.3 s.
+            assert max(gaps) < 2000.0, max(gaps)
+        # The stalled client is cut off after stall_timeout_s (4 s here); the pages stay.
+        wait_for(lambda: stage.api("/api/stats")["dropped_clients"] >= 1, timeout_s=10, what="stalled client dropped")
         assert len(stage.api("/api/stats")["clients"]) == 2
     finally:
         stalled.close()
