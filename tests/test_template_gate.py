@@ -189,6 +189,12 @@ def test_rescue_thresholds_and_what_it_turns_into_a_cycle() -> None:
     assert gate.step(big[20:35], -1) == -1
     gate.calibrate(rest)
     assert gate.step(big[20:35], -1) == 0
+    holed = rest.copy()
+    holed[40:45, hand] = np.nan  # a rest take with the hand missing for a moment: the floor holds
+    gate.calibrate(holed)
+    assert np.all(np.isfinite(gate.rescue_min)) and gate.rescue_min[0] >= gate.rescue_rms[0]
+    assert gate.step(quiet[:15], -1) == -1
+    gate.calibrate(rest)
     # Batch = live, frame by frame, over a take that holds all of it (decisions all None).
     take = np.concatenate([quiet, big, turned, waves[1]])
     live = [gate.step(w, -1) for w in padded_windows(take.reshape(take.shape[0], -1), 15)]

@@ -241,6 +241,7 @@ class TemplateGate:
         floor = np.zeros(self.num_classes)
         for c in self._rescuable:
             r = window_rms(full_windows(x[:, self._cols[c]], self.window))
+            r = r[np.isfinite(r)]  # windows with a missing joint (NaN) say nothing about jitter
             floor[c] = self.rescue_noise * float(np.median(r)) if r.size else 0.0
         self.rescue_min = np.maximum(self.rescue_rms, floor)
 
