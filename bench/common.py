@@ -114,7 +114,8 @@ def cpu_times() -> list[int] | None:
         return None
     if not fields or fields[0] != "cpu":
         return None
-    return [int(x) for x in fields[1:9]] + [0] * max(0, 9 - len(fields))
+    values = [int(x) for x in fields[1:9]]
+    return values + [0] * (8 - len(values))  # old kernels have fewer counters
 
 
 def cpu_share(before: list[int] | None, after: list[int] | None) -> dict[str, float]:

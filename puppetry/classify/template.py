@@ -89,6 +89,16 @@ def window_rms(windows: FloatArray) -> FloatArray:
     return np.sqrt(np.mean(np.sum(c * c, axis=2), axis=1))  # type: ignore[no-any-return]
 
 
+def rest_jitter(rest: FloatArray, cols: IntArray, window: int) -> float:
+    """Median RMS displacement of the full windows of a rest take (T, 15, 3) on the flat
+    coordinates ``cols`` (0 when the take is shorter than a window); windows with a missing
+    joint (NaN) say nothing about jitter and are left out."""
+    x = np.asarray(rest, dtype=np.float64).reshape(-1, 3 * NUM_JOINTS)[:, cols]
+    r = window_rms(full_windows(x, window))
+    r = r[np.isfinite(r)]
+    return float(np.median(r)) if r.size else 0.0
+
+
 def descriptors(windows: FloatArray, floor_m: float = FLOOR_M) -> FloatArray:
     """Descriptors (N, F) of windows (N, W, 3J) (module docstring)."""
     win = np.asarray(windows, dtype=np.float64)
@@ -237,12 +247,9 @@ class TemplateGate:
         (none when the take is shorter than a window); never below :attr:`rescue_rms`."""
         if self.rescue_rms is None:
             return
-        x = np.asarray(rest_body, dtype=np.float64).reshape(-1, 3 * NUM_JOINTS)
         floor = np.zeros(self.num_classes)
         for c in self._rescuable:
-            r = window_rms(full_windows(x[:, self._cols[c]], self.window))
-            r = r[np.isfinite(r)]  # windows with a missing joint (NaN) say nothing about jitter
-            floor[c] = self.rescue_noise * float(np.median(r)) if r.size else 0.0
+            floor[c] = self.rescue_noise * rest_jitter(rest_body, self._cols[c], self.window)
         self.rescue_min = np.maximum(self.rescue_rms, floor)
 
     @property
@@ -353,12 +360,13 @@ class TemplateGate:
         self._last[c] = k
         if math.sqrt(max(float(d2[k]) + ff, 0.0)) > thr:
             self.vetoed += 1
-            return self._rescue_one(window) if self._rescuable else NONE
+            return self._rescue_one(window, (c, f)) if self._rescuable else NONE
         return decision
 
-    def _rescue_one(self, window: FloatArray) -> int:
+    def _rescue_one(self, window: FloatArray, known: tuple[int, FloatArray] | None = None) -> int:
         """The rescue's decision for one window (W, 15, 3) or (W, 45) whose decision is None
-        (as :meth:`_rescue_batch`)."""
+        (as :meth:`_rescue_batch`); ``known``: a class and the window's descriptor for it,
+        already computed (the veto's), so it is not computed again."""
         assert self.rescue is not None and self.rescue_min is not None
         w = self.window
         flat = np.asarray(window).reshape(w, 3 * NUM_JOINTS)
@@ -368,7 +376,7 @@ class TemplateGate:
         for c in self._rescuable:
             if math.sqrt(float(spread[self._cols[c]].sum()) / w) < self.rescue_min[c]:
                 continue  # the class's joints barely move: no rescue to it (cheap, most frames)
-            f = self.descriptor_one(flat, c)
+            f = known[1] if known is not None and known[0] == c else self.descriptor_one(flat, c)
             ff = float(f.dot(f))
             reach = float(self.rescue[c]) * best_ratio  # a distance under this beats the best so far
             basis, proj, res = self._proj[c]
@@ -525,10 +533,7 @@ def build_gate(reps_by_class: Sequence[Sequence[FloatArray]], none_takes: Sequen
                                       for r in reps])
                 rescue_rms[c] = float(rescue_motion) * float(np.quantile(own, 0.05)) if own.size else 0.0
                 if rest is not None:
-                    still = window_rms(full_windows(np.asarray(rest, dtype=np.float64)
-                                                    .reshape(-1, 3 * NUM_JOINTS)[:, cols], window))
-                    if still.size:
-                        rescue_rms[c] = max(rescue_rms[c], float(rescue_noise) * float(np.median(still)))
+                    rescue_rms[c] = max(rescue_rms[c], float(rescue_noise) * rest_jitter(rest, cols, window))
             more = [full_windows(np.asarray(b, dtype=np.float64).reshape(-1, 3 * NUM_JOINTS)[:, cols], window)
                     for b in (extra[c] if extra is not None else ())]
             more = [w for w in more if w.shape[0]]
