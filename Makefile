@@ -26,7 +26,7 @@ ifneq ($(TAKE),)
 DEMO_SETS += --set 'services.capture.config.replay.path=$(TAKE)'
 endif
 
-.PHONY: setup demo test bench lint clean
+.PHONY: setup bytecode demo test bench lint clean
 
 $(STAMP): pyproject.toml scripts/setup-system.sh
 	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "Python 3.11+ is needed"'
@@ -51,7 +51,14 @@ $(POSE_STAMP): $(STAMP) hw/sources/pose-models/package.json hw/sources/pose-mode
 
 setup: $(STAMP) $(NPM_STAMP) $(POSE_STAMP)
 
-demo: setup $(DEMO_DIR)/profile.puppet
+# Where PYTHONDONTWRITEBYTECODE is set (this machine's environment sets it), every process would
+# compile the project's modules from source at each start: about 0.1 s a service, again on every
+# restart and in every stack a test starts. compileall writes them anyway (only what is out of
+# date), and Python still reads them with the variable set.
+bytecode: setup
+	@$(PY) -m compileall -q -j 0 protocol puppetry services hw tools tests bench > /dev/null
+
+demo: bytecode $(DEMO_DIR)/profile.puppet
 	$(PUPPET) launch $(DEMO_LAUNCH) $(DEMO_SETS) $(DEMO_ARGS)
 
 # Synthetic designer takes, DESIGN.toml and a labelled naive-user take (seed 0); the labels
@@ -64,10 +71,10 @@ $(DEMO_DIR)/profile.puppet: $(DEMO_DIR)/test-user.labels.csv
 	OPENBLAS_NUM_THREADS=1 $(PUPPET) design fit $(DEMO_DIR)/DESIGN.toml -o $@.tmp --no-cv -q
 	mv $@.tmp $@
 
-test: setup
+test: bytecode
 	OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 $(PY) -m pytest -q $(TEST_ARGS)
 
-bench: setup
+bench: bytecode
 	$(PY) bench/run_all.py $(BENCH_ARGS)
 
 lint: setup
