@@ -425,6 +425,10 @@ def _stalled_ws_client(port: int) -> socket.socket:
     return s
 
 
+#: Poses each page must have applied before the stalled-client test reads its medians.
+MIN_APPLIED = 10
+
+
 def test_two_pages_receive_and_a_stalled_client_does_not_slow_them(browser: Any, stage: Stage) -> None:
     pages = [open_page(browser, stage, "?hud=0"), open_page(browser, stage, "?hud=0")]
     stalled = _stalled_ws_client(stage.port)
@@ -433,20 +437,28 @@ def test_two_pages_receive_and_a_stalled_client_does_not_slow_them(browser: Any,
         rest = stage.creature.rest_values()
         # 3 s at 100 Hz of poses and skeletons: more than the stalled socket can buffer (about
         # 200 kB with the kernel's and asyncio's buffers). A loaded machine publishes fewer in
-        # 3 s, so go on until the stall has shown (bounded).
+        # 3 s, and its pages render fewer, so go on until the stall has shown and each page
+        # has applied enough of these poses for the medians below (bounded).
         t0 = time.monotonic()
         n = 0
         stall_seen = False
-        while (elapsed := time.monotonic() - t0) < 3.0 or (not stall_seen and elapsed < 20.0):
+        applied = 0
+        first = -1
+        while (elapsed := time.monotonic() - t0) < 3.0 or (
+            (not stall_seen or applied < MIN_APPLIED) and elapsed < 20.0
+        ):
             v = rest.copy()
             v[0] += 0.05 * np.sin(n / 10)
             last = stage.pose(v)
+            first = last if first < 0 else first
             stage.skeleton(n / 10)
             n += 1
             time.sleep(0.01)
             if n % 25 == 0:
                 clients = stage.api("/api/stats")["clients"]
                 stall_seen = stall_seen or any(c["stalled_s"] > 0.3 for c in clients)
+                applied = min(p.evaluate(f"stageStats.poseLog.filter(e => e.seq >= {first}).length")
+                              for p in pages)
         assert stall_seen, "the raw client never stalled: the test did not test anything"
         for p in pages:
             p.wait_for_function(f"stageStats.lastAppliedSeq === {last}", timeout=10000)
@@ -457,7 +469,7 @@ def test_two_pages_receive_and_a_stalled_client_does_not_slow_them(browser: Any,
             # gap bound further down. How many a page applies is its render rate (newest-only
             # per page): two software-GL pages with the outlined meshes on 2 cores measured
             # 21-28 in CI-like runs, so a count near the publish rate would test the renderer.
-            assert len(log) >= 10, len(log)
+            assert len(log) >= MIN_APPLIED, len(log)
             relay = sorted(e["relay"] - e["rx"] for e in log)
             deliver = sorted(e["arrive"] - e["relay"] for e in log)
             assert relay[len(relay) // 2] < 5.0, relay  # the service side stays fast

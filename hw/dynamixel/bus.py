@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections import Counter
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 from hw.dynamixel.puppet_file import ServoSpec
@@ -157,6 +157,14 @@ class ServoBus(ABC):
     def configure(self, spec: ServoSpec) -> None:
         """Torque off, then EEPROM: return delay 0, position mode, position limits, velocity
         limit; then the profile velocity/acceleration. :class:`BusError` on failure."""
+
+    def bring_up(self, specs: Sequence[ServoSpec]) -> dict[int, int]:
+        """Bring up several servos at once, as :meth:`configure`, then the goal at the present
+        position (clipped into the limits) and torque on, each step checked by reading it back.
+        Returns {id: present position} of the servos brought up; the others are left for the
+        one-by-one path (:meth:`configure` ...), which says what is wrong with them. This
+        default brings up none."""
+        return {}
 
     @abstractmethod
     def set_torque(self, ids: Iterable[int], on: bool) -> list[int]:

@@ -21,6 +21,9 @@ What this adapter adds to the SDK, and why:
   a sync read, or, for a control loop's telemetry (``telemetry_defers_fallback``), the next
   call does, so that no call waits more than one packet timeout. The per-servo ERR byte (alert bit = latched hardware error) is kept, which the
   SDK's group classes discard.
+- **Bring-up in group packets** (:meth:`DynamixelBus.bring_up`): configuring a puppet one
+  servo at a time takes about twenty round trips per servo; sync writes, each read back in one
+  group read, take seven in all. A service restarted in a show drives its puppet sooner.
 """
 
 from __future__ import annotations
@@ -31,15 +34,17 @@ import math
 import select
 import termios
 import time
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from typing import Any, Self
 
 from hw.dynamixel.bus import (
     ACCEL_UNIT_TPS2,
     ADDR_BUS_WATCHDOG,
+    ADDR_GOAL_POSITION,
     ADDR_HW_ERROR,
     ADDR_MAX_POSITION,
     ADDR_MIN_POSITION,
+    ADDR_MODEL,
     ADDR_OPERATING_MODE,
     ADDR_PRESENT_POSITION,
     ADDR_PROFILE_ACCEL,
@@ -173,6 +178,38 @@ def _port_class() -> type:
 def _le(data: Iterable[int], signed: bool = False) -> int:
     b = bytes(data)
     return int.from_bytes(b, "little", signed=signed)
+
+
+def _le_bytes(v: int, size: int) -> bytes:
+    """``v`` as ``size`` little-endian bytes (two's complement for negative values)."""
+    return (v & ((1 << (8 * size)) - 1)).to_bytes(size, "little")
+
+
+def _profile_units(spec: ServoSpec) -> tuple[int, int]:
+    """The velocity limit / profile velocity and the profile acceleration, in register units."""
+    return (max(1, math.ceil(spec.max_speed_tps / VELOCITY_UNIT_TPS)),
+            max(1, math.ceil(spec.max_accel_tps2 / ACCEL_UNIT_TPS2)))
+
+
+#: The EEPROM items a bring-up sets, and the block read that holds them and torque enable.
+_POSITION_LIMITS = (ADDR_MAX_POSITION[0], 8)  # max (48..51), then min (52..55)
+_EEPROM_ITEMS = (ADDR_RETURN_DELAY, ADDR_OPERATING_MODE, ADDR_VELOCITY_LIMIT, _POSITION_LIMITS)
+_EEPROM_BLOCK = (ADDR_RETURN_DELAY[0], ADDR_TORQUE_ENABLE[0] + 1 - ADDR_RETURN_DELAY[0])
+
+
+def _eeprom_value(spec: ServoSpec, item: tuple[int, int]) -> bytes:
+    if item == ADDR_RETURN_DELAY:
+        return _le_bytes(0, 1)
+    if item == ADDR_OPERATING_MODE:
+        return _le_bytes(OPERATING_MODE_POSITION, 1)
+    if item == ADDR_VELOCITY_LIMIT:
+        return _le_bytes(_profile_units(spec)[0], 4)
+    assert item == _POSITION_LIMITS, item
+    return _le_bytes(spec.max_ticks, 4) + _le_bytes(spec.min_ticks, 4)
+
+
+def _cut(block: bytes, base: int, item: tuple[int, int]) -> bytes:
+    return block[item[0] - base: item[0] - base + item[1]]
 
 
 def _bytes4(v: int) -> list[int]:
@@ -399,12 +436,100 @@ class DynamixelBus(ServoBus):
             order.reverse()
         for addr, value, name in order:
             self._write_if_changed(sid, addr, value, name)
-        vel_units = max(1, math.ceil(spec.max_speed_tps / VELOCITY_UNIT_TPS))
+        vel_units, acc_units = _profile_units(spec)
         self._write_if_changed(sid, ADDR_VELOCITY_LIMIT, vel_units, "velocity limit")
         # RAM: the servo's own trajectory limits back up the service's rate limiter.
         self._must_write(sid, ADDR_PROFILE_VELOCITY, vel_units, "profile velocity")
-        acc_units = max(1, math.ceil(spec.max_accel_tps2 / ACCEL_UNIT_TPS2))
         self._must_write(sid, ADDR_PROFILE_ACCEL, acc_units, "profile acceleration")
+
+    # -- bring-up in group packets ---------------------------------------------------------------
+
+    def bring_up(self, specs: Sequence[ServoSpec]) -> dict[int, int]:
+        """:meth:`ServoBus.bring_up` in about seven round trips whatever the number of servos,
+        where one by one takes about twenty per servo. Each round trip waits for the servos'
+        replies (the USB latency timer on real hardware, the scheduler on a loaded machine),
+        so a restarted service drives its puppet again sooner. Writes go as sync writes (no
+        reply) and each step is read back in one group read before the next; a servo that
+        does not read back what was written (or is absent, another model, or has a hardware
+        error latched) drops out of the group, torque left off, for the one-by-one path."""
+        want = {s.id: s for s in specs}
+        if not want:
+            return {}
+        with self._patient():
+            return self._bring_up_group(want)
+
+    def _bring_up_group(self, want: dict[int, ServoSpec]) -> dict[int, int]:
+        models = self._read_block(sorted(want), *ADDR_MODEL)
+        ids = [i for i, d in models.items() if _le(d) == want[i].model_number]
+        if not ids:
+            return {}
+        # EEPROM is locked while torque is on.
+        self._sync_write(ADDR_TORQUE_ENABLE, {i: 0 for i in ids})
+        base, size = _EEPROM_BLOCK
+        table = self._read_block(ids, base, size)
+        ids = [i for i in ids if i in table and table[i][ADDR_TORQUE_ENABLE[0] - base] == 0]
+        # EEPROM cells wear out: only what differs is written. The position limits go together
+        # (max, then min, adjacent), so no intermediate state can be refused as min > max.
+        wrote = False
+        for item in _EEPROM_ITEMS:
+            writes = {i: v for i in ids if (v := _eeprom_value(want[i], item)) != _cut(table[i], base, item)}
+            if writes:
+                self._sync_write(item, writes)
+                wrote = True
+        if wrote:
+            table = self._read_block(ids, base, size)
+        ids = [i for i in ids if i in table and table[i][ADDR_TORQUE_ENABLE[0] - base] == 0
+               and all(_eeprom_value(want[i], it) == _cut(table[i], base, it) for it in _EEPROM_ITEMS)]
+        if not ids:
+            return {}
+        # 0 clears a bus watchdog that expired before (the servo refuses goals until then).
+        self._sync_write(ADDR_BUS_WATCHDOG, {i: 0 for i in ids})
+        present = self._read_block(ids, *ADDR_PRESENT_POSITION)
+        pos = {i: _le(d, signed=True) for i, d in present.items()}
+        # Profile acceleration, profile velocity and goal are adjacent (108..119): one write.
+        # The goal is where the servo stands, clipped into its limits, as one by one.
+        ram: dict[int, bytes] = {}
+        for i, p in pos.items():
+            vel, acc = _profile_units(want[i])
+            goal = min(max(p, want[i].min_ticks), want[i].max_ticks)
+            ram[i] = b"".join(_le_bytes(v, 4) for v in (acc, vel, goal))
+        self._sync_write((ADDR_PROFILE_ACCEL[0], 12), ram)
+        wd, ram_end = ADDR_BUS_WATCHDOG[0], ADDR_GOAL_POSITION[0] + 4
+        back = self._read_block(list(ram), wd, ram_end - wd)
+        ids = [i for i in ram if i in back and back[i][0] == 0 and back[i][ADDR_PROFILE_ACCEL[0] - wd:] == ram[i]]
+        if not ids:
+            return {}
+        self._sync_write(ADDR_TORQUE_ENABLE, {i: 1 for i in ids})
+        on = self._read_block(ids, *ADDR_TORQUE_ENABLE)
+        return {i: pos[i] for i in ids if on.get(i) == b"\x01"}
+
+    def _read_block(self, ids: list[int], start: int, length: int) -> dict[int, bytes]:
+        """A group read of ``ids``: the data of those that answered without an error (the
+        alert bit included: a latched hardware error is for the one-by-one path to report)."""
+        got, _ = self._group_read(ids, start, length)
+        return {i: d for i, (err, d) in got.items() if err == 0}
+
+    def _sync_write(self, address: tuple[int, int], data: Mapping[int, int | bytes]) -> bool:
+        """One sync write (no reply) of ``address`` on several servos: an int per servo, or
+        exactly ``address``'s size of bytes."""
+        port, ph = self._need()
+        addr, size = address
+        param: list[int] = []
+        for sid, v in data.items():
+            b = v if isinstance(v, bytes) else _le_bytes(v, size)
+            assert len(b) == size, (address, sid, b)
+            param.append(sid)
+            param.extend(b)
+        self.stats.transactions += 1
+        try:
+            comm = ph.syncWriteTxOnly(port, addr, size, param, len(param))
+        except _IO_ERRORS:
+            comm = -1001
+        if comm != _COMM_SUCCESS:
+            self._fail(comm, f"sync write {addr}")
+            self._recover()
+            return False
+        return True
 
     def set_torque(self, ids: Iterable[int], on: bool) -> list[int]:
         port, ph = self._need()
@@ -620,8 +745,17 @@ class DynamixelBus(ServoBus):
 
     def set_bus_watchdog(self, ids: Iterable[int], ms: int) -> list[int]:
         units = watchdog_units(ms)
+        ids = list(ids)
         failed = []
         with self._patient():
+            if len(ids) > 1:
+                # Several at once: two sync writes and one read back, then one by one only for
+                # those that did not read back armed.
+                self._sync_write(ADDR_BUS_WATCHDOG, dict.fromkeys(ids, 0))
+                if units:
+                    self._sync_write(ADDR_BUS_WATCHDOG, dict.fromkeys(ids, units))
+                back = self._read_block(ids, *ADDR_BUS_WATCHDOG)
+                ids = [i for i in ids if back.get(i) != bytes([units])]
             for sid in ids:
                 # 0 first: it also clears an expired watchdog (the servo refuses goals until then).
                 if not self.write(sid, ADDR_BUS_WATCHDOG, 0) or (units and not self.write(sid, ADDR_BUS_WATCHDOG, units)):

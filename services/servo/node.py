@@ -289,7 +289,6 @@ class ServoNode(Node):
             return False
         if pos >= 1 << 31:
             pos -= 1 << 32
-        self.core.resync(s.index, float(pos))
         goal = int(np.clip(pos, s.spec.min_ticks, s.spec.max_ticks))
         # The goal first, so torque on holds the servo where it is (or nudges it into its limits
         # under the profile velocity just written).
@@ -302,11 +301,16 @@ class ServoNode(Node):
         ms = self.puppet.safety.bus_watchdog_ms
         if arm and ms and self.bus.set_bus_watchdog([s.spec.id], ms):
             log.warning("%s: bus watchdog not armed: %s", s.name, self.bus.stats.last_error)
+        self._brought_up(s, pos)
+        return True
+
+    def _brought_up(self, s: _Servo, pos: int) -> None:
+        """``s`` holds at ``pos`` (its present position) with torque on: drive it from there."""
+        self.core.resync(s.index, float(pos))
         s.status = "ok"
         s.misses = 0
         s.hw_error = 0
         s.position = pos
-        return True
 
     def _realtime(self, priority: int) -> None:
         """Every thread of this process to SCHED_FIFO at ``priority`` (the loop's first), or a
@@ -344,7 +348,13 @@ class ServoNode(Node):
             log.info("fake servo bus with %d servos on %s (demo/test mode)", cfg.fakebus, fb.port)
         self.bus = self._make_bus()
         self.bus.open()
+        # All together in a few group packets first; one by one only those that did not come
+        # up that way, which also says what is wrong with them.
+        group = self.bus.bring_up([s.spec for s in self.servos])
         for s in self.servos:
+            if s.spec.id in group:
+                self._brought_up(s, group[s.spec.id])
+                continue
             model = self.bus.ping(s.spec.id)
             if model is None:
                 s.status = "absent"

@@ -1,0 +1,146 @@
+"""Bringing a puppet up: all servos at once in group packets, one by one only for those that did
+not come up that way. Through the real dynamixel-sdk against the fake bus (its own process).
+
+The group path exists for a restarted service: each round trip waits for replies, and one by
+one costs about twenty per servo (252 for the mammoth's 12). It must leave every servo exactly
+as the one-by-one path does, and leave a servo it cannot bring up to that path, which names
+what is wrong."""
+
+from __future__ import annotations
+
+import logging
+import re
+from pathlib import Path
+
+import pytest
+
+from hw.dynamixel.bus import (
+    ADDR_BUS_WATCHDOG,
+    ADDR_GOAL_POSITION,
+    ADDR_MAX_POSITION,
+    ADDR_MIN_POSITION,
+    ADDR_OPERATING_MODE,
+    ADDR_PROFILE_ACCEL,
+    ADDR_PROFILE_VELOCITY,
+    ADDR_RETURN_DELAY,
+    ADDR_TORQUE_ENABLE,
+    ADDR_VELOCITY_LIMIT,
+)
+from hw.dynamixel.fake import fakebus_toml
+from hw.dynamixel.puppet_file import load_puppet, watchdog_units
+from hw.fakebus.launcher import running_fakebus
+from services.servo.node import ServoNode, ServoServiceConfig
+
+REPO = Path(__file__).resolve().parents[1]
+MAMMOTH = REPO / "hw" / "dynamixel" / "puppets" / "mammoth.toml"
+#: The watchdog at its longest (2.54 s): it must not expire, nothing writing goals, before the
+#: test has read every register back (the expiry sets the goal to the present position).
+WATCHDOG_MS = 2540
+
+
+@pytest.fixture
+def puppet_path(tmp_path: Path) -> Path:
+    text, n = re.subn(r"(?m)^bus_watchdog_ms = \d+", f"bus_watchdog_ms = {WATCHDOG_MS}", MAMMOTH.read_text())
+    assert n == 1
+    path = tmp_path / "puppet.toml"
+    path.write_text(text)
+    return path
+
+
+PUPPET = load_puppet(MAMMOTH)
+#: What a bring-up sets on each servo.
+REGISTERS = {
+    "return delay": ADDR_RETURN_DELAY, "operating mode": ADDR_OPERATING_MODE,
+    "velocity limit": ADDR_VELOCITY_LIMIT, "max position": ADDR_MAX_POSITION,
+    "min position": ADDR_MIN_POSITION, "torque": ADDR_TORQUE_ENABLE, "watchdog": ADDR_BUS_WATCHDOG,
+    "profile accel": ADDR_PROFILE_ACCEL, "profile velocity": ADDR_PROFILE_VELOCITY,
+    "goal": ADDR_GOAL_POSITION,
+}
+
+
+def _bus_config(tmp_path: Path, models: dict[int, str] | None = None) -> Path:
+    """The puppet's fake bus; servo 1 starts below its lower limit and servo 2 above its upper
+    one. ``models``: servo id -> another model for it."""
+    text = fakebus_toml(PUPPET)
+    s1, s2 = PUPPET.servos[0], PUPPET.servos[1]
+    blocks = text.split("[[servo]]")
+    blocks[1] = re.sub(r"start_position = \d+", f"start_position = {s1.min_ticks - 100}", blocks[1])
+    blocks[2] = re.sub(r"start_position = \d+", f"start_position = {s2.max_ticks + 100}", blocks[2])
+    for sid, model in (models or {}).items():
+        blocks[sid] = re.sub(r'model = "\w+"', f'model = "{model}"', blocks[sid])
+    path = tmp_path / "fb.toml"
+    path.write_text("[[servo]]".join(blocks))
+    return path
+
+
+def _started(puppet: Path, port: str, one_by_one: bool, monkeypatch: pytest.MonkeyPatch) -> ServoNode:
+    node = ServoNode("servo", ServoServiceConfig(puppet=str(puppet), port=port, latency_timer_ms=8))
+    if one_by_one:
+        from hw.dynamixel.sdk_bus import DynamixelBus
+
+        monkeypatch.setattr(DynamixelBus, "bring_up", lambda self, specs: {})
+    node.start(0)
+    return node
+
+
+def _registers(node: ServoNode) -> dict[int, dict[str, int]]:
+    assert node.bus is not None
+    return {s.id: {k: node.bus.read(s.id, a) for k, a in REGISTERS.items()} for s in PUPPET.servos}  # type: ignore[misc]
+
+
+def test_group_bring_up_leaves_every_register_as_one_by_one_does_in_a_few_round_trips(
+    tmp_path: Path, puppet_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cfg = _bus_config(tmp_path)
+    seen: dict[bool, tuple[dict[int, dict[str, int]], int, list[str]]] = {}
+    for one_by_one in (False, True):
+        with running_fakebus(servos=len(PUPPET.ids), config=str(cfg)) as fb, monkeypatch.context() as mp:
+            node = _started(puppet_path, fb.port, one_by_one, mp)
+            try:
+                assert node.bus is not None
+                transactions = node.bus.stats.transactions
+                seen[one_by_one] = (_registers(node), transactions, [s.status for s in node.servos])
+            finally:
+                node.close(0)
+    group, one = seen[False], seen[True]
+    assert group[2] == one[2] == ["ok"] * len(PUPPET.servos)
+    assert group[0] == one[0]
+    # ... and the registers are what the puppet file asks for.
+    units = watchdog_units(WATCHDOG_MS)
+    for s in PUPPET.servos:
+        r = group[0][s.id]
+        assert (r["min position"], r["max position"]) == (s.min_ticks, s.max_ticks)
+        assert r["torque"] == 1 and r["watchdog"] == units and r["return delay"] == 0
+    # Torque on holds a servo where it stands, inside its limits or not (the loop then brings it
+    # in under the rate limit): nothing jumps.
+    assert group[0][1]["goal"] == PUPPET.servos[0].min_ticks - 100
+    assert group[0][2]["goal"] == PUPPET.servos[1].max_ticks + 100
+    # Packets (7 of them waiting for replies) whatever the number of servos, against about
+    # twenty per servo.
+    assert group[1] <= 20 < 15 * len(PUPPET.servos) <= one[1], (group[1], one[1])
+
+
+def test_a_servo_the_group_cannot_bring_up_is_left_to_the_one_by_one_path(
+    tmp_path: Path, puppet_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Another model (never driven), an absent servo (retried later), a latched hardware
+    error (the group leaves it; one by one brings it up and the loop's policy reboots it):
+    each is named in the log, and the rest are driven."""
+    caplog.set_level(logging.INFO, logger="services.servo")
+    assert PUPPET.servos[3].model == "XM430-W350"
+    cfg = _bus_config(tmp_path, {4: "xl430"})
+    with running_fakebus(servos=len(PUPPET.ids), config=str(cfg), fault_absent=[5]) as fb:
+        node = _started(puppet_path, fb.port, False, monkeypatch)
+        try:
+            status = {s.spec.id: s.status for s in node.servos}
+            assert node.bus is not None
+            transactions = node.bus.stats.transactions
+            torque4 = node.bus.read(4, ADDR_TORQUE_ENABLE)
+        finally:
+            node.close(0)
+    assert status[4] == "wrong_model" and status[5] == "absent"
+    assert all(v == "ok" for k, v in status.items() if k not in (4, 5)), status
+    assert torque4 == 0  # another model is never driven
+    assert transactions < 50, transactions  # the other ten came up together
+    assert "servo 5 (trunk_mid_pitch) does not answer" in caplog.text
+    assert re.search(r"servo 4 \(\w+\) is model \d+, the puppet file says", caplog.text)
