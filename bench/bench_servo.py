@@ -10,6 +10,8 @@ For 12 servos (the mammoth puppet) and 20 servos (one per mammoth DOF):
   to the completion of the first goal sync write that follows it (``ServoNode.latency``). With
   interpolation (the default) that write starts the motion toward the pose, which is reached
   one pose interval later by design (see services/servo/core.py).
+- **bring-up**: ``ServoNode.start`` on a fresh fake bus, in group packets (as the service does)
+  and one servo at a time (its fallback): milliseconds and transactions.
 
 The emulator (``hw.fakebus``) runs as its own process with ``--simulate-wire`` (it sleeps each
 packet's transmission time at 1 Mbps and the return delay, 0 after configuration).
@@ -127,6 +129,43 @@ def run_case(n: int, seconds: float) -> dict[str, object]:
     }
 
 
+def bring_up_case(n: int, repeats: int) -> dict[str, object]:
+    """``ServoNode.start`` on a fresh fake bus (factory defaults, so the configuration is
+    written), in group packets (the service's way) and one servo at a time (the fallback):
+    wall time and transactions, ``repeats`` times each."""
+    from hw.dynamixel.fake import fakebus_for
+    from hw.dynamixel.puppet_file import load_puppet
+    from hw.dynamixel.sdk_bus import DynamixelBus
+    from services.servo.node import ServoNode, ServoServiceConfig
+
+    out: dict[str, object] = {"servos": n}
+    group = DynamixelBus.bring_up
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / f"puppet{n}.toml"
+        path.write_text(puppet_toml(n))
+        puppet = load_puppet(path)
+        for how in ("group", "one_by_one"):
+            ms: list[float] = []
+            txns = 0
+            ok = 0
+            try:
+                if how == "one_by_one":
+                    DynamixelBus.bring_up = lambda self, specs: {}  # type: ignore[method-assign]
+                for _ in range(repeats):
+                    with fakebus_for(puppet, simulate_wire=True) as fb:
+                        node = ServoNode("bench", ServoServiceConfig(puppet=str(path), port=fb.port))
+                        t0 = time.perf_counter()
+                        node.start(time.monotonic_ns())
+                        ms.append((time.perf_counter() - t0) * 1e3)
+                        txns = node.bus.stats.transactions if node.bus else -1
+                        ok = sum(s.status == "ok" for s in node.servos)
+                        node.close(time.monotonic_ns())
+            finally:
+                DynamixelBus.bring_up = group  # type: ignore[method-assign]
+            out[how] = {"start_ms": summarize(ms), "transactions": txns, "servos_ok": ok}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=4.0)
@@ -149,8 +188,19 @@ def main(argv: list[str] | None = None) -> int:
             "latency_p99_us": lat.get("p99"),
         }
     print_table(figures, "servo loop (real SDK, fake bus, 1 Mbps wire time)")
+    bring_ups = [bring_up_case(n, 2 if args.quick else 5) for n in (12, 20)]
+    bring_up_figures = {}
+    for b in bring_ups:
+        g, o = b["group"], b["one_by_one"]  # type: ignore[index]
+        bring_up_figures[f"{b['servos']} servos"] = {
+            "group_ms_p50": g["start_ms"].get("p50"), "group_transactions": g["transactions"],
+            "one_by_one_ms_p50": o["start_ms"].get("p50"), "one_by_one_transactions": o["transactions"],
+            "all_ok": bool(g["servos_ok"] == o["servos_ok"] == b["servos"]),
+        }
+    print_table(bring_up_figures, "bring-up: ServoNode.start on a fresh fake bus (1 Mbps wire time)")
     path = write_result("servo", {
-        "figures": figures, "cases": cases, "seconds": seconds, "telemetry_every": 4, "wire": "1 Mbps simulated",
+        "figures": figures, "cases": cases, "bring_up": bring_up_figures, "bring_up_cases": bring_ups,
+        "seconds": seconds, "telemetry_every": 4, "wire": "1 Mbps simulated",
         "latency_definition": "creature pose received (on_frame) -> first goal sync write completed after it",
     })
     print(f"wrote {path}")

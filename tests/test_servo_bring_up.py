@@ -144,3 +144,26 @@ def test_a_servo_the_group_cannot_bring_up_is_left_to_the_one_by_one_path(
     assert transactions < 50, transactions  # the other ten came up together
     assert "servo 5 (trunk_mid_pitch) does not answer" in caplog.text
     assert re.search(r"servo 4 \(\w+\) is model \d+, the puppet file says", caplog.text)
+
+
+def test_a_big_puppet_comes_up_in_packets_the_sdk_takes() -> None:
+    """40 servos: one group read of the configuration block would be a reply of over 2 kB, which
+    the SDK refuses (1024 bytes at most) and which would cost a fallback and its timeout; split,
+    every read is a fast sync read and every servo comes up."""
+    import dataclasses
+
+    from hw.dynamixel.sdk_bus import DynamixelBus
+
+    xl = next(s for s in PUPPET.servos if s.model == "XL430-W250")
+    specs = [dataclasses.replace(xl, id=i) for i in range(1, 41)]
+    with running_fakebus(servos=40) as fb:
+        bus = DynamixelBus(fb.port, PUPPET.bus.baud, latency_timer_ms=8)
+        bus.open()
+        try:
+            up = bus.bring_up(specs)
+            torque = {i: bus.read(i, ADDR_TORQUE_ENABLE) for i in (1, 20, 40)}
+        finally:
+            bus.close()
+    assert sorted(up) == list(range(1, 41))
+    assert bus.stats.fast_read_fallbacks == 0 and bus.stats.errors == 0, bus.stats.as_dict()
+    assert torque == {1: 1, 20: 1, 40: 1}

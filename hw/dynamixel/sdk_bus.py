@@ -80,6 +80,9 @@ BROADCAST_ID = 0xFE
 FAST_GIVE_UP = 3
 FAST_RETRY_EVERY = 50
 _COMM_SUCCESS = 0
+#: What one packet may carry for the servos (the SDK refuses packets over 1024 bytes; less
+#: header, instruction, address and CRC): group reads and writes are split to fit.
+_PACKET_ROOM = 1024 - 24
 _COMM_NAMES = {
     -1000: "port_busy", -1001: "tx_fail", -1002: "rx_fail", -2000: "tx_error",
     -3000: "rx_waiting", -3001: "rx_timeout", -3002: "rx_corrupt", -9000: "not_available",
@@ -506,30 +509,38 @@ class DynamixelBus(ServoBus):
     def _read_block(self, ids: list[int], start: int, length: int) -> dict[int, bytes]:
         """A group read of ``ids``: the data of those that answered without an error (the
         alert bit included: a latched hardware error is for the one-by-one path to report)."""
-        got, _ = self._group_read(ids, start, length)
-        return {i: d for i, (err, d) in got.items() if err == 0}
+        out: dict[int, bytes] = {}
+        n = max(1, _PACKET_ROOM // (length + 4))  # per servo: ERR, ID, the data, CRC
+        for k in range(0, len(ids), n):
+            got, _ = self._group_read(ids[k:k + n], start, length)
+            out.update((i, d) for i, (err, d) in got.items() if err == 0)
+        return out
 
     def _sync_write(self, address: tuple[int, int], data: Mapping[int, int | bytes]) -> bool:
         """One sync write (no reply) of ``address`` on several servos: an int per servo, or
         exactly ``address``'s size of bytes."""
         port, ph = self._need()
         addr, size = address
-        param: list[int] = []
-        for sid, v in data.items():
-            b = v if isinstance(v, bytes) else _le_bytes(v, size)
-            assert len(b) == size, (address, sid, b)
-            param.append(sid)
-            param.extend(b)
-        self.stats.transactions += 1
-        try:
-            comm = ph.syncWriteTxOnly(port, addr, size, param, len(param))
-        except _IO_ERRORS:
-            comm = -1001
-        if comm != _COMM_SUCCESS:
-            self._fail(comm, f"sync write {addr}")
-            self._recover()
-            return False
-        return True
+        items = list(data.items())
+        n = max(1, _PACKET_ROOM // (size + 1))  # per servo: ID, the data
+        ok = True
+        for k in range(0, len(items), n):
+            param: list[int] = []
+            for sid, v in items[k:k + n]:
+                b = v if isinstance(v, bytes) else _le_bytes(v, size)
+                assert len(b) == size, (address, sid, b)
+                param.append(sid)
+                param.extend(b)
+            self.stats.transactions += 1
+            try:
+                comm = ph.syncWriteTxOnly(port, addr, size, param, len(param))
+            except _IO_ERRORS:
+                comm = -1001
+            if comm != _COMM_SUCCESS:
+                self._fail(comm, f"sync write {addr}")
+                self._recover()
+                ok = False
+        return ok
 
     def set_torque(self, ids: Iterable[int], on: bool) -> list[int]:
         port, ph = self._need()
