@@ -149,7 +149,7 @@ def test_a_servo_the_group_cannot_bring_up_is_left_to_the_one_by_one_path(
 def test_a_big_puppet_comes_up_in_packets_the_sdk_takes() -> None:
     """40 servos: one group read of the configuration block would be a reply of over 2 kB, which
     the SDK refuses (1024 bytes at most) and which would cost a fallback and its timeout; split,
-    every read is a fast sync read and every servo comes up."""
+    every read is a fast sync read and every servo comes up. The same for telemetry."""
     import dataclasses
 
     from hw.dynamixel.sdk_bus import DynamixelBus
@@ -162,8 +162,11 @@ def test_a_big_puppet_comes_up_in_packets_the_sdk_takes() -> None:
         try:
             up = bus.bring_up(specs)
             torque = {i: bus.read(i, ADDR_TORQUE_ENABLE) for i in (1, 20, 40)}
+            # The loop's telemetry block (21 bytes a servo: over 1 kB for 40) likewise.
+            tel = bus.read_telemetry(range(1, 41))
         finally:
             bus.close()
     assert sorted(up) == list(range(1, 41))
     assert bus.stats.fast_read_fallbacks == 0 and bus.stats.errors == 0, bus.stats.as_dict()
     assert torque == {1: 1, 20: 1, 40: 1}
+    assert tel.method == "fast_sync_read" and sorted(tel.readings) == list(range(1, 41)), tel

@@ -24,6 +24,8 @@ What this adapter adds to the SDK, and why:
 - **Bring-up in group packets** (:meth:`DynamixelBus.bring_up`): configuring a puppet one
   servo at a time takes about twenty round trips per servo; sync writes, each read back in one
   group read, take seven in all. A service restarted in a show drives its puppet sooner.
+- **Packets that fit**: the SDK refuses packets over 1024 bytes, so a group read or write for a
+  big puppet goes in several packets instead of failing every time.
 """
 
 from __future__ import annotations
@@ -509,12 +511,8 @@ class DynamixelBus(ServoBus):
     def _read_block(self, ids: list[int], start: int, length: int) -> dict[int, bytes]:
         """A group read of ``ids``: the data of those that answered without an error (the
         alert bit included: a latched hardware error is for the one-by-one path to report)."""
-        out: dict[int, bytes] = {}
-        n = max(1, _PACKET_ROOM // (length + 4))  # per servo: ERR, ID, the data, CRC
-        for k in range(0, len(ids), n):
-            got, _ = self._group_read(ids[k:k + n], start, length)
-            out.update((i, d) for i, (err, d) in got.items() if err == 0)
-        return out
+        got, _ = self._group_read(ids, start, length)
+        return {i: d for i, (err, d) in got.items() if err == 0}
 
     def _sync_write(self, address: tuple[int, int], data: Mapping[int, int | bytes]) -> bool:
         """One sync write (no reply) of ``address`` on several servos: an int per servo, or
@@ -580,6 +578,19 @@ class DynamixelBus(ServoBus):
     # -- group reads -----------------------------------------------------------------------------
 
     def _fast_group_read(self, ids: list[int], start: int, length: int) -> dict[int, tuple[int, bytes]] | None:
+        """Every servo of ``ids`` in fast sync reads, or None if one of them failed. One read
+        while the reply fits the SDK's packet limit, more for a big puppet: one oversized reply
+        would be refused and fall back every time."""
+        n = max(1, _PACKET_ROOM // (length + 4))  # per servo: ERR, ID, the data, CRC
+        out: dict[int, tuple[int, bytes]] = {}
+        for k in range(0, len(ids), n):
+            got = self._fast_group_read_one(ids[k:k + n], start, length)
+            if got is None:
+                return None
+            out.update(got)
+        return out
+
+    def _fast_group_read_one(self, ids: list[int], start: int, length: int) -> dict[int, tuple[int, bytes]] | None:
         port, ph = self._need()
         n = len(ids)
         self.stats.transactions += 1
