@@ -170,3 +170,48 @@ def test_a_big_puppet_comes_up_in_packets_the_sdk_takes() -> None:
     assert bus.stats.fast_read_fallbacks == 0 and bus.stats.errors == 0, bus.stats.as_dict()
     assert torque == {1: 1, 20: 1, 40: 1}
     assert tel.method == "fast_sync_read" and sorted(tel.readings) == list(range(1, 41)), tel
+
+
+def test_a_restart_keeps_configured_servos_holding_and_unlocks_only_what_it_writes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A service that comes back finds its servos configured and holding, torque on: their torque
+    must stay on (off, a loaded limb sags). Only a servo whose EEPROM must change (servo 3: the
+    puppet file's limit moved) has its torque off for the write, and comes back on."""
+    import dataclasses
+
+    from hw.dynamixel.sdk_bus import DynamixelBus
+
+    writes: list[tuple[tuple[int, int], dict[int, object]]] = []
+    sync_write = DynamixelBus._sync_write
+
+    def record(self: DynamixelBus, address: tuple[int, int], data: dict[int, object]) -> bool:
+        writes.append((address, dict(data)))
+        return sync_write(self, address, data)  # type: ignore[arg-type]
+
+    moved = [dataclasses.replace(s, max_ticks=s.max_ticks - 10) if s.id == 3 else s for s in PUPPET.servos]
+    with running_fakebus(servos=len(PUPPET.ids), config=str(_bus_config(tmp_path))) as fb:
+        runs = []
+        for specs in (PUPPET.servos, PUPPET.servos, moved):
+            bus = DynamixelBus(fb.port, PUPPET.bus.baud, latency_timer_ms=8)
+            bus.open()
+            writes.clear()
+            with monkeypatch.context() as mp:
+                mp.setattr(DynamixelBus, "_sync_write", record)
+                up = bus.bring_up(specs)
+            torque = {i: bus.read(i, ADDR_TORQUE_ENABLE) for i in PUPPET.ids}
+            max3 = bus.read(3, ADDR_MAX_POSITION)
+            bus.close()  # as a killed service leaves them: torque on
+            runs.append((sorted(up), list(writes), torque, max3))
+    eeprom = {ADDR_RETURN_DELAY, ADDR_OPERATING_MODE, ADDR_VELOCITY_LIMIT, (ADDR_MAX_POSITION[0], 8)}
+
+    def torque_off(ws: list[tuple[tuple[int, int], dict[int, object]]]) -> set[int]:
+        return {i for a, d in ws if a == ADDR_TORQUE_ENABLE for i, v in d.items() if v == 0}
+
+    (up1, w1, t1, _), (up2, w2, t2, _), (up3, w3, t3, max3) = runs
+    assert up1 == up2 == up3 == sorted(PUPPET.ids)
+    assert torque_off(w1) == set(PUPPET.ids)  # fresh servos: all configured
+    assert torque_off(w2) == set() and not [a for a, _ in w2 if a in eeprom]  # the restart
+    assert torque_off(w3) == {3} and {i for a, d in w3 if a in eeprom for i in d} == {3}
+    assert max3 == PUPPET.servos[2].max_ticks - 10
+    assert t1 == t2 == t3 == dict.fromkeys(PUPPET.ids, 1)

@@ -159,8 +159,9 @@ class ServoBus(ABC):
         limit; then the profile velocity/acceleration. :class:`BusError` on failure."""
 
     def bring_up(self, specs: Sequence[ServoSpec]) -> dict[int, int]:
-        """Bring up several servos at once, as :meth:`configure`, then the goal at the present
-        position (clipped into the limits) and torque on, each step checked by reading it back.
+        """Bring up several servos at once, as :meth:`configure` (but torque off only where the
+        EEPROM must be written), then the goal at the present position (clipped into the
+        limits) and torque on, each step checked by reading it back.
         Returns {id: present position} of the servos brought up; the others are left for the
         one-by-one path (:meth:`configure` ...), which says what is wrong with them. This
         default brings up none."""

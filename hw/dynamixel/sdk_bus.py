@@ -456,7 +456,8 @@ class DynamixelBus(ServoBus):
         so a restarted service drives its puppet again sooner. Writes go as sync writes (no
         reply) and each step is read back in one group read before the next; a servo that
         does not read back what was written (or is absent, another model, or has a hardware
-        error latched) drops out of the group, torque left off, for the one-by-one path."""
+        error latched) drops out of the group for the one-by-one path. Torque goes off only on
+        servos whose EEPROM must be written."""
         want = {s.id: s for s in specs}
         if not want:
             return {}
@@ -466,25 +467,30 @@ class DynamixelBus(ServoBus):
     def _bring_up_group(self, want: dict[int, ServoSpec]) -> dict[int, int]:
         models = self._read_block(sorted(want), *ADDR_MODEL)
         ids = [i for i, d in models.items() if _le(d) == want[i].model_number]
-        if not ids:
-            return {}
-        # EEPROM is locked while torque is on.
-        self._sync_write(ADDR_TORQUE_ENABLE, {i: 0 for i in ids})
         base, size = _EEPROM_BLOCK
         table = self._read_block(ids, base, size)
-        ids = [i for i in ids if i in table and table[i][ADDR_TORQUE_ENABLE[0] - base] == 0]
-        # EEPROM cells wear out: only what differs is written. The position limits go together
-        # (max, then min, adjacent), so no intermediate state can be refused as min > max.
-        wrote = False
-        for item in _EEPROM_ITEMS:
-            writes = {i: v for i in ids if (v := _eeprom_value(want[i], item)) != _cut(table[i], base, item)}
-            if writes:
-                self._sync_write(item, writes)
-                wrote = True
-        if wrote:
-            table = self._read_block(ids, base, size)
-        ids = [i for i in ids if i in table and table[i][ADDR_TORQUE_ENABLE[0] - base] == 0
-               and all(_eeprom_value(want[i], it) == _cut(table[i], base, it) for it in _EEPROM_ITEMS)]
+
+        def configured(i: int) -> bool:
+            return i in table and all(_eeprom_value(want[i], it) == _cut(table[i], base, it) for it in _EEPROM_ITEMS)
+
+        # EEPROM is locked while torque is on: torque off only where something must be written.
+        # A restarted service finds its servos configured and holding (their bus watchdog
+        # stopped them, torque on), and they keep holding: no limb sags while it comes up.
+        todo = [i for i in ids if i in table and not configured(i)]
+        if todo:
+            self._sync_write(ADDR_TORQUE_ENABLE, dict.fromkeys(todo, 0))
+            table.update(self._read_block(todo, base, size))
+            todo = [i for i in todo if table[i][ADDR_TORQUE_ENABLE[0] - base] == 0]
+            # EEPROM cells wear out: only what differs is written. The position limits go
+            # together (max, then min, adjacent): no intermediate state can be min > max.
+            for item in _EEPROM_ITEMS:
+                writes = {i: v for i in todo if (v := _eeprom_value(want[i], item)) != _cut(table[i], base, item)}
+                if writes:
+                    self._sync_write(item, writes)
+            for i in todo:
+                table.pop(i)  # only what reads back counts
+            table.update(self._read_block(todo, base, size))
+        ids = [i for i in ids if configured(i)]
         if not ids:
             return {}
         # 0 clears a bus watchdog that expired before (the servo refuses goals until then).
