@@ -11,7 +11,8 @@ For 12 servos (the mammoth puppet) and 20 servos (one per mammoth DOF):
   interpolation (the default) that write starts the motion toward the pose, which is reached
   one pose interval later by design (see services/servo/core.py).
 - **bring-up**: ``ServoNode.start`` on a fresh fake bus, in group packets (as the service does)
-  and one servo at a time (its fallback): milliseconds and transactions.
+  and one servo at a time (its fallback): milliseconds and transactions; and again on the
+  same bus, as a restarted service finds it (configured, torque on).
 
 The emulator (``hw.fakebus``) runs as its own process with ``--simulate-wire`` (it sleeps each
 packet's transmission time at 1 Mbps and the return delay, 0 after configuration).
@@ -146,8 +147,8 @@ def bring_up_case(n: int, repeats: int) -> dict[str, object]:
         puppet = load_puppet(path)
         for how in ("group", "one_by_one"):
             ms: list[float] = []
-            txns = 0
-            ok = 0
+            again_ms: list[float] = []
+            txns = again_txns = ok = 0
             try:
                 if how == "one_by_one":
                     DynamixelBus.bring_up = lambda self, specs: {}  # type: ignore[method-assign]
@@ -159,10 +160,20 @@ def bring_up_case(n: int, repeats: int) -> dict[str, object]:
                         ms.append((time.perf_counter() - t0) * 1e3)
                         txns = node.bus.stats.transactions if node.bus else -1
                         ok = sum(s.status == "ok" for s in node.servos)
+                        # A restart: the port let go as a killed service leaves it (servos
+                        # configured, torque on), then a new node on it.
+                        if node.bus:
+                            node.bus.close()
+                        node = ServoNode("bench", ServoServiceConfig(puppet=str(path), port=fb.port))
+                        t0 = time.perf_counter()
+                        node.start(time.monotonic_ns())
+                        again_ms.append((time.perf_counter() - t0) * 1e3)
+                        again_txns = node.bus.stats.transactions if node.bus else -1
                         node.close(time.monotonic_ns())
             finally:
                 DynamixelBus.bring_up = group  # type: ignore[method-assign]
-            out[how] = {"start_ms": summarize(ms), "transactions": txns, "servos_ok": ok}
+            out[how] = {"start_ms": summarize(ms), "transactions": txns, "servos_ok": ok,
+                        "restart_ms": summarize(again_ms), "restart_transactions": again_txns}
     return out
 
 
@@ -195,6 +206,8 @@ def main(argv: list[str] | None = None) -> int:
         bring_up_figures[f"{b['servos']} servos"] = {
             "group_ms_p50": g["start_ms"].get("p50"), "group_transactions": g["transactions"],
             "one_by_one_ms_p50": o["start_ms"].get("p50"), "one_by_one_transactions": o["transactions"],
+            "restart_group_ms_p50": g["restart_ms"].get("p50"),
+            "restart_one_by_one_ms_p50": o["restart_ms"].get("p50"),
             "all_ok": bool(g["servos_ok"] == o["servos_ok"] == b["servos"]),
         }
     print_table(bring_up_figures, "bring-up: ServoNode.start on a fresh fake bus (1 Mbps wire time)")
