@@ -520,9 +520,9 @@ class DynamixelBus(ServoBus):
         got, _ = self._group_read(ids, start, length)
         return {i: d for i, (err, d) in got.items() if err == 0}
 
-    def _sync_write(self, address: tuple[int, int], data: Mapping[int, int | bytes]) -> bool:
+    def _sync_write(self, address: tuple[int, int], data: Mapping[int, int | bytes], what: str = "") -> bool:
         """One sync write (no reply) of ``address`` on several servos: an int per servo, or
-        exactly ``address``'s size of bytes."""
+        exactly ``address``'s size of bytes (``what`` names it in an error)."""
         port, ph = self._need()
         addr, size = address
         items = list(data.items())
@@ -541,28 +541,20 @@ class DynamixelBus(ServoBus):
             except _IO_ERRORS:
                 comm = -1001
             if comm != _COMM_SUCCESS:
-                self._fail(comm, f"sync write {addr}")
+                self._fail(comm, what or f"sync write {addr}")
                 self._recover()
                 ok = False
         return ok
 
     def set_torque(self, ids: Iterable[int], on: bool) -> list[int]:
-        port, ph = self._need()
+        self._need()
         ids = list(ids)
         if not ids:
             return []
         if not on:
             # Everyone off in one packet first (an E-stop must not wait for acknowledgements),
             # then confirm one by one.
-            param = [b for i in ids for b in (i, 0)]
-            self.stats.transactions += 1
-            try:
-                comm = ph.syncWriteTxOnly(port, ADDR_TORQUE_ENABLE[0], 1, param, len(param))
-            except _IO_ERRORS:
-                comm = -1001
-            if comm != _COMM_SUCCESS:
-                self._fail(comm, "sync write torque off")
-                self._recover()
+            self._sync_write(ADDR_TORQUE_ENABLE, dict.fromkeys(ids, 0), "sync write torque off")
         with self._patient():
             return [i for i in ids if not self.write(i, ADDR_TORQUE_ENABLE, 1 if on else 0)]
 
