@@ -516,3 +516,71 @@ def test_none_bias_is_a_dial_in_evaluate_coupler_and_classify_service(
     assert core.template_counts() == (7, 3, 2)
     with pytest.raises(ValueError, match="none_bias"):
         ClassifyCore(ClassifyConfig(profile=str(path), none_bias=50.0))
+
+
+def test_none_bias_sweep_scores_each_point_as_evaluate_does_and_chooses_within_the_bound(
+    fitted: tuple[Profile, FitReport, Path], example: dict[str, Path], tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    _, _, path = fitted
+    base = ["evaluate", str(path), "--performance", str(example["user"]), "--labels", str(example["labels"])]
+    rest = ["--rest", str(example["user_rest"])]
+    png = tmp_path / "sweep.png"
+    assert design_main([*base, *rest, "--sweep-none-bias=-1:1.5:0.5", "--rule", "fast", "--json",
+                        "--max-false-triggers", "10", "--plot", str(png)]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    biases = [p["none_bias"] for p in doc["points"]]
+    # The grid, plus the profile's own point (0.3), in order.
+    assert biases == [-1.0, -0.5, 0.0, 0.3, 0.5, 1.0, 1.5] and doc["profile_none_bias"] == 0.3
+    ft = [p["false_trigger_pct"] for p in doc["points"]]
+    recall = [p["cycle_recall"] for p in doc["points"]]
+    assert ft[-1] > ft[0] and recall[-1] > recall[0]  # the dial trades one for the other
+    # Each point is what `evaluate --none-bias B` reports for that bias.
+    for b in (-1.0, 0.3, 1.5):
+        assert design_main([*base, *rest, "--none-bias", str(b), "--rule", "fast", "--json"]) == 0
+        ev = json.loads(capsys.readouterr().out)
+        point = doc["points"][biases.index(b)]
+        assert point["class_accuracy"] == pytest.approx(ev["class_accuracy_pct"]["raw"], abs=1e-3)
+        assert point["rule_class_accuracy"] == pytest.approx(ev["class_accuracy_pct"]["fast"], abs=1e-3)
+        assert point["false_trigger_pct"] == pytest.approx(100.0 - ev["tables_pct"]["raw"][-1][-1], abs=1e-3)
+    # The choice: the best cycle recall among the points within the bound.
+    within = [p for p in doc["points"] if p["false_trigger_pct"] <= 10.0]
+    assert within and doc["chosen"]["cycle_recall"] == max(p["cycle_recall"] for p in within)
+    assert doc["chosen"]["false_trigger_pct"] <= 10.0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and doc["plot"] == str(png)
+    # Text: a row per point, the profile's marked, the chosen bias named with where to set it.
+    assert design_main([*base, *rest, "--sweep-none-bias", "0,0.6"]) == 0
+    text = capsys.readouterr().out
+    assert "*   0.3" in text and "chosen: none_bias" in text and "[services.classify.config]" in text
+    # Without --rest, calibrated as the live service does, like evaluate.
+    assert design_main([*base, "--sweep-none-bias", "0.6", "--json"]) == 0
+    auto = json.loads(capsys.readouterr().out)
+    assert auto["rest"].startswith("auto")
+    assert design_main([*base, "--none-bias", "0.6", "--json"]) == 0
+    ev = json.loads(capsys.readouterr().out)
+    point = next(p for p in auto["points"] if p["none_bias"] == 0.6)
+    assert point["class_accuracy"] == pytest.approx(ev["class_accuracy_pct"]["raw"], abs=1e-3)
+
+
+@pytest.mark.parametrize(("extra", "message"), [
+    (["--sweep-none-bias", "1:0:0.1"], "START <= STOP"),
+    (["--sweep-none-bias", "0:1:0"], "STEP > 0"),
+    (["--sweep-none-bias", "a,b"], "START:STOP:STEP"),
+    (["--sweep-none-bias", "0:100:0.1"], "at most 201"),
+    (["--sweep-none-bias", "0,9"], "outside +-5"),
+    (["--sweep-none-bias", "0,1", "--none-bias", "0.5"], "do not go together"),
+    (["--sweep-none-bias", "0,1", "--max-false-triggers", "150"], "percentage from 0 to 100"),
+    (["--sweep-none-bias", "0,1", "--plot", "x.jpg"], "ending in .png"),
+    (["--plot", "x.png"], "goes with --sweep-none-bias"),
+    (["--max-false-triggers", "3"], "goes with --sweep-none-bias"),
+])
+def test_none_bias_sweep_errors_exit_2(
+    fitted: tuple[Profile, FitReport, Path], example: dict[str, Path], extra: list[str], message: str,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    _, _, path = fitted
+    args = ["evaluate", str(path), "--performance", str(example["user"]), "--labels", str(example["labels"]),
+            "--rest", str(example["user_rest"]), *extra]
+    assert design_main(args) == 2
+    err = capsys.readouterr().err
+    assert "puppet design: error:" in err and message in err

@@ -8,6 +8,8 @@
   frame accuracy (paper Table 5 style) and onset/offset latency per class; without ``--rest``
   the performer is calibrated as the live classify service does it (on their first still
   second, :mod:`puppetry.classify.calibration`), so the figures are the live stack's;
+  ``--sweep-none-bias 0:1:0.1 [--max-false-triggers PCT] [--plot FILE.png]``: the same
+  recording at every bias instead (the recall / false-trigger trade, and the point to run);
 - ``puppet design enrol DESIGN.toml --performer NAME --rest REST.mcap --take CYCLE=FILE ...
   -o PROFILE [--save]``: performer enrolment: refit with a new performer's own takes (each
   cycle done once) besides the designer's;
@@ -22,12 +24,16 @@ The DESIGN.toml and labels formats are documented in ``docs/design-toml.md``. Er
 from __future__ import annotations
 
 import argparse
+import math
 import re
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from puppetry.design.example import EXAMPLE_FREE_S, write_example
+
+if TYPE_CHECKING:
+    from puppetry.design.operating_point import OperatingPoint
 
 TOPIC = "capture.skeleton"
 EXIT_ERROR = 2
@@ -189,6 +195,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from puppetry.design.profile_eval import evaluate_profile
     from puppetry.profile import ProfileError
 
+    if args.sweep_none_bias is not None:
+        return _cmd_sweep(args)
+    for flag, value in (("--plot", args.plot), ("--max-false-triggers", args.max_false_triggers)):
+        if value is not None:
+            return _fail(f"{flag} goes with --sweep-none-bias (e.g. --sweep-none-bias 0:1:0.1)")
     try:
         ev = evaluate_profile(args.profile, args.performance, args.labels, args.rest,
                               rules=(args.rule,), rest_s=args.rest_s, settle_s=args.settle,
@@ -202,6 +213,83 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     else:
         print(ev.format_text())
     return 0
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    """``evaluate --sweep-none-bias``: one row per bias, the point to run, optionally a plot."""
+    import json
+
+    from puppetry.design.fit import DesignError
+    from puppetry.design.operating_point import choose, parse_biases
+    from puppetry.design.profile_eval import sweep_profile
+    from puppetry.profile import ProfileError
+
+    if args.none_bias is not None:
+        return _fail("--none-bias and --sweep-none-bias do not go together: the sweep sets the bias")
+    cap = args.max_false_triggers
+    if cap is not None and not (math.isfinite(cap) and 0.0 <= cap <= 100.0):
+        return _fail(f"--max-false-triggers must be a percentage from 0 to 100, got {cap!r}")
+    if args.plot is not None and Path(args.plot).suffix.lower() != ".png":
+        return _fail(f"--plot writes a PNG: give a file name ending in .png, got {args.plot!r}")
+    try:
+        biases = parse_biases(args.sweep_none_bias)
+        points, meta = sweep_profile(args.profile, args.performance, args.labels, biases,
+                                     rest=args.rest, rule=args.rule, rest_s=args.rest_s,
+                                     settle_s=args.settle)
+    except (ProfileError, DesignError, _CliError, OSError, ValueError) as exc:
+        return _fail(str(exc))
+    chosen = choose(points, cap)
+    own = float(meta["profile_none_bias"])
+    plot = None
+    if args.plot is not None:
+        from tools.viz.operating_point import plot_sweep
+
+        try:
+            plot = plot_sweep(points, args.plot, own, chosen, title=f"{Path(args.performance).name}: "
+                              f"none_bias sweep (rest: {meta['rest']})")
+        except OSError as exc:
+            return _fail(f"cannot write the plot: {exc}")
+    if args.json:
+        doc = {"points": [p.to_dict() for p in points], "chosen": None if chosen is None else chosen.to_dict(),
+               "max_false_triggers_pct": cap, "plot": None if plot is None else str(plot), **meta}
+        print(json.dumps(doc, indent=2))
+        return 0
+    print(_sweep_table(points, own, chosen))
+    print(f"recording {args.performance}, rest: {meta['rest']}; raw decision, queue rule {args.rule!r}")
+    if chosen is None:
+        print(f"no bias keeps false triggers at or under {cap:g} %: try lower biases (the sweep's "
+              f"lowest, {points[0].none_bias:g}, gave {points[0].false_trigger_pct:.1f} %)")
+    else:
+        why = ("best mean per-class accuracy" if cap is None
+               else f"best cycle recall with false triggers <= {cap:g} %")
+        print(f"chosen: none_bias {chosen.none_bias:g} ({why}: class accuracy {chosen.class_accuracy:.1f} %, "
+              f"cycle recall {chosen.cycle_recall:.1f} %, false triggers {chosen.false_trigger_pct:.1f} %)")
+        print(f"to run it: none_bias = {chosen.none_bias:g} in the launch file's [services.classify.config]"
+              f" (the profile's own is {own:g})")
+    if plot is not None:
+        print(f"wrote {plot}")
+    return 0
+
+
+def _sweep_table(points: list[OperatingPoint], own: float, chosen: OperatingPoint | None) -> str:
+    """The sweep as a text table; ``*`` marks the profile's own bias, ``>`` the chosen one."""
+    names = list(points[0].recall)
+    w = max(6, *(len(n) for n in names)) + 1
+    head = (f"  {'bias':>6} {'class':>7} {'recall':>7} {'false':>7}" + "".join(n.rjust(w) for n in names)
+            + f" {points[0].rule + ' acc':>10} {'onset':>6}")
+    lines = [head, f"  {'':>6} {'acc %':>7} {'mean %':>7} {'trig %':>7}" + " " * (w * len(names))
+             + f" {'%':>10} {'s':>6}"]
+
+    def f(v: float, spec: str) -> str:
+        return format(v, spec) if math.isfinite(v) else "-"
+
+    for p in points:
+        mark = (">" if chosen is not None and p is chosen else " ") + ("*" if abs(p.none_bias - own) < 1e-9 else " ")
+        lines.append(f"{mark}{p.none_bias:6g} {f(p.class_accuracy, '7.1f')} {f(p.cycle_recall, '7.1f')} "
+                     f"{f(p.false_trigger_pct, '7.1f')}" + "".join(f(p.recall[n], f'{w}.1f') for n in names)
+                     + f" {f(p.rule_class_accuracy, '10.1f')} {f(p.onset_s, '6.2f')}")
+    lines.append("  * the profile's own none_bias" + ("   > the chosen one" if chosen is not None else ""))
+    return "\n".join(lines)
 
 
 # -- example -----------------------------------------------------------------------------------
@@ -290,6 +378,16 @@ def register(subparsers: Any) -> None:
     e.add_argument("--none-bias", type=float, default=None, metavar="B",
                    help="the classifier's operating point instead of the profile's (as the classify "
                         "service's none_bias): lower, fewer false triggers; higher, more cycle recall")
+    e.add_argument("--sweep-none-bias", default=None, metavar="START:STOP:STEP",
+                   help="score the recording at every none_bias of START:STOP:STEP (or B1,B2,...) "
+                        "instead: the recall / false-trigger trade, and the point to run (a negative START "
+                        "needs the = form: --sweep-none-bias=-1:1:0.25)")
+    e.add_argument("--max-false-triggers", type=float, default=None, metavar="PCT",
+                   help="with the sweep: choose the best cycle recall whose false triggers (%% of "
+                        "None frames given a cycle) stay at or under PCT (default: the best mean "
+                        "per-class accuracy)")
+    e.add_argument("--plot", default=None, metavar="FILE.png",
+                   help="with the sweep: draw the trade curve and per-class recall to FILE.png")
     e.add_argument("--json", action="store_true", help="JSON output")
     e.set_defaults(func=_cmd_evaluate)
 
