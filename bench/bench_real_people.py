@@ -66,6 +66,18 @@ def _overrides(pairs: list[str]) -> dict[str, object]:
     return out
 
 
+#: none_bias values of the operating curve (each session re-decided, no refit; 0.3 is the robust
+#: recipe's own). A point read off this curve is chosen on the reported people: it says how far
+#: the dial alone can go, it is not a result.
+SWEEP_BIASES = (-1.5, -1.0, -0.5, 0.0, 0.3, 0.6, 1.0)
+
+
+def _print_sweep(rows: list[dict[str, object]]) -> None:
+    print("  operating curve (none_bias: mean per-class raw % / false triggers on other actions %): "
+          + ", ".join(f"{r['none_bias']:g}: {r['class_accuracy_raw']:.1f} / {r['false_trigger_other_pct']:.1f}"
+                      for r in rows))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="two designers, no held-out repetitions")
@@ -100,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         ds = datasets[cset.dataset]
         designers = ds.people[:2] if args.quick else ds.people
         res = rp.run_lopo(ds, cset, trainer, designers=designers, idle=idle,
-                          progress=lambda m: print("  " + m, flush=True))
+                          progress=lambda m: print("  " + m, flush=True), biases=SWEEP_BIASES)
         summ = res.summary()
         pooled = summ["pooled"]
         row: dict[str, float] = {
@@ -114,6 +126,11 @@ def main(argv: list[str] | None = None) -> int:
             "offset_fast_s": pooled["offset_s_fast"] if pooled["offset_s_fast"] is not None else float("nan"),
             "train_s": pooled["train_s_mean"],
         }
+        curve = pooled.get("none_bias_sweep", [])
+        within = [r for r in curve if r["false_trigger_other_pct"] <= 3.0]
+        # How far the dial alone goes toward the targets (read off the reported people).
+        row["curve_best_acc_at_false_le_3_pct"] = (max(r["class_accuracy_raw"] for r in within)
+                                                   if within else float("nan"))
         if not (args.quick or args.no_self):
             own = rp.run_designer_self(ds, cset, trainer, designers=designers,
                                        progress=lambda m: print("  " + m, flush=True))
@@ -153,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
         print("            " + " ".join(f"{lab:>9}" for lab in labels))
         for lab, r in zip(labels, pooled["table_raw_pct"]):
             print(f"  {lab:>9} " + " ".join(f"{v:9.1f}" for v in r))
+        if curve:
+            _print_sweep(curve)
         worst = list(pooled.get("false_trigger_by_action_pct", {}).items())[:6]
         if worst:
             print("  false triggers by other action (%): " + ", ".join(f"{a} {v:.1f}" for a, v in worst))

@@ -37,7 +37,11 @@ def utd() -> rp.Dataset:
 
 @pytest.fixture(scope="module")
 def lopo(utd: rp.Dataset) -> rp.LopoResult:
-    return rp.run_lopo(utd, rp.CYCLE_SETS["utd-arms"], designers=["s1", "s2"])
+    return rp.run_lopo(utd, rp.CYCLE_SETS["utd-arms"], designers=["s1", "s2"], biases=SWEEP)
+
+
+#: The operating curve's biases in the fixture; 0.3 is the robust recipe's own.
+SWEEP = (-0.5, 0.3, 1.5)
 
 
 def test_spans_find_the_motion_and_its_core(utd: rp.Dataset) -> None:
@@ -193,3 +197,21 @@ def test_false_triggers_are_told_by_action(lopo: rp.LopoResult) -> None:
                                          "draw_circle_cw", "knock"}
     ranked = list(lopo.summary()["pooled"]["false_trigger_by_action_pct"].values())
     assert ranked == sorted(ranked, reverse=True) and ranked[0] > 0
+
+
+def test_the_operating_curve_holds_the_shipped_point_and_trades_recall_for_false_triggers(
+    lopo: rp.LopoResult,
+) -> None:
+    """``run_lopo(biases=...)``: every session at each none_bias, without refitting."""
+    assert sorted(lopo.sweep) == list(SWEEP)
+    pooled = lopo.pooled()
+    ev, fo = lopo.sweep[0.3]  # the recipe's own bias: exactly the main figures
+    assert np.array_equal(ev.counts["raw"], pooled.counts["raw"])
+    assert fo == [sum(v[0] for v in lopo.false_other.values()), sum(v[1] for v in lopo.false_other.values())]
+    low, high = lopo.sweep[-0.5], lopo.sweep[1.5]
+    assert high[1][0] > fo[0] > low[1][0]  # more false triggers as the bias rises
+    recall = {b: float(np.mean(np.diag(e.table_pct("raw"))[:-1])) for b, (e, _) in lopo.sweep.items()}
+    assert recall[1.5] > recall[0.3] > recall[-0.5]
+    rows = lopo.summary()["pooled"]["none_bias_sweep"]
+    assert [r["none_bias"] for r in rows] == list(SWEEP)
+    assert rows[1]["class_accuracy_raw"] == round(pooled.class_accuracy("raw"), 2)

@@ -406,6 +406,9 @@ class LopoResult:
     #: Pooled over designers and users, per other action: [its none frames given a cycle,
     #: its none frames] (which actions the false triggers come from).
     false_by_action: dict[str, list[int]] = field(default_factory=dict)
+    #: Per none_bias of ``run_lopo(biases=...)``, pooled: the raw evaluation and [none frames of
+    #: other actions given a cycle, none frames of other actions] (the operating curve).
+    sweep: dict[float, tuple[Evaluation, list[int]]] = field(default_factory=dict)
 
     def pooled(self) -> Evaluation:
         evs = list(self.per_designer.values())
@@ -453,6 +456,12 @@ class LopoResult:
             pooled["false_trigger_by_action_pct"] = dict(sorted(
                 ((a, round(100.0 * n / m, 1)) for a, (n, m) in self.false_by_action.items() if m),
                 key=lambda kv: -kv[1]))
+        if self.sweep:
+            pooled["none_bias_sweep"] = [
+                {"none_bias": b, "class_accuracy_raw": round(ev.class_accuracy("raw"), 2),
+                 "per_class_raw": dict(zip(ev.labels, [round(float(x), 2) for x in np.diag(ev.table_pct("raw"))])),
+                 "false_trigger_other_pct": round(self._pct([fo]), 2)}
+                for b, (ev, fo) in sorted(self.sweep.items())]
         return {"cycle_set": self.cycle_set, "pooled": pooled, "per_designer": per}
 
 
@@ -473,6 +482,7 @@ def run_lopo(
     progress: Callable[[str], None] | None = None,
     enrol: bool = False,
     enrol_sessions: bool | None = None,
+    biases: Sequence[float] = (),
 ) -> LopoResult:
     """Every designer in turn, scored on every other user (module docstring).
 
@@ -481,6 +491,8 @@ def run_lopo(
     refitted with their first repetition of each cycle, which their session then leaves out.
     ``enrol_sessions`` (default: ``enrol``) leaves those repetitions out without enrolling: the
     zero-shot figures on the very sessions the enrolled ones are scored on.
+    ``biases``: also score every session at each of these none_bias values (the classify
+    service's dial, no refit), pooled in :attr:`LopoResult.sweep`: the operating curve.
     """
     import time
 
@@ -495,6 +507,7 @@ def run_lopo(
     f_idle: dict[str, list[int]] = {}
     f_fast: dict[str, list[int]] = {}
     by_action: dict[str, list[int]] = {}
+    sweep: dict[float, tuple[Evaluation, list[int]]] = {}
     train_s = []
     sessions: dict[str, UserSession] = {}
     for d in who:
@@ -536,6 +549,8 @@ def run_lopo(
             active, _ = CycleQueues(clf.num_classes, FPS, rule="fast").run(dec)
             c = _false_counts(np.asarray(active, dtype=np.int64), true, other)
             ff = [ff[0] + c[0], ff[1] + c[1]]
+            if biases:
+                _sweep_session(clf, s, true, other, biases, settle_s, sweep)
         fi = [0, 0]
         for pos, rest in idle:
             clf.calibrate(rest)
@@ -545,7 +560,29 @@ def run_lopo(
         per[d], f_other[d], f_idle[d], f_fast[d] = merged, fo, (fi if idle else []), ff
         if progress is not None:
             progress(f"{cset.name}: designer {d}: {merged.class_accuracy('raw'):.1f} %")
-    return LopoResult(cset.name, per, f_other, f_idle, train_s, f_fast, by_action)
+    return LopoResult(cset.name, per, f_other, f_idle, train_s, f_fast, by_action, sweep)
+
+
+def _sweep_session(clf: MotionClassifier, s: UserSession, true: NDArray[np.int64], other: NDArray[np.bool_],
+                   biases: Sequence[float], settle_s: float,
+                   out: dict[float, tuple[Evaluation, list[int]]]) -> None:
+    """One calibrated session at every bias, pooled into ``out``; the classifier keeps its own."""
+    own = clf.none_bias
+    body = clf.features.body_coordinates(s.positions)
+    feats = clf.features.features_of_body(body)
+    try:
+        for b in biases:
+            clf.set_none_bias(float(b))
+            dec = clf.decide(feats, seen=0, body=body)
+            ev = evaluate(clf, s.positions, s.segments, fps=FPS, rules=(), settle_s=settle_s, decisions=dec)
+            c = _false_counts(dec, true, other)
+            if b in out:
+                e0, f0 = out[b]
+                out[b] = (e0.merged(ev), [f0[0] + c[0], f0[1] + c[1]])
+            else:
+                out[b] = (ev, c)
+    finally:
+        clf.set_none_bias(own)
 
 
 def _first_reps(ds: Dataset, cset: CycleSet, person: str) -> list[Clip]:
