@@ -139,12 +139,24 @@ def write_result(name: str, result: Mapping[str, Any]) -> Path:
     print) and may hold anything else (parameters, raw trial summaries).
     """
     RESULTS_DIR.mkdir(parents=True, exist_ok=True)
-    doc = {"name": name, "machine": machine_info(), **result}
+    doc = _strict_json({"name": name, "machine": machine_info(), **result})
     path = RESULTS_DIR / f"{name}.json"
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(doc, indent=2, sort_keys=False) + "\n")
     os.replace(tmp, path)
     return path
+
+
+def _strict_json(v: Any) -> Any:
+    """``v`` with every NaN or infinity as None: Python's json writes them as bare ``NaN``,
+    which strict parsers (jq, JavaScript's JSON.parse) refuse."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, Mapping):
+        return {k: _strict_json(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_strict_json(x) for x in v]
+    return v
 
 
 def _fmt(v: Any) -> str:
