@@ -844,3 +844,29 @@ def test_a_service_runs_as_nice_as_its_launch_file_says_after_restarts_too(base:
 def test_nice_out_of_range_is_a_config_error() -> None:
     with pytest.raises(ConfigError, match="nice"):
         _parse(GOOD_SERVICE + "nice = 25\n")
+
+
+def _environ(pid: int) -> dict[str, str]:
+    raw = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+    return dict(kv.decode().split("=", 1) for kv in raw if b"=" in kv)
+
+
+def test_services_get_one_blas_thread_unless_the_environment_says_otherwise(
+    base: Path, stacks: list[Stack], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A BLAS pool per service oversubscribes the machine (it starved the demo's start); the
+    user's own setting wins. Cold start and a restart from the warm standby alike."""
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.delenv("MKL_NUM_THREADS", raising=False)
+    monkeypatch.setenv("OMP_NUM_THREADS", "2")
+    s = Stack(base, "blas", GOOD_SERVICE)
+    stacks.append(s)
+    tick = s.wait_state("tick", "running")
+    env = _environ(tick["pid"])
+    assert (env["OPENBLAS_NUM_THREADS"], env["MKL_NUM_THREADS"], env["OMP_NUM_THREADS"]) == ("1", "1", "2")
+    s.wait_standby()
+    os.kill(tick["pid"], signal.SIGKILL)
+    again = wait_for(lambda: (t := s.svc("tick")) and t["restarts"] == 1 and t["state"] == "running" and t,
+                     10.0, "tick restarted")
+    env = _environ(again["pid"])
+    assert (env["OPENBLAS_NUM_THREADS"], env["MKL_NUM_THREADS"], env["OMP_NUM_THREADS"]) == ("1", "1", "2")

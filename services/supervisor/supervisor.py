@@ -81,6 +81,8 @@ from services.runtime.paths import run_dir as default_run_dir
 from services.supervisor.launch import LaunchFile, ServiceDef
 from services.supervisor.standby import MAX_DEAD_STANDBYS, Standby, preload_modules
 
+#: Thread-pool sizes every service gets as 1 unless the environment sets them (_child_env).
+BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 log = logging.getLogger("services.supervisor")
 
 State = Literal[
@@ -820,6 +822,13 @@ class Supervisor:
         # test nodes) whatever the working directory, installed or not.
         root = str(Path(services.__file__).resolve().parent.parent)
         env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+        # One BLAS thread per service unless the user says otherwise: every service is one loop,
+        # and a thread pool per process oversubscribes the machine. With OpenBLAS's spinning
+        # waits that starved the start on 2 cores: in 2 of 3 `make demo` starts, 5 services
+        # loading the profile at once missed the 10 s first-heartbeat timeout, each still inside
+        # a 290 x 1176 SVD that takes 0.03 s alone.
+        for var in BLAS_THREAD_VARS:
+            env.setdefault(var, "1")
         return env
 
     def _keep_standby(self) -> None:
