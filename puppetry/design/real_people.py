@@ -532,7 +532,10 @@ def run_lopo(
                 clf = train(dataclasses.replace(takes, performers=[(enrolment_takes(ds, cset, u), s.rest)]))
                 train_s.append(time.perf_counter() - t0)
             clf.calibrate(s.rest)
-            dec = clf.predict(s.positions)
+            # clf.predict(s.positions), its features kept for the operating curve's passes
+            body = clf.features.body_coordinates(s.positions)
+            feats = clf.features.features_of_body(body)
+            dec = clf.decide(feats, seen=0, body=body)
             ev = evaluate(clf, s.positions, s.segments, fps=FPS, rules=rules, settle_s=settle_s,
                           decisions=dec)
             merged = ev if merged is None else merged.merged(ev)
@@ -550,7 +553,7 @@ def run_lopo(
             c = _false_counts(np.asarray(active, dtype=np.int64), true, other)
             ff = [ff[0] + c[0], ff[1] + c[1]]
             if biases:
-                _sweep_session(clf, s, true, other, biases, settle_s, sweep)
+                _sweep_session(clf, s, body, feats, true, other, biases, settle_s, sweep)
         fi = [0, 0]
         for pos, rest in idle:
             clf.calibrate(rest)
@@ -563,13 +566,12 @@ def run_lopo(
     return LopoResult(cset.name, per, f_other, f_idle, train_s, f_fast, by_action, sweep)
 
 
-def _sweep_session(clf: MotionClassifier, s: UserSession, true: NDArray[np.int64], other: NDArray[np.bool_],
-                   biases: Sequence[float], settle_s: float,
-                   out: dict[float, tuple[Evaluation, list[int]]]) -> None:
-    """One calibrated session at every bias, pooled into ``out``; the classifier keeps its own."""
+def _sweep_session(clf: MotionClassifier, s: UserSession, body: NDArray[np.float64], feats: NDArray[np.float64],
+                   true: NDArray[np.int64], other: NDArray[np.bool_], biases: Sequence[float],
+                   settle_s: float, out: dict[float, tuple[Evaluation, list[int]]]) -> None:
+    """One calibrated session (its body coordinates and features) at every bias, pooled into
+    ``out``; the classifier keeps its own bias."""
     own = clf.none_bias
-    body = clf.features.body_coordinates(s.positions)
-    feats = clf.features.features_of_body(body)
     try:
         for b in biases:
             clf.set_none_bias(float(b))
