@@ -11,7 +11,7 @@ lies depends on the performer, so it is measured on a labelled rehearsal recordi
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -116,6 +116,20 @@ def operating_point(ev: Evaluation, none_bias: float, rule: str) -> OperatingPoi
     )
 
 
+def at_biases(
+    classifier: MotionClassifier, biases: Sequence[float], decide: Callable[[MotionClassifier], IntArray],
+) -> Iterator[tuple[float, IntArray]]:
+    """``(bias, decide(classifier))`` at each bias in turn (the classify service's dial, no
+    refit); afterwards, even if the caller stops early, the classifier is at its own bias."""
+    own = classifier.none_bias
+    try:
+        for b in biases:
+            classifier.set_none_bias(float(b))
+            yield float(b), decide(classifier)
+    finally:
+        classifier.set_none_bias(own)
+
+
 def sweep(
     classifier: MotionClassifier,
     positions: NDArray[np.float64],
@@ -130,7 +144,6 @@ def sweep(
     ``decisions(classifier)`` makes a pass's decisions (default: :meth:`MotionClassifier.predict`
     of the calibrated classifier, with the features computed once for every bias).
     """
-    own = classifier.none_bias
     fps = float(classifier.settings.fps)
     if decisions is None:
         body = classifier.features.body_coordinates(positions)
@@ -139,16 +152,9 @@ def sweep(
         def decisions(clf: MotionClassifier) -> IntArray:
             return clf.decide(feats, seen=0, body=body)
 
-    out = []
-    try:
-        for b in biases:
-            classifier.set_none_bias(float(b))
-            ev = evaluate(classifier, positions, segments, fps=fps, rules=(rule,), settle_s=settle_s,
-                          decisions=decisions(classifier))
-            out.append(operating_point(ev, float(b), rule))
-    finally:
-        classifier.set_none_bias(own)
-    return out
+    return [operating_point(evaluate(classifier, positions, segments, fps=fps, rules=(rule,),
+                                     settle_s=settle_s, decisions=dec), b, rule)
+            for b, dec in at_biases(classifier, biases, decisions)]
 
 
 def choose(points: Sequence[OperatingPoint], max_false_pct: float | None = None) -> OperatingPoint | None:

@@ -46,6 +46,7 @@ from numpy.typing import NDArray
 
 from puppetry.design.classifier import NONE, ClassifierConfig, MotionClassifier, train_classifier
 from puppetry.design.evaluate import Evaluation, Segment, evaluate
+from puppetry.design.operating_point import at_biases
 from puppetry.features.kinematics import to_root
 
 FloatArray = NDArray[np.float64]
@@ -571,20 +572,14 @@ def _sweep_session(clf: MotionClassifier, s: UserSession, body: NDArray[np.float
                    settle_s: float, out: dict[float, tuple[Evaluation, list[int]]]) -> None:
     """One calibrated session (its body coordinates and features) at every bias, pooled into
     ``out``; the classifier keeps its own bias."""
-    own = clf.none_bias
-    try:
-        for b in biases:
-            clf.set_none_bias(float(b))
-            dec = clf.decide(feats, seen=0, body=body)
-            ev = evaluate(clf, s.positions, s.segments, fps=FPS, rules=(), settle_s=settle_s, decisions=dec)
-            c = _false_counts(dec, true, other)
-            if b in out:
-                e0, f0 = out[b]
-                out[b] = (e0.merged(ev), [f0[0] + c[0], f0[1] + c[1]])
-            else:
-                out[b] = (ev, c)
-    finally:
-        clf.set_none_bias(own)
+    for b, dec in at_biases(clf, biases, lambda c: c.decide(feats, seen=0, body=body)):
+        ev = evaluate(clf, s.positions, s.segments, fps=FPS, rules=(), settle_s=settle_s, decisions=dec)
+        c = _false_counts(dec, true, other)
+        if b in out:
+            e0, f0 = out[b]
+            out[b] = (e0.merged(ev), [f0[0] + c[0], f0[1] + c[1]])
+        else:
+            out[b] = (ev, c)
 
 
 def _first_reps(ds: Dataset, cset: CycleSet, person: str) -> list[Clip]:
