@@ -141,6 +141,18 @@ def test_build_gate_threshold_joints_and_ungated_classes() -> None:
     assert not g2.joints[0, hand]
 
 
+def _swing(rng: np.random.Generator, phase: float, amp: float = 0.3, axis: int | np.ndarray = 0,
+           joint: int = INDEX["right_hand"], n: int = 60, jitter: float = 0.005) -> np.ndarray:
+    """Body coordinates (n, 15, 3): ``joint`` in a figure of eight, its main stroke along
+    ``axis`` (an index, or a unit vector), every joint jittering."""
+    tt = np.arange(n) / FPS
+    x = jitter * rng.standard_normal((n, NUM_JOINTS, 3))
+    stroke = np.eye(3)[axis] if np.ndim(axis) == 0 else np.asarray(axis, dtype=np.float64)
+    x[:, joint] += amp * np.sin(2 * np.pi * 1.1 * tt + phase)[:, None] * stroke
+    x[:, joint, 1] += 0.3 * amp * np.cos(2 * np.pi * 2.2 * tt + phase)  # a figure of eight
+    return x
+
+
 def test_rescue_thresholds_and_what_it_turns_into_a_cycle() -> None:
     """The rescue (a None decision whose window is very like a cycle's becomes it): thresholds
     from the designer's not-that-cycle windows, the motion floors (the designer's repetitions,
@@ -150,11 +162,7 @@ def test_rescue_thresholds_and_what_it_turns_into_a_cycle() -> None:
 
     def swing(phase: float, amp: float = 0.3, axis: int = 0, joint: int = hand, n: int = 60,
               jitter: float = 0.005) -> np.ndarray:
-        tt = np.arange(n) / FPS
-        x = jitter * rng.standard_normal((n, NUM_JOINTS, 3))
-        x[:, joint, axis] += amp * np.sin(2 * np.pi * 1.1 * tt + phase)
-        x[:, joint, 1] += 0.3 * amp * np.cos(2 * np.pi * 2.2 * tt + phase)  # a figure of eight
-        return x
+        return _swing(rng, phase, amp, axis, joint, n, jitter)
 
     waves = [swing(p) for p in (0.0, 0.8, 2.0)]
     kicks = [swing(p, 0.25, axis=2, joint=foot) for p in (0.3, 1.5)]
@@ -204,6 +212,42 @@ def test_rescue_thresholds_and_what_it_turns_into_a_cycle() -> None:
     # (windows reaching back into the wave before it still are one)
     assert np.mean(batch[114:160] == -1) > 0.9 and np.mean(batch[174:] == 0) > 0.9
 
+
+def test_rescue_threshold_counts_an_enrolled_performers_references() -> None:
+    """With an enrolled performer's windows among a class's references, the rescue threshold is
+    the quantile of the not-that-cycle windows' distances to *all* of them, so the designer's
+    none motion is not rescued more often than the quantile says (it was: the threshold came
+    from the designer's references alone, and enrolment raised false triggers)."""
+    rng = np.random.default_rng(8)
+    hand, foot = INDEX["right_hand"], INDEX["left_foot"]
+    waves = [_swing(rng, p) for p in (0.0, 0.8, 2.0)]
+    kicks = [_swing(rng, p, 0.25, axis=2, joint=foot) for p in (0.3, 1.5)]
+    nones = [_swing(rng, p, axis=2, n=120) for p in (0.0, 1.0)]  # forward and back: not the wave
+    # The performer's wave is slanted two thirds of the way towards forward and back: near the
+    # none motion.
+    slant = np.array([1.0, 0.0, 2.0]) / np.sqrt(5.0)
+    mine = [_swing(rng, p, axis=slant) for p in (0.2, 1.4)]
+    other = [_swing(rng, 0.5, 0.25, axis=2, joint=foot)]
+    fresh = _swing(rng, 0.9, axis=slant)  # another wave of the performer's, not a reference
+    args = ([waves, kicks], nones, 15, 0.3, 0.95, 1.5, 0.1)
+    gate, _ = build_gate(*args, extra=[mine, other], rescue_quantile=0.01)
+    plain, _ = build_gate(*args, rescue_quantile=0.01)
+    assert gate.rescue is not None and plain.rescue is not None
+    np.testing.assert_array_equal(gate.threshold, plain.threshold)
+    ref = gate.refs[0]
+    assert ref.shape[0] > plain.refs[0].shape[0]
+    neg = np.concatenate([
+        nearest_distance(descriptors(np.concatenate([full_windows(w[:, hand], 15) for w in nones])), ref),
+        nearest_distance(descriptors(np.concatenate([full_windows(k[:, hand], 15) for k in kicks + other])),
+                         ref)])
+    assert gate.rescue[0] == pytest.approx(np.quantile(neg, 0.01))
+    assert gate.rescue[0] < plain.rescue[0]
+    # The designer's none takes, all left at None by the SVM: rescued at about the quantile
+    # (with the designer's threshold: 92 and 83 % of their frames).
+    rescued = [np.mean(gate.apply(w, np.full(w.shape[0], -1)) == 0) for w in nones]
+    assert max(rescued) <= 0.05
+    # The performer's own wave is still rescued.
+    assert np.mean(gate.apply(fresh, np.full(60, -1))[15:] == 0) > 0.8
 
 def test_repetitions_given_or_cut_into_chunks() -> None:
     body = np.zeros((200, NUM_JOINTS, 3))

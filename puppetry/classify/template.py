@@ -473,7 +473,8 @@ def build_gate(reps_by_class: Sequence[Sequence[FloatArray]], none_takes: Sequen
     ``ignored`` (15,): joints the gate never looks at (the classifier's ``ignore_joints``).
     ``extra``: per class, more takes (body coordinates) whose windows join the references of a
     gated class once its threshold is set from the designer's (an enrolled performer's own
-    cycles)."""
+    cycles); the rescue's threshold is then taken against all the references, and a
+    performer's takes of the other classes count among the windows that are not the class."""
     k = len(reps_by_class)
     joints = np.zeros((k, NUM_JOINTS), dtype=bool)
     refs: list[FloatArray] = []
@@ -519,12 +520,24 @@ def build_gate(reps_by_class: Sequence[Sequence[FloatArray]], none_takes: Sequen
                 thr[c] = max(thr[c], q_none)
             gated[c] = bool(np.isfinite(thr[c]))
             thr[c] = thr[c] if gated[c] else 0.0
+            # An enrolled performer's own windows of this cycle join the references (after the
+            # gate's threshold is set from the designer's variation).
+            more = [full_windows(np.asarray(b, dtype=np.float64).reshape(-1, 3 * NUM_JOINTS)[:, cols], window)
+                    for b in (extra[c] if extra is not None else ())]
+            more = [w for w in more if w.shape[0]]
+            if more:
+                ref = np.concatenate([ref, descriptors(np.concatenate(more), floor_m)])
             if rescue_quantile is not None and gated[c]:
-                # Not this cycle: the none takes and the other cycles' repetitions, seen on
-                # this class's joints.
+                # Not this cycle: the none takes and the other cycles' repetitions (the
+                # designer's and an enrolled performer's), seen on this class's joints, against
+                # every reference the rescue will compare with: with a performer's windows
+                # among the references, the designer's none motion lies nearer them too.
                 ow = [full_windows(np.asarray(r, dtype=np.float64).reshape(-1, 3 * NUM_JOINTS)[:, cols], window)
-                      for c2, rs in enumerate(reps_by_class) if c2 != c for r in rs]
+                      for c2, rs in enumerate(reps_by_class) if c2 != c
+                      for r in [*rs, *(extra[c2] if extra is not None else ())]]
                 ow = [w for w in ow if w.shape[0]]
+                if more and nw:
+                    none_d = nearest_distance(descriptors(np.concatenate(nw), floor_m), ref)
                 neg = np.concatenate([none_d] + ([nearest_distance(descriptors(np.concatenate(ow), floor_m), ref)]
                                                  if ow else []))
                 if neg.size:
@@ -534,11 +547,6 @@ def build_gate(reps_by_class: Sequence[Sequence[FloatArray]], none_takes: Sequen
                 rescue_rms[c] = float(rescue_motion) * float(np.quantile(own, 0.05)) if own.size else 0.0
                 if rest is not None:
                     rescue_rms[c] = max(rescue_rms[c], float(rescue_noise) * rest_jitter(rest, cols, window))
-            more = [full_windows(np.asarray(b, dtype=np.float64).reshape(-1, 3 * NUM_JOINTS)[:, cols], window)
-                    for b in (extra[c] if extra is not None else ())]
-            more = [w for w in more if w.shape[0]]
-            if more:
-                ref = np.concatenate([ref, descriptors(np.concatenate(more), floor_m)])
         refs.append(ref if gated[c] else np.zeros((0, size)))
         info["loro_quantile"].append(None if q_loro is None else round(q_loro, 4))
         info["none_quantile"].append(None if q_none is None else round(q_none, 4))
