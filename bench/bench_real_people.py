@@ -72,10 +72,17 @@ def _overrides(pairs: list[str]) -> dict[str, object]:
 SWEEP_BIASES = (-1.5, -1.0, -0.5, 0.0, 0.3, 0.6, 1.0)
 
 
-def _print_sweep(rows: list[dict[str, object]]) -> None:
-    print("  operating curve (none_bias: mean per-class raw % / false triggers on other actions %): "
+def _print_sweep(rows: list[dict[str, object]], what: str = "operating curve") -> None:
+    print(f"  {what} (none_bias: mean per-class raw % / false triggers on other actions %): "
           + ", ".join(f"{r['none_bias']:g}: {r['class_accuracy_raw']:.1f} / {r['false_trigger_other_pct']:.1f}"
                       for r in rows))
+
+
+def _best_within(curve: list[dict[str, float]], false_max: float = 3.0) -> float:
+    """The best mean per-class accuracy among the curve's points whose false triggers on other
+    actions are at most ``false_max`` % (NaN when none is)."""
+    within = [r["class_accuracy_raw"] for r in curve if r["false_trigger_other_pct"] <= false_max]
+    return max(within) if within else float("nan")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -127,10 +134,8 @@ def main(argv: list[str] | None = None) -> int:
             "train_s": pooled["train_s_mean"],
         }
         curve = pooled.get("none_bias_sweep", [])
-        within = [r for r in curve if r["false_trigger_other_pct"] <= 3.0]
         # How far the dial alone goes toward the targets (read off the reported people).
-        row["curve_best_acc_at_false_le_3_pct"] = (max(r["class_accuracy_raw"] for r in within)
-                                                   if within else float("nan"))
+        row["curve_best_acc_at_false_le_3_pct"] = _best_within(curve)
         if not (args.quick or args.no_self):
             own = rp.run_designer_self(ds, cset, trainer, designers=designers,
                                        progress=lambda m: print("  " + m, flush=True))
@@ -156,13 +161,18 @@ def main(argv: list[str] | None = None) -> int:
             # those repetitions out.
             zero = rp.run_lopo(ds, cset, trainer, designers=designers, enrol_sessions=True)
             enrolled = rp.run_lopo(ds, cset, trainer, designers=designers, enrol=True,
-                                   progress=lambda m: print("  enrolled " + m, flush=True))
+                                   progress=lambda m: print("  enrolled " + m, flush=True),
+                                   biases=SWEEP_BIASES)
             pz, pe = zero.summary()["pooled"], enrolled.summary()["pooled"]
             row["enrol_zero_shot_raw_pct"] = pz["class_accuracy_raw"]
             row["enrolled_raw_pct"] = pe["class_accuracy_raw"]
             row["enrolled_false_other_pct"] = pe["false_trigger_other_pct"]
             row["enrol_fit_s"] = pe["train_s_mean"]
+            # The enrolled classifier's own operating curve (enrolment moves the curve; the
+            # dial then chooses the point on it, as for the zero-shot one).
+            row["enrolled_curve_best_acc_at_false_le_3_pct"] = _best_within(pe.get("none_bias_sweep", []))
             summ["enrolment"] = {"zero_shot_same_sessions": pz, "enrolled": pe}
+            _print_sweep(pe.get("none_bias_sweep", []), "enrolled operating curve")
         figures[name] = row
         details[name] = summ
         print(f"\n{name} pooled Table 5 (raw, % of each true class; rows true, columns decided):")

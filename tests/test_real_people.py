@@ -143,9 +143,16 @@ def test_performer_enrolment_gains_on_the_same_sessions(utd: rp.Dataset) -> None
     assert list(enrol) == ["wave", "clap", "curl"]
     assert len(rp.enrolment_rest(utd, cset, "s2")) == len(utd.of("s2")) - 3
     zero = rp.run_lopo(utd, cset, designers=["s1", "s2"], enrol_sessions=True).pooled()
-    enrolled = rp.run_lopo(utd, cset, designers=["s1", "s2"], enrol=True).pooled()
+    res = rp.run_lopo(utd, cset, designers=["s1", "s2"], enrol=True, biases=(-0.5, 0.3))
+    enrolled = res.pooled()
     z, e = zero.class_accuracy("raw"), enrolled.class_accuracy("raw")
     assert e >= ENROLLED_MIN and e >= z + ENROL_GAIN_MIN, f"enrolled {e:.1f} % vs zero-shot {z:.1f} %"
+    # The enrolled classifier's operating curve: at the recipe's own bias, exactly its figures
+    # (each user's refitted classifier, not the designer's); lower, fewer false triggers.
+    ev, fo = res.sweep[0.3]
+    assert np.array_equal(ev.counts["raw"], enrolled.counts["raw"])
+    assert fo == [sum(v[0] for v in res.false_other.values()), sum(v[1] for v in res.false_other.values())]
+    assert res.sweep[-0.5][1][0] < fo[0]
 
 
 #: Bounds of :func:`test_performer_enrolment_gains_on_the_same_sessions` (measured 92.0 % and
