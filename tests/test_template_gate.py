@@ -249,6 +249,7 @@ def test_rescue_threshold_counts_an_enrolled_performers_references() -> None:
     # The performer's own wave is still rescued.
     assert np.mean(gate.apply(fresh, np.full(60, -1))[15:] == 0) > 0.8
 
+
 def test_repetitions_given_or_cut_into_chunks() -> None:
     body = np.zeros((200, NUM_JOINTS, 3))
     assert [r.shape[0] for r in gate_repetitions(body, [50, 70, 80], 15)] == [50, 70, 80]
