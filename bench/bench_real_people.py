@@ -170,9 +170,10 @@ def main(argv: list[str] | None = None) -> int:
             row["enrol_fit_s"] = pe["train_s_mean"]
             # The enrolled classifier's own operating curve (enrolment moves the curve; the
             # dial then chooses the point on it, as for the zero-shot one).
-            row["enrolled_curve_best_acc_at_false_le_3_pct"] = _best_within(pe.get("none_bias_sweep", []))
+            enrolled_curve = pe.get("none_bias_sweep", [])
+            row["enrolled_curve_best_acc_at_false_le_3_pct"] = _best_within(enrolled_curve)
             summ["enrolment"] = {"zero_shot_same_sessions": pz, "enrolled": pe}
-            _print_sweep(pe.get("none_bias_sweep", []), "enrolled operating curve")
+            _print_sweep(enrolled_curve, "enrolled operating curve")
         figures[name] = row
         details[name] = summ
         print(f"\n{name} pooled Table 5 (raw, % of each true class; rows true, columns decided):")
