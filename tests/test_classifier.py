@@ -159,6 +159,11 @@ def test_none_bias_shifts_only_the_none_pairs_and_never_turns_a_cycle_into_none(
     for bad in (math.nan, math.inf, 6.0):
         with pytest.raises(ValueError, match="none_bias"):
             again.set_none_bias(bad)
+    # the recipe refuses the same values before any training (a DESIGN.toml typo, say)
+    for name in ("none_bias", "enrolled_none_bias"):
+        for bad_value in (math.nan, -math.inf, 6.0, True, "0.3"):
+            with pytest.raises(ValueError, match=f"{name} must be a number within"):
+                ClassifierConfig(**{name: bad_value})
 
 
 def test_pair_corr_features_online_equal_batch_and_see_antiphase() -> None:

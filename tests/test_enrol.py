@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from puppetry.classify.model import MotionClassifier
-from puppetry.design.classifier import NONE, train_classifier
+from puppetry.design.classifier import NONE, ClassifierConfig, train_classifier
 from puppetry.design.example import write_example
 from puppetry.design.fit import load_take
 from puppetry.design.session import DesignFileError, enrol_design
@@ -59,6 +59,7 @@ def test_cli_enrol_fits_saves_and_replaces(example: Path, tmp_path: Path,
     assert profile.info["performers"] == ["bob"]
     clf = MotionClassifier.from_arrays(profile.classifier)
     assert clf.classes == ["walk", "trunk_swing", "ear_flap"]
+    assert clf.none_bias == ClassifierConfig().enrolled_none_bias  # the profile keeps its operating point
     assert "enrolled 'bob': 2 cycle take(s)" in capsys.readouterr().out
 
     assert design_main([*args, "--save"]) == 0
@@ -181,3 +182,10 @@ def test_enrolment_moves_the_performers_own_motion_into_its_class(example: Path)
         hits.append(float(np.mean(dec == 2)))
         assert np.mean(clf.predict(user_rest) == NONE) > 0.9  # their rest stays None
     assert hits[1] >= 0.95 and hits[1] >= hits[0]
+    # an enrolled classifier sits at the recipe's enrolled operating point, the designer's at its own
+    cfg = ClassifierConfig()
+    assert cfg.enrolled_none_bias != cfg.none_bias
+    assert base.none_bias == cfg.none_bias and enrolled.none_bias == cfg.enrolled_none_bias
+    moved = train_classifier(cycles, rest, fps, ClassifierConfig(enrolled_none_bias=0.45),
+                             performer_takes=[({"ear_flap": own}, user_rest)])
+    assert moved.none_bias == 0.45

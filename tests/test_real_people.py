@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from puppetry.design import real_people as rp
+from puppetry.design.classifier import ClassifierConfig
 from puppetry.design.evaluate import IGNORE, frame_labels
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -130,34 +131,47 @@ FALSE_MAX = 12.0
 
 def test_performer_enrolment_gains_on_the_same_sessions(utd: rp.Dataset) -> None:
     """Each user also does every cycle once (their first repetition): refitted with it, the
-    classifier recognises their other repetitions better than zero-shot on the same sessions.
+    classifier recognises their other repetitions better than zero-shot on the same sessions,
+    at fewer false triggers (the enrolled classifier's own none_bias), and at the zero-shot
+    classifier's bias the whole curve is higher.
 
     Measured on this subset (designers s1, s2; 2026-12-20, with the motion gate): zero-shot
     79.4 %, enrolled 84.5 % (clap 53.4 -> 68.5, curl 87.3 -> 95.8); with the axis shares and
     none_bias 0.2, 82.8 % and 86.7 %; with pair correlations and none_bias 0.3, 85.8 % and
     90.2 %; with the none takes augmented too, 86.8 % and 88.7 % (zero-shot closer to enrolled);
-    with the template gate 89.9 % and 92.1 %; with its rescue 89.7 % and 92.0 %.
+    with the template gate 89.9 % and 92.1 %; with its rescue 89.7 % and 92.0 %. With the
+    enrolled classifier at its own none_bias 0 (2026-12-21): 90.4 % at 8.7 % false triggers on
+    other actions (zero-shot 89.7 % at 10.0 %); at 0.3, 92.0 % at 12.2 %.
     """
     cset = rp.CYCLE_SETS["utd-arms"]
     enrol = rp.enrolment_takes(utd, cset, "s2")
     assert list(enrol) == ["wave", "clap", "curl"]
     assert len(rp.enrolment_rest(utd, cset, "s2")) == len(utd.of("s2")) - 3
-    zero = rp.run_lopo(utd, cset, designers=["s1", "s2"], enrol_sessions=True).pooled()
-    res = rp.run_lopo(utd, cset, designers=["s1", "s2"], enrol=True, biases=(-0.5, 0.3))
+    zero_run = rp.run_lopo(utd, cset, designers=["s1", "s2"], enrol_sessions=True)
+    zero = zero_run.pooled()
+    own = ClassifierConfig().enrolled_none_bias
+    shipped = ClassifierConfig().none_bias
+    assert own is not None and shipped is not None
+    res = rp.run_lopo(utd, cset, designers=["s1", "s2"], enrol=True, biases=(-0.5, own, shipped))
     enrolled = res.pooled()
     z, e = zero.class_accuracy("raw"), enrolled.class_accuracy("raw")
-    assert e >= ENROLLED_MIN and e >= z + ENROL_GAIN_MIN, f"enrolled {e:.1f} % vs zero-shot {z:.1f} %"
-    # The enrolled classifier's operating curve: at the recipe's own bias, exactly its figures
-    # (each user's refitted classifier, not the designer's); lower, fewer false triggers.
-    ev, fo = res.sweep[0.3]
+    assert e >= ENROLLED_MIN and e >= z, f"enrolled {e:.1f} % vs zero-shot {z:.1f} %"
+    fz, fe = zero_run.false_trigger_pct()[0], res.false_trigger_pct()[0]
+    assert fe <= fz, f"enrolled false triggers {fe:.1f} % vs zero-shot {fz:.1f} %"
+    # The enrolled classifier's operating curve: at its own bias, exactly its figures (each
+    # user's refitted classifier, not the designer's); lower, fewer false triggers; at the
+    # zero-shot classifier's bias, well above it.
+    ev, fo = res.sweep[own]
     assert np.array_equal(ev.counts["raw"], enrolled.counts["raw"])
     assert fo == [sum(v[0] for v in res.false_other.values()), sum(v[1] for v in res.false_other.values())]
     assert res.sweep[-0.5][1][0] < fo[0]
+    at_shipped = res.sweep[shipped][0].class_accuracy("raw")
+    assert at_shipped >= z + ENROL_GAIN_MIN, f"enrolled at {shipped}: {at_shipped:.1f} % vs zero-shot {z:.1f} %"
 
 
-#: Bounds of :func:`test_performer_enrolment_gains_on_the_same_sessions` (measured 92.0 % and
-#: +2.3 points).
-ENROLLED_MIN = 90.0
+#: Bounds of :func:`test_performer_enrolment_gains_on_the_same_sessions` (measured 90.4 % at
+#: the enrolled bias, and +2.3 points at the zero-shot bias).
+ENROLLED_MIN = 88.5
 ENROL_GAIN_MIN = 1.0
 
 

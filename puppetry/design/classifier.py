@@ -111,6 +111,7 @@ from puppetry.classify.features import (
 from puppetry.classify.model import (
     ARRAYS_FORMAT,
     ARRAYS_VERSION,
+    MAX_NONE_BIAS,
     MotionClassifier,
     biased_intercepts,
     std_block_index,
@@ -181,6 +182,7 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         "pair_corr": False,
         "axis_share": False,
         "none_bias": 0.0,
+        "enrolled_none_bias": 0.0,
         "gesture_takes": 0,
         "none_prior": False,
         "balanced": False,
@@ -273,6 +275,15 @@ _RECIPE_DEFAULTS: dict[str, dict[str, Any]] = {
         # 9.6 %; 0.35 is over the arms bound (17.0 > 16.7 %), so 0.3.
         "axis_share": True,
         "none_bias": 0.3,
+        # enrolled_none_bias: by the same rule, the largest bias (steps of 0.15) whose false
+        # triggers with each user enrolled (their first repetition of each cycle) stay at the
+        # zero-shot classifier's at none_bias 0.3, on the same sessions. UTD-MHAD s1-s4,
+        # three training seeds (2026-12-21; mean per-class % / false triggers on other
+        # actions %): zero-shot 81.2 / 8.25 (arms), 93.9 / 1.25 (legs); enrolled at -0.15 /
+        # 0 / 0.15 / 0.3: arms 84.8 / 7.18, 87.3 / 8.29, 89.4 / 9.62, 90.5 / 11.15; legs
+        # 99.0 / 0.94, 99.1 / 1.15, 99.1 / 1.44, 99.1 / 1.80. So 0 (arms equal within 0.04,
+        # the seeds span 7.9-8.5): enrolment is taken as recall, not as false triggers.
+        "enrolled_none_bias": 0.0,
         # Gesture takes, filtered (gesture_filter) against the cycles: measured over 3 designers
         # x 10 users (Table-5 protocol), +1.2 points of class accuracy on average over the
         # augmentation alone, most of it free motion kept in None (mammoth, spider).
@@ -348,6 +359,10 @@ class ClassifierConfig:
     #: Shift of every None-versus-cycle pair decision of the trained SVM towards the cycle
     #: (libsvm's one-vs-one vote): the operating point between cycle recall and false triggers.
     none_bias: float | None = None
+    #: ``none_bias`` of a classifier fitted with a performer's enrolment takes
+    #: (``performer_takes``): enrolment lifts the whole trade curve, and this point takes the
+    #: gain as cycle recall at about the zero-shot classifier's false-trigger rate.
+    enrolled_none_bias: float | None = None
     #: Synthetic free-motion None takes (8 s each) generated from the designer's rest pose.
     gesture_takes: int | None = None
     #: Pass the gesture takes through the conflict filter (like the perturbed motions).
@@ -441,6 +456,11 @@ class ClassifierConfig:
         for name, value in _RECIPE_DEFAULTS[self.recipe].items():
             if getattr(self, name) is None:
                 object.__setattr__(self, name, value)
+        for name in ("none_bias", "enrolled_none_bias"):
+            bias = getattr(self, name)
+            if isinstance(bias, bool) or not isinstance(bias, (int, float)) or not math.isfinite(bias) \
+                    or abs(bias) > MAX_NONE_BIAS:
+                raise ValueError(f"{name} must be a number within +-{MAX_NONE_BIAS:g}, got {bias!r}")
         if int(self.derivative_window or 0) < 3:  # type: ignore[arg-type]
             raise ValueError("derivative_window must be at least 3")
         for name, least, strict in (("still_pose_scale", 0.0, True), ("augment_offset_m", 0.0, False)):
@@ -860,7 +880,8 @@ def train_classifier(
         performer_takes: optional enrolment (:mod:`puppetry.design.enrol`): per performer,
             ``(cycles, rest)``, their own short take of some cycles (class name -> (T, 15, 3))
             and their rest take. Each is seen through the performer's own calibration, as the
-            live classifier sees them once calibrated on that rest take.
+            live classifier sees them once calibrated on that rest take. The fitted classifier
+            then sits at ``config.enrolled_none_bias`` instead of ``config.none_bias``.
         cycle_repetitions: optional, per class name, the frame counts of the repetitions the
             cycle take joins, in order (they must add up to the take's frames): the template
             gate's references and leave-one-out (:func:`gate_repetitions`). A class without
@@ -1083,11 +1104,13 @@ def train_classifier(
             if score > best_score + 1e-9:
                 best, best_score = (c_val, g_val), score
     svc = SVC(C=best[0], gamma=best[1] / dim, kernel="rbf", class_weight=cw).fit(z, y_all)
+    # An enrolled performer's classifier sits at its own operating point (ClassifierConfig).
+    bias = float((cfg.enrolled_none_bias if performer_takes else cfg.none_bias) or 0.0)
     arrays = arrays_from_sklearn(svc)
     svm = SvmDecision(
         support_vectors=arrays["support_vectors"],
         dual_coef=arrays["dual_coef"],
-        intercept=biased_intercepts(arrays["intercept"], arrays["classes"], float(cfg.none_bias or 0.0)),
+        intercept=biased_intercepts(arrays["intercept"], arrays["classes"], bias),
         n_support=arrays["n_support"],
         gamma=float(arrays["gamma"]),
         classes=arrays["classes"],
@@ -1124,6 +1147,7 @@ def train_classifier(
         "ignored_joints": [JOINTS[j] for j in np.flatnonzero(ignored)],
         **({} if template_info is None else {"template_gate": template_info}),
         "train_s": round(time.perf_counter() - t_start, 3),
+        "none_bias": bias,
         "config": {k: (list(v) if isinstance(v, tuple) else v)
                    for k, v in dataclasses.asdict(cfg).items()},
     }
