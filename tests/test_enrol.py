@@ -60,7 +60,9 @@ def test_cli_enrol_fits_saves_and_replaces(example: Path, tmp_path: Path,
     clf = MotionClassifier.from_arrays(profile.classifier)
     assert clf.classes == ["walk", "trunk_swing", "ear_flap"]
     assert clf.none_bias == ClassifierConfig().enrolled_none_bias  # the profile keeps its operating point
-    assert "enrolled 'bob': 2 cycle take(s)" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "enrolled 'bob': 2 cycle take(s)" in printed
+    assert f"operating point none_bias {ClassifierConfig().enrolled_none_bias:g}" in printed
 
     assert design_main([*args, "--save"]) == 0
     doc = tomllib.loads(design.read_text())

@@ -146,6 +146,7 @@ def _enrol_entries(design: Path, rest: str, takes: list[str], topic: str | None)
 def _cmd_enrol(args: argparse.Namespace) -> int:
     import tomllib
 
+    from puppetry.classify.model import MotionClassifier
     from puppetry.design.fit import DesignError
     from puppetry.design.session import DesignFileError, enrol_design
     from puppetry.design.spec import DesignSpecError, design_from_dict
@@ -173,8 +174,11 @@ def _cmd_enrol(args: argparse.Namespace) -> int:
         out = profile.save(args.output)
         _wrote(profile, report, out)
         others = [p for p in spec.performers if p != who]
+        bias = MotionClassifier.from_arrays(profile.classifier).none_bias
         print(f"enrolled {who!r}: {len(entries) - 1} cycle take(s) and a rest take"
-              + (f" (also enrolled: {', '.join(others)})" if others else ""))
+              + (f" (also enrolled: {', '.join(others)})" if others else "")
+              + f"; operating point none_bias {bias:g} (enrolled_none_bias; to choose another, sweep it on a "
+                "rehearsal: puppet design evaluate --sweep-none-bias)")
         if args.save:
             new_text, replaced = enrol_design(text, who, entries, str(design))
             tmp = design.with_name(design.name + ".tmp")
