@@ -193,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     path = write_result("-".join(["real_people", *sorted(overrides)]), {
         "figures": figures,
         "params": {"recipe": args.recipe, "quick": args.quick, "fps": rp.FPS, "overrides": overrides,
-                   "none_bias": config.none_bias,
+                   "none_bias": config.none_bias, "enrolled_none_bias": config.enrolled_none_bias,
                    "margin_s": rp.MARGIN_S, "settle_s": rp.SETTLE_S, "rest_s": rp.REST_S,
                    "motion_speed_m_s": rp.MOTION_SPEED,
                    "targets": {"class_acc_raw_pct": 90, "false_other_pct": 3, "false_idle_pct": 1,
@@ -206,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
 
     doc = json.loads(path.read_text())
     try:
-        print(f"wrote {plot_operating_curves(doc, path.with_suffix('.png'), shipped_bias=config.none_bias)}")
+        print(f"wrote {plot_operating_curves(doc, path.with_suffix('.png'))}")
     except ValueError as exc:  # no sweep in this run: nothing to draw
         print(f"no plot: {exc}")
     return 0

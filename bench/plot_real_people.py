@@ -21,22 +21,6 @@ from tools.viz.real_people import plot_operating_curves
 RESULT = Path(__file__).resolve().parent / "results" / "real_people.json"
 
 
-def shipped_bias(doc: dict[str, object]) -> float | None:
-    """The run's own none_bias: recorded in ``params`` since 2026-12-21; before that, the
-    recipe's default with the run's overrides."""
-    params = doc.get("params")
-    if not isinstance(params, dict):
-        return None
-    if params.get("none_bias") is not None:
-        return float(params["none_bias"])
-    from puppetry.design.classifier import ClassifierConfig
-
-    try:
-        return ClassifierConfig(recipe=params.get("recipe", "robust"), **params.get("overrides", {})).none_bias
-    except (TypeError, ValueError):
-        return None
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("result", nargs="?", type=Path, default=RESULT, help=f"result file (default {RESULT})")
@@ -48,7 +32,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"plot_real_people: cannot read {args.result}: {exc}", file=sys.stderr)
         return 1
     try:
-        out = plot_operating_curves(doc, args.output or args.result.with_suffix(".png"), shipped_bias(doc))
+        out = plot_operating_curves(doc, args.output or args.result.with_suffix(".png"))
     except ValueError as exc:
         print(f"plot_real_people: {args.result}: {exc}", file=sys.stderr)
         return 1

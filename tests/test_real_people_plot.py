@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from bench import plot_real_people
-from tools.viz.real_people import curves_of, plot_operating_curves
+from tools.viz.real_people import curves_of, own_point, plot_operating_curves
 
 SHIPPED = Path(__file__).resolve().parents[1] / "bench" / "results" / "real_people.json"
 
@@ -42,7 +42,7 @@ def test_curves_per_set_and_kind() -> None:
 
 
 def test_one_panel_per_set(tmp_path: Path) -> None:
-    w2, h2 = _png_size(plot_operating_curves(_doc(), tmp_path / "two.png", shipped_bias=0.3))
+    w2, h2 = _png_size(plot_operating_curves(_doc(), tmp_path / "two.png"))
     one = {"sets": {"a": _doc()["sets"]["a"]}}  # type: ignore[index]
     w1, h1 = _png_size(plot_operating_curves(one, tmp_path / "one.png"))
     assert h1 == h2 and w2 == pytest.approx(2 * w1, rel=0.02)
@@ -68,9 +68,18 @@ def test_replot_of_the_shipped_result(tmp_path: Path, capsys: pytest.CaptureFixt
     assert width > 1000  # three sets side by side
 
 
-def test_shipped_bias_from_the_run_or_its_recipe() -> None:
-    assert plot_real_people.shipped_bias({"params": {"none_bias": 0.5}}) == 0.5
-    # older results: the recipe's default, with the run's overrides
-    assert plot_real_people.shipped_bias({"params": {"recipe": "robust", "overrides": {}}}) == 0.3
-    assert plot_real_people.shipped_bias({"params": {"recipe": "robust", "overrides": {"none_bias": -0.2}}}) == -0.2
-    assert plot_real_people.shipped_bias({}) is None
+def test_each_curve_rings_the_point_of_its_own_figures() -> None:
+    """The ringed point is the sweep row with the classifier's own figures: zero-shot and
+    enrolled classifiers may sit at different biases (enrolled_none_bias)."""
+    doc = _doc()
+    sets = doc["sets"]  # type: ignore[index]
+    sets["a"]["pooled"].update(class_accuracy_raw=73.0, false_trigger_other_pct=6.5)  # the 0.3 row
+    sets["a"]["enrolment"]["enrolled"].update(class_accuracy_raw=80.0, false_trigger_other_pct=5.0)  # 0
+    curves = curves_of(doc)
+    assert own_point(curves["a"]["zero-shot"]) == 0.3
+    assert own_point(curves["a"]["enrolled"]) == 0.0
+    assert own_point(curves["b"]["zero-shot"]) is None  # no own figures reported: nothing ringed
+    shipped = curves_of(json.loads(SHIPPED.read_text()))
+    for name, kinds in shipped.items():
+        assert own_point(kinds["zero-shot"]) == 0.3, name
+        assert own_point(kinds["enrolled"]) == 0.0, name

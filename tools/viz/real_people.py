@@ -2,8 +2,10 @@
 
 One panel per cycle set: false triggers on the users' other actions (x) against the mean
 per-class accuracy of the raw decision (y), one dot per ``none_bias`` of the sweep, labelled,
-for the zero-shot classifier and, where the run enrolled the users, the enrolled one. The shipped
-bias is ringed, and the issue's target region (>= 90 %, <= 3 %) is shaded, so how far each curve
+for the zero-shot classifier and, where the run enrolled the users, the enrolled one. Each
+curve's own operating point is ringed: the sweep's point whose figures are the classifier's own
+(the run's headline figures, which the sweep repeats exactly at the bias the classifier sits at),
+and the issue's target region (>= 90 %, <= 3 %) is shaded, so how far each curve
 is from it can be seen at a glance. Matplotlib, Agg backend, headless.
 """
 
@@ -29,43 +31,66 @@ def _curve(rows: Sequence[Mapping[str, Any]]) -> tuple[list[float], list[float],
     return [p[0] for p in pts], [p[1] for p in pts], [p[2] for p in pts]
 
 
-def curves_of(result: Mapping[str, Any]) -> dict[str, dict[str, list[Mapping[str, Any]]]]:
-    """Per cycle set of a ``real_people.json`` document, its sweeps by kind (``zero-shot``,
+#: One curve: its sweep rows and the classifier's own (accuracy, false triggers), if reported.
+Curve = tuple[list[Mapping[str, Any]], tuple[float, float] | None]
+
+
+def _own(figures: Mapping[str, Any]) -> tuple[float, float] | None:
+    acc, ft = figures.get("class_accuracy_raw"), figures.get("false_trigger_other_pct")
+    return None if acc is None or ft is None else (float(acc), float(ft))
+
+
+def curves_of(result: Mapping[str, Any]) -> dict[str, dict[str, Curve]]:
+    """Per cycle set of a ``real_people.json`` document, its curves by kind (``zero-shot``,
     ``enrolled``); sets without a sweep are left out."""
-    out: dict[str, dict[str, list[Mapping[str, Any]]]] = {}
+    out: dict[str, dict[str, Curve]] = {}
     for name, s in result.get("sets", {}).items():
-        kinds: dict[str, list[Mapping[str, Any]]] = {}
-        zero = s.get("pooled", {}).get("none_bias_sweep")
-        if zero:
-            kinds["zero-shot"] = zero
-        enrolled = s.get("enrolment", {}).get("enrolled", {}).get("none_bias_sweep")
-        if enrolled:
-            kinds["enrolled"] = enrolled
+        kinds: dict[str, Curve] = {}
+        pooled = s.get("pooled", {})
+        if pooled.get("none_bias_sweep"):
+            kinds["zero-shot"] = (pooled["none_bias_sweep"], _own(pooled))
+        enrolled = s.get("enrolment", {}).get("enrolled", {})
+        if enrolled.get("none_bias_sweep"):
+            kinds["enrolled"] = (enrolled["none_bias_sweep"], _own(enrolled))
         if kinds:
             out[name] = kinds
     return out
 
 
-def plot_operating_curves(result: Mapping[str, Any], path: str | Path, shipped_bias: float | None = None) -> Path:
-    """Write the curves of a ``real_people.json`` document to ``path`` (PNG); ValueError when the
-    document holds no sweep (a run older than the sweep, or ``--quick`` without one)."""
+def own_point(curve: Curve) -> float | None:
+    """The bias of the curve's own operating point (None when no sweep point has its figures)."""
+    rows, own = curve
+    if own is None:
+        return None
+    for b, ft, acc in zip(*_curve(rows)):
+        if abs(acc - own[0]) < 0.006 and abs(ft - own[1]) < 0.006:  # both rounded to 0.01
+            return b
+    return None
+
+
+def plot_operating_curves(result: Mapping[str, Any], path: str | Path) -> Path:
+    """Write the curves of a ``real_people.json`` document to ``path`` (PNG) and return it;
+    ValueError when the document holds no sweep (a run older than the sweep)."""
     sets = curves_of(result)
     if not sets:
-        raise ValueError("no none_bias sweep in this result (run bench/bench_real_people.py without --quick)")
+        raise ValueError("no none_bias sweep in this result (run bench/bench_real_people.py)")
     out = Path(path)
     fig, axes = plt.subplots(1, len(sets), figsize=(4.6 * len(sets), 4.2), dpi=100, squeeze=False)
     colours = {"zero-shot": "#4c72b0", "enrolled": "#dd8452"}
     for ax, (name, kinds) in zip(axes[0], sets.items()):
         ax.fill_between([0.0, TARGET_FALSE], TARGET_ACC, 100.0, color="#55a868", alpha=0.25, lw=0,
                         label=f"target (>= {TARGET_ACC:g} %, <= {TARGET_FALSE:g} %)")
-        for kind, rows in kinds.items():
-            bias, ft, acc = _curve(rows)
-            ax.plot(ft, acc, "-o", ms=4, color=colours.get(kind, "#333333"), label=kind)
+        for kind, curve in kinds.items():
+            bias, ft, acc = _curve(curve[0])
+            colour = colours.get(kind, "#333333")
+            mine = own_point(curve)
+            label = kind if mine is None else f"{kind} (ringed: its own none_bias {mine:g})"
+            ax.plot(ft, acc, "-o", ms=4, color=colour, label=label)
             for b, x, y in zip(bias, ft, acc):
                 ax.annotate(f"{b:g}", (x, y), textcoords="offset points", xytext=(4, -10), fontsize=7,
                             color="#333333")
-                if shipped_bias is not None and abs(b - shipped_bias) < 1e-9:
-                    ax.plot([x], [y], "o", ms=11, mfc="none", mec=colours.get(kind, "#333333"), mew=1.5)
+                if b == mine:
+                    ax.plot([x], [y], "o", ms=11, mfc="none", mec=colour, mew=1.5)
         ax.set_title(name)
         ax.set_xlabel("false triggers on other actions (% of their frames)")
         ax.set_ylabel("mean per-class accuracy, raw (%)")
@@ -73,8 +98,7 @@ def plot_operating_curves(result: Mapping[str, Any], path: str | Path, shipped_b
         ax.set_ylim(top=100.0)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="lower right")
-    note = "labels: none_bias" + ("" if shipped_bias is None else f"; ringed: the shipped {shipped_bias:g}")
-    fig.suptitle(f"Real people, leave-one-person-out: the operating curves ({note})", fontsize=10)
+    fig.suptitle("Real people, leave-one-person-out: the operating curves (labels: none_bias)", fontsize=10)
     fig.tight_layout()
     fig.savefig(out)
     plt.close(fig)
