@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from puppetry.classify.features import fill_missing
-from puppetry.design.real_people import FPS, REST_S, Clip, CycleSet, Dataset
+from puppetry.design.real_people import FPS, REST_S, CycleSet, Dataset, standing_clips
 from puppetry.direct_mapper import DirectMapper
 from puppetry.profile import Profile
 
@@ -106,11 +106,6 @@ class MappingOnPeople:
         }
 
 
-def _standing(ds: Dataset, cset: CycleSet, person: str) -> list[Clip]:
-    return [c for c in ds.of(person)
-            if c.starts_standing and (not cset.rest_actions or c.action in cset.rest_actions)]
-
-
 def mapping_on_people(profile: Profile, ds: Dataset, cset: CycleSet,
                       people: Sequence[str] | None = None) -> MappingOnPeople:
     """The profile's direct mapping driven by each person of ``ds`` (module docstring).
@@ -125,7 +120,7 @@ def mapping_on_people(profile: Profile, ds: Dataset, cset: CycleSet,
     out = MappingOnPeople(cset.name)
     by_dof = np.zeros(span.size, dtype=np.int64)
     for p in people if people is not None else ds.people:
-        clips = _standing(ds, cset, p)
+        clips = standing_clips(ds, p, cset.rest_actions)
         if len(clips) < 2:
             raise ValueError(f"{ds.name}: person {p} has {len(clips)} clip(s) that start standing; "
                              "need two (one to calibrate on, one to score)")

@@ -262,12 +262,17 @@ def core_span(positions: FloatArray, fps: float = FPS, margin_s: float = MARGIN_
     return i + m, max(i + m, j - m)
 
 
+def standing_clips(ds: Dataset, person: str, actions: Sequence[str] = ()) -> list[Clip]:
+    """The person's clips that start standing (of ``actions`` only, if given), in
+    :meth:`Dataset.of` order: where their rest frames come from."""
+    return [c for c in ds.of(person) if c.starts_standing and (not actions or c.action in actions)]
+
+
 def rest_take(ds: Dataset, person: str, actions: Sequence[str] = ()) -> FloatArray:
     """The person's standing frames: the first :data:`REST_S` of every clip that starts
     standing (of ``actions`` only, if given)."""
     n = max(2, round(REST_S * FPS))
-    parts = [c.positions[:n] for c in ds.of(person)
-             if c.starts_standing and (not actions or c.action in actions)]
+    parts = [c.positions[:n] for c in standing_clips(ds, person, actions)]
     if not parts:
         raise ValueError(f"{ds.name}: person {person} has no clip that starts standing")
     return np.concatenate(parts)
