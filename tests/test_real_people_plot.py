@@ -10,9 +10,10 @@ from pathlib import Path
 import pytest
 
 from bench import plot_real_people
-from tools.viz.real_people import curves_of, own_point, plot_operating_curves
+from tools.viz.real_people import curves_of, own_point, plot_ceiling, plot_operating_curves
 
 SHIPPED = Path(__file__).resolve().parents[1] / "bench" / "results" / "real_people.json"
+CEILING = SHIPPED.with_name("real_people_ceiling.json")
 
 
 def _sweep(acc0: float) -> list[dict[str, float]]:
@@ -83,3 +84,13 @@ def test_each_curve_rings_the_point_of_its_own_figures() -> None:
     for name, kinds in shipped.items():
         assert own_point(kinds["zero-shot"]) == 0.3, name
         assert own_point(kinds["enrolled"]) == 0.0, name
+
+
+def test_the_ceiling_figure_has_one_panel_per_set_with_curves(tmp_path: Path) -> None:
+    doc = json.loads(CEILING.read_text())
+    w3, h3 = _png_size(plot_ceiling(doc, tmp_path / "all.png", json.loads(SHIPPED.read_text())))
+    one = {"sets": {"utd-arms": doc["sets"]["utd-arms"], "empty": {"curves": []}}}
+    w1, h1 = _png_size(plot_ceiling(one, tmp_path / "one.png"))  # a set without curves is left out
+    assert h1 == h3 and w3 == pytest.approx(3 * w1, rel=0.02)
+    with pytest.raises(ValueError, match="no ceiling curve"):
+        plot_ceiling({"sets": {"empty": {"curves": []}}}, tmp_path / "none.png")

@@ -328,23 +328,38 @@ def evaluate(
     """
     rate = float(classifier.settings.fps if fps is None else fps)
     pos = np.asarray(positions, dtype=np.float64)
-    n = pos.shape[0]
-    true = frame_labels(labels, n, rate, classifier.classes)
     dec = classifier.predict(pos) if decisions is None else np.asarray(decisions, dtype=np.int64)
+    return score_decisions(classifier.classes, dec, labels, rate, rules, settle_s)
+
+
+def score_decisions(
+    classes: Sequence[str],
+    decisions: IntArray,
+    labels: Sequence[Segment],
+    fps: float,
+    rules: Sequence[str] = ("paper", "fast"),
+    settle_s: float = 0.0,
+) -> Evaluation:
+    """Score per-frame decisions (T,) (index into the cycle ``classes``, -1 None) of any classifier
+    against a labelled performance, as :func:`evaluate` does."""
+    rate = float(fps)
+    dec = np.asarray(decisions, dtype=np.int64)
+    n = dec.shape[0]
+    true = frame_labels(labels, n, rate, classes)
     scored = true != IGNORE
     settle = round(settle_s * rate)
     if settle > 0:
         for a, _, _ in segment_frames(labels, rate):
             scored[max(0, a) : max(0, a + settle)] = False
-    k = classifier.num_classes
+    k = len(classes)  # the cycle classes (None is -1)
     counts = {"raw": _confusion(true, dec, k, scored)}
     latency: dict[str, dict[str, dict[str, list[float]]]] = {}
     for rule in rules:
         q = CycleQueues(k, rate, rule=rule)
         active, _ = q.run(dec)
         counts[rule] = _confusion(true, active, k, scored)
-        latency[rule] = onset_offset_latencies(active, labels, rate, classifier.classes)
-    return Evaluation(list(classifier.classes), counts, latency, {"frames": int(n), "fps": rate})
+        latency[rule] = onset_offset_latencies(active, labels, rate, classes)
+    return Evaluation(list(classes), counts, latency, {"frames": int(n), "fps": rate})
 
 
 # -- synthetic sessions ---------------------------------------------------------------------------

@@ -103,3 +103,43 @@ def plot_operating_curves(result: Mapping[str, Any], path: str | Path) -> Path:
     fig.savefig(out)
     plt.close(fig)
     return out
+
+
+def plot_ceiling(result: Mapping[str, Any], path: str | Path,
+                 zero_shot: Mapping[str, Any] | None = None, max_false_pct: float = 20.0) -> Path:
+    """Write the labelled-people ceiling (``real_people_ceiling.json``) to ``path`` (PNG): per
+    cycle set, one curve per number of training people, and, from a ``real_people.json``
+    document (``zero_shot``), the shipped one-designer curve for comparison; ValueError when the
+    document holds no curve."""
+    sets = {name: s for name, s in result.get("sets", {}).items() if s.get("curves")}
+    if not sets:
+        raise ValueError("no ceiling curve in this result (run bench/bench_real_people_ceiling.py)")
+    shipped = curves_of(zero_shot) if zero_shot else {}
+    out = Path(path)
+    fig, axes = plt.subplots(1, len(sets), figsize=(4.6 * len(sets), 4.2), dpi=100, squeeze=False)
+    cmap = plt.get_cmap("viridis")
+    for ax, (name, s) in zip(axes[0], sets.items()):
+        ax.fill_between([0.0, TARGET_FALSE], TARGET_ACC, 100.0, color="#55a868", alpha=0.25, lw=0,
+                        label=f"target (>= {TARGET_ACC:g} %, <= {TARGET_FALSE:g} %)")
+        curves = sorted(s["curves"], key=lambda c: int(c["training_people"]))
+        for k, c in enumerate(curves):
+            _, ft, acc = _curve(c["curve"])
+            n = int(c["training_people"])
+            ax.plot(ft, acc, "-o", ms=3, color=cmap(k / max(1, len(curves) - 1) * 0.85),
+                    label=f"plain SVM, {n} labelled {'person' if n == 1 else 'people'}")
+        if "zero-shot" in shipped.get(name, {}):
+            _, ft, acc = _curve(shipped[name]["zero-shot"][0])
+            ax.plot(ft, acc, "--s", ms=3, color="#c44e52", label="shipped, one designer (zero-shot)")
+        ax.set_title(name)
+        ax.set_xlabel("false triggers on other actions (% of their frames)")
+        ax.set_ylabel("mean per-class accuracy, raw (%)")
+        ax.set_xlim(0.0, max_false_pct)
+        ax.set_ylim(top=100.0)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+    fig.suptitle("The labelled-people ceiling: the shipped features, trained on k other people's labelled sessions",
+                 fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return out
