@@ -8,6 +8,7 @@ design example; the gain on real people (UTD-MHAD) is in ``tests/test_real_peopl
 from __future__ import annotations
 
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -113,8 +114,8 @@ def test_cli_enrol_errors_exit_2(example: Path, tmp_path: Path, take: str, messa
     ("extra", "message"),
     [
         ('[[take]]\nfile = "test-user.mcap"\nmimics = "cycle:walk"\nperformer = "bob"\n', "'bob' has no rest take"),
-        ('[[take]]\nfile = "test-user-rest.mcap"\nmimics = "rest"\nperformer = "bob"\n', "'bob' has no cycle take"),
-        ('[[take]]\nfile = "test-user.mcap"\nmimics = "rom"\nperformer = "bob"\n', "mimics a cycle or"),
+        ('[[take]]\nfile = "test-user-rest.mcap"\nmimics = "rest"\nperformer = "bob"\n', "'bob' has no cycle or none take"),
+        ('[[take]]\nfile = "test-user.mcap"\nmimics = "rom"\nperformer = "bob"\n', "mimics a cycle, "),
         ('[[take]]\nfile = "test-user.mcap"\nmimics = "cycle:walk"\nperformer = ""\n', "performer must be a non-empty"),
         ('[[take]]\nfile = "test-user.mcap"\nmimics = "cycle:walk"\nperformer = "bob"\npeaks = [[0, 0]]\n',
          "not warped"),
@@ -191,3 +192,71 @@ def test_enrolment_moves_the_performers_own_motion_into_its_class(example: Path)
     moved = train_classifier(cycles, rest, fps, ClassifierConfig(enrolled_none_bias=0.45),
                              performer_takes=[({"ear_flap": own}, user_rest)])
     assert moved.none_bias == 0.45
+
+
+def _example_positions(
+    example: Path,
+) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, Callable[..., np.ndarray], float]:
+    d = example.parent
+    spec = load_design(example)
+    fps = spec.creature.rom.fps  # type: ignore[union-attr]
+
+    def pos(name: str, start: float = 0.0, end: float | None = None) -> np.ndarray:
+        perf = load_take(d / name, "capture.skeleton")
+        if abs(perf.fps - fps) > 1e-6:
+            perf = perf.resample(fps)
+        a, b = round(start * fps), None if end is None else round(end * fps)
+        return np.where(perf.valid[..., None], perf.positions, np.nan)[a:b]
+
+    cycles = {c: pos(f"cycle-{c}.mcap") for c in ("walk", "trunk_swing", "ear_flap")}
+    return cycles, pos("rest.mcap"), pos("test-user-rest.mcap"), pos, fps
+
+
+def test_a_performers_free_motion_is_none_data(example: Path) -> None:
+    """A performer's none takes (a crew's free motion) teach the classifier what to ignore."""
+    cycles, rest, user_rest, pos, fps = _example_positions(example)
+    own = pos("test-user.mcap", 21.0, 26.0)  # the user's ear flap
+    free = pos("test-user.mcap", 26.0, 31.0)  # labelled none; partly taken for a cycle
+    settled = slice(round(0.5 * fps), None)
+    rates = []
+    for takes in ([({"ear_flap": own}, user_rest)], [({"ear_flap": own}, user_rest, [free])]):
+        clf = train_classifier(cycles, rest, fps, performer_takes=takes)
+        clf.calibrate(user_rest)
+        assert clf.none_bias == ClassifierConfig().enrolled_none_bias  # both enrolled a cycle
+        rates.append((float(np.mean(clf.predict(free)[settled] != NONE)),
+                      float(np.mean(clf.predict(own)[settled] == 2))))
+    (ft_without, flap_without), (ft_with, flap_with) = rates
+    # measured: 6.7 % of the free motion taken for a cycle without it, 0 % with it
+    assert ft_without > 0.03 and ft_with < 0.5 * ft_without, rates
+    assert flap_with >= 0.9 and flap_with >= flap_without - 0.05  # the cycle is kept
+    # free motion alone enrols no cycle: the classifier keeps the zero-shot operating point
+    crew = train_classifier(cycles, rest, fps, performer_takes=[({}, user_rest, [free])])
+    assert crew.none_bias == ClassifierConfig().none_bias
+
+
+def test_cli_enrol_a_crew_members_free_motion(example: Path, tmp_path: Path,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    design = _copy(example, tmp_path)
+    out = tmp_path / "crew.puppet"
+    args = ["enrol", str(design), "--performer", "cat", "--rest", str(tmp_path / "test-user-rest.mcap"),
+            "--none", f"{tmp_path / 'test-user.mcap'}@26:31", "--none", f"{tmp_path / 'test-user.mcap'}@8:13",
+            "-o", str(out), "-q", "--save"]
+    assert design_main(args) == 0
+    assert "enrolled 'cat': 0 cycle take(s), 2 none take(s) and a rest take" in capsys.readouterr().out
+    profile = load_profile(out)
+    assert profile.info["performers"] == ["cat"]
+    assert MotionClassifier.from_arrays(profile.classifier).none_bias == ClassifierConfig().none_bias
+    cat = [t for t in tomllib.loads(design.read_text())["take"] if t.get("performer") == "cat"]
+    assert cat == [
+        {"file": "test-user-rest.mcap", "mimics": "rest", "performer": "cat"},
+        {"file": "test-user.mcap", "mimics": "none", "start_s": 26.0, "end_s": 31.0, "performer": "cat"},
+        {"file": "test-user.mcap", "mimics": "none", "start_s": 8.0, "end_s": 13.0, "performer": "cat"},
+    ]
+    assert [t.kind for t in load_design(design).performers["cat"]] == ["rest", "none", "none"]
+    # neither a cycle nor free motion: nothing to enrol
+    code = design_main(["enrol", str(design), "--performer", "dan", "--rest", str(tmp_path / "test-user-rest.mcap"),
+                        "-o", str(tmp_path / "x.puppet")])
+    assert code == 2 and "--none FILE" in capsys.readouterr().err
+    code = design_main(["enrol", str(design), "--performer", "dan", "--rest", str(tmp_path / "test-user-rest.mcap"),
+                        "--none", "@1:2", "-o", str(tmp_path / "x.puppet")])
+    assert code == 2 and "expected FILE[@START:END]" in capsys.readouterr().err

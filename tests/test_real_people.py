@@ -9,6 +9,7 @@ makes real people fall into None (or triggers on their other actions) fails here
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -236,3 +237,26 @@ def test_the_operating_curve_holds_the_shipped_point_and_trades_recall_for_false
     rows = lopo.summary()["pooled"]["none_bias_sweep"]
     assert [r["none_bias"] for r in rows] == list(SWEEP)
     assert rows[1]["class_accuracy_raw"] == round(pooled.class_accuracy("raw"), 2)
+
+
+def test_a_crew_joins_the_design_and_false_triggers_can_count_unseen_actions_only(utd: rp.Dataset) -> None:
+    """``run_lopo(crew=1)``: the person after the designer gives performer takes (cycles, rest,
+    none takes) and is nobody's user; ``false_actions`` picks the actions false triggers count."""
+    cset = rp.CYCLE_SETS["utd-arms"]
+    seen: list[int] = []
+    inner = rp.default_trainer()
+
+    def trainer(t: rp.DesignerTakes) -> Any:
+        seen.append(len(t.performers))
+        cycles, rest, none = t.performers[0]  # type: ignore[misc]
+        assert list(cycles) == ["wave", "clap", "curl"] and rest.shape[0] > 10
+        assert len(none) == len([a for a in cset.designer_none if utd.of("s2", a)])
+        return inner(t)
+
+    only = "draw_circle_cw"
+    res = rp.run_lopo(utd, cset, trainer, designers=["s1"], rules=(), crew=1, false_actions={only})
+    assert seen == [1]
+    s3 = rp.user_session(utd, cset, "s3")
+    # s3 is the only user (s2 is the crew), and only their draw_circle_cw frames are counted
+    assert res.false_other["s1"][1] == sum(a == only for a in s3.actions) > 0
+    assert set(res.false_by_action) == {only}

@@ -861,7 +861,8 @@ def train_classifier(
     config: ClassifierConfig | None = None,
     rng: np.random.Generator | None = None,
     none_takes: list[Any] | None = None,
-    performer_takes: Sequence[tuple[Mapping[str, Any], Any]] | None = None,
+    performer_takes: Sequence[tuple[Mapping[str, Any], Any] | tuple[Mapping[str, Any], Any, Sequence[Any]]]
+    | None = None,
     cycle_repetitions: Mapping[str, Sequence[int]] | None = None,
     none_repetitions: Sequence[Sequence[int] | None] | None = None,
 ) -> MotionClassifier:
@@ -878,10 +879,12 @@ def train_classifier(
         none_takes: optional extra takes of the designer doing anything but the cycles
             (labelled None).
         performer_takes: optional enrolment (:mod:`puppetry.design.enrol`): per performer,
-            ``(cycles, rest)``, their own short take of some cycles (class name -> (T, 15, 3))
-            and their rest take. Each is seen through the performer's own calibration, as the
+            ``(cycles, rest)`` or ``(cycles, rest, none_takes)``: their own short take of some
+            cycles (class name -> (T, 15, 3)), their rest take, and optionally takes of them
+            doing anything but the cycles (None data, as ``none_takes`` are the designer's). Each is seen through the performer's own calibration, as the
             live classifier sees them once calibrated on that rest take. The fitted classifier
-            then sits at ``config.enrolled_none_bias`` instead of ``config.none_bias``.
+            then sits at ``config.enrolled_none_bias`` instead of ``config.none_bias`` (when
+            a performer gave a cycle take).
         cycle_repetitions: optional, per class name, the frame counts of the repetitions the
             cycle take joins, in order (they must add up to the take's frames): the template
             gate's references and leave-one-out (:func:`gate_repetitions`). A class without
@@ -935,11 +938,15 @@ def train_classifier(
             for x, src in _perturbed(body, rest_body, fps, hold, gen, cfg.scrambled_none):
                 add(generated, x, src, n, NONE)
     performer_bodies: list[list[FloatArray]] = [[] for _ in names]  # the template gate's extra windows
-    for p_cycles, p_rest in performer_takes or []:
+    performer_none: list[FloatArray] = []  # their free motion, in the designer's body coordinates
+    for entry in performer_takes or []:
+        p_cycles, p_rest = entry[0], entry[1]
         # The performer calibrated on their own rest take: their cycles in the designer's body
         # coordinates, exactly what the live extractor computes for them after calibration.
         other = ext.clone()
         other.calibrate(_positions(p_rest))
+        for extra in (entry[2] if len(entry) > 2 else None) or []:
+            performer_none.append(other.body_coordinates(_positions(extra)))
         for name, take in p_cycles.items():
             if name not in names:
                 raise ValueError(f"enrolment take {name!r} is not a cycle ({', '.join(names)})")
@@ -986,6 +993,9 @@ def train_classifier(
     designer_none = [piece for k, b in enumerate(none_bodies)
                      for piece in gate_repetitions(b, (none_repetitions or [None] * len(none_bodies))[k]
                                                    or [b.shape[0]], 1, f"none take {k}")] or gesture_bodies
+    # Other people's free motion (performer none takes) is None data as the designer's is; the
+    # gate's none windows above stay the designer's own.
+    none_bodies += performer_none
     # Near misses: the same limbs at the same place, moving another way (a knock for a wave).
     none_bodies += [near_miss(b, plane) for plane in cfg.near_miss_none or () for b in bodies.values()]
     for body in none_bodies:
@@ -1104,8 +1114,10 @@ def train_classifier(
             if score > best_score + 1e-9:
                 best, best_score = (c_val, g_val), score
     svc = SVC(C=best[0], gamma=best[1] / dim, kernel="rbf", class_weight=cw).fit(z, y_all)
-    # An enrolled performer's classifier sits at its own operating point (ClassifierConfig).
-    bias = float((cfg.enrolled_none_bias if performer_takes else cfg.none_bias) or 0.0)
+    # An enrolled performer's classifier sits at its own operating point (ClassifierConfig):
+    # their cycle takes lift the recall; free motion alone (a crew's none takes) does not.
+    enrolled = any(entry[0] for entry in performer_takes or [])
+    bias = float((cfg.enrolled_none_bias if enrolled else cfg.none_bias) or 0.0)
     arrays = arrays_from_sklearn(svc)
     svm = SvmDecision(
         support_vectors=arrays["support_vectors"],

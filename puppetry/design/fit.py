@@ -637,10 +637,11 @@ def fit_profile(
                                   round(lt.missing_pct, 3), "none", int(p.shape[0])))
     # Enrolled performers: their own takes, as recorded (not warped: the classifier's windows
     # see the motion as it was done), for the classifier only.
-    performer_pos: list[tuple[dict[str, FloatArray], FloatArray]] = []
+    performer_pos: list[tuple[dict[str, FloatArray], FloatArray, list[FloatArray]]] = []
     for who, ptakes in spec.performers.items():
         p_cycles: dict[str, FloatArray] = {}
         p_rest: FloatArray | None = None
+        p_none: list[FloatArray] = []
         for t in ptakes:
             lt = loaded[t.index]
             p = _resampled(lt, fps)
@@ -648,12 +649,14 @@ def fit_profile(
                 raise DesignError(f"{t.label()}: fewer than 2 frames")
             if t.kind == "rest":
                 p_rest = p
+            elif t.kind == "none":
+                p_none.append(p)
             else:
                 p_cycles[str(t.cycle)] = p
             reports.append(TakeReport(str(t.file), f"{t.mimics} ({who})", int(lt.positions.shape[0]),
                                       lt.fps, round(lt.missing_pct, 3), "enrolment", int(p.shape[0])))
         assert p_rest is not None  # the spec loader requires one
-        performer_pos.append((p_cycles, p_rest))
+        performer_pos.append((p_cycles, p_rest, p_none))
     pg.end()
 
     # 3. features ---------------------------------------------------------------------------

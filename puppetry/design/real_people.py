@@ -36,7 +36,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -285,8 +285,9 @@ class DesignerTakes:
     cycles: dict[str, FloatArray]
     rest: FloatArray
     none: list[FloatArray]
-    #: Enrolment (optional): per performer, their short take of each cycle and their rest take.
-    performers: list[tuple[dict[str, FloatArray], FloatArray]] = field(default_factory=list)
+    #: Enrolment (optional): per performer, their short take of each cycle and their rest take
+    #: (and, for a crew member, their none takes).
+    performers: list[tuple[dict[str, FloatArray], FloatArray] | tuple[dict[str, FloatArray], FloatArray, list[FloatArray]]] = field(default_factory=list)
     #: Per cycle: the frame counts of the repetition cores its take joins (the template gate's
     #: repetitions, ``train_classifier(cycle_repetitions=...)``).
     cycle_reps: dict[str, list[int]] = field(default_factory=dict)
@@ -489,6 +490,8 @@ def run_lopo(
     enrol: bool = False,
     enrol_sessions: bool | None = None,
     biases: Sequence[float] = (),
+    false_actions: Collection[str] | None = None,
+    crew: int = 0,
 ) -> LopoResult:
     """Every designer in turn, scored on every other user (module docstring).
 
@@ -499,6 +502,10 @@ def run_lopo(
     zero-shot figures on the very sessions the enrolled ones are scored on.
     ``biases``: also score every session at each of these none_bias values (the classify
     service's dial, no refit), pooled in :attr:`LopoResult.sweep`: the operating curve.
+    ``false_actions``: the actions whose frames count as "other actions" for the false
+    triggers (default: every action that is not a cycle), e.g. only kinds no training take
+    showed. ``crew``: the ``crew`` people after the designer (in :attr:`Dataset.people` order,
+    wrapping) join the design as performers (:func:`crew_takes`) and are nobody's user.
     """
     import time
 
@@ -518,6 +525,10 @@ def run_lopo(
     sessions: dict[str, UserSession] = {}
     for d in who:
         takes = designer_takes(ds, cset, d)
+        at = people.index(d)
+        members = [people[(at + 1 + j) % len(people)] for j in range(crew)]
+        if members:
+            takes = dataclasses.replace(takes, performers=[crew_takes(ds, cset, p) for p in members])
         t0 = time.perf_counter()
         clf = train(takes)
         train_s.append(time.perf_counter() - t0)
@@ -525,7 +536,7 @@ def run_lopo(
         fo = [0, 0]
         ff = [0, 0]
         for u in users if users is not None else people:
-            if u == d:
+            if u == d or u in members:
                 continue
             if u not in sessions:
                 if enrol if enrol_sessions is None else enrol_sessions:
@@ -535,7 +546,8 @@ def run_lopo(
             s = sessions[u]
             if enrol:
                 t0 = time.perf_counter()
-                clf = train(dataclasses.replace(takes, performers=[(enrolment_takes(ds, cset, u), s.rest)]))
+                clf = train(dataclasses.replace(
+                    takes, performers=[*takes.performers, (enrolment_takes(ds, cset, u), s.rest)]))
                 train_s.append(time.perf_counter() - t0)
             clf.calibrate(s.rest)
             # clf.predict(s.positions), its features kept for the operating curve's passes
@@ -546,7 +558,8 @@ def run_lopo(
                           decisions=dec)
             merged = ev if merged is None else merged.merged(ev)
             true = frame_labels(s.segments, s.positions.shape[0], FPS, clf.classes)
-            other = np.array([a not in cset.cycles for a in s.actions])
+            other = np.array([a not in cset.cycles and (false_actions is None or a in false_actions)
+                              for a in s.actions])
             c = _false_counts(dec, true, other)
             fo = [fo[0] + c[0], fo[1] + c[1]]
             acts = np.asarray(s.actions)
@@ -570,6 +583,13 @@ def run_lopo(
         if progress is not None:
             progress(f"{cset.name}: designer {d}: {merged.class_accuracy('raw'):.1f} %")
     return LopoResult(cset.name, per, f_other, f_idle, train_s, f_fast, by_action, sweep)
+
+
+def crew_takes(ds: Dataset, cset: CycleSet, person: str) -> tuple[dict[str, FloatArray], FloatArray, list[FloatArray]]:
+    """A crew member's performer takes: their cycle takes, rest take and none takes, as the
+    designer's are made (:func:`designer_takes`)."""
+    t = designer_takes(ds, cset, person)
+    return t.cycles, t.rest, t.none
 
 
 def _sweep_session(clf: MotionClassifier, s: UserSession, body: NDArray[np.float64], feats: NDArray[np.float64],

@@ -15,7 +15,7 @@ The format is documented for users in ``docs/design-toml.md``. In short::
     # end_s = 20.0
     # peaks = [[0.4, 0.0], [2.1, 1.6]]   # manual warp: (take s, clip s) pairs
     # topic = "capture.skeleton"
-    # performer = "bob"            # enrolment: bob's own rest or cycle take (see below)
+    # performer = "bob"            # enrolment: bob's own rest, cycle or none take (see below)
 
     [mapping]                      # MappingConfig fields
     epsilon = 0.2
@@ -36,8 +36,10 @@ Decisions (the paper only says the designer mimics the ROM clip and each cycle):
 - **Performer enrolment** (``puppet design enrol``): a take with ``performer = "<name>"`` is
   not the designer's but a performer's, who did a cycle once (``mimics = "cycle:<name>"``, a
   cycle the designer mimicked) and stood at rest (``mimics = "rest"``, exactly one per
-  performer). The classifier trains on them too, seen through that performer's own
-  calibration; the mapping never sees them. They are not time-warped (``peaks`` is refused).
+  performer), and optionally moved freely (``mimics = "none"``, any number: a crew's other
+  motions, None data as the designer's none takes are). The classifier trains on them too,
+  seen through that performer's own calibration; the mapping never sees them. They are not
+  time-warped (``peaks`` is refused).
 - Unknown keys anywhere are errors (a typo must not silently fall back to a default).
 
 All problems raise :class:`DesignSpecError` naming the file, the table and the key.
@@ -349,8 +351,8 @@ def _parse_take(
     if performer is not None:
         if not isinstance(performer, str) or not performer.strip():
             raise w.err(where, "performer must be a non-empty string (the enrolled performer's name)")
-        if kind not in ("cycle", "rest"):
-            raise w.err(where, f"a performer's take mimics a cycle or \"rest\", not {mimics!r}")
+        if kind not in ("cycle", "rest", "none"):
+            raise w.err(where, f"a performer's take mimics a cycle, \"rest\" or \"none\", not {mimics!r}")
         if peaks is not None:
             raise w.err(where, "peaks make no sense for a performer's enrolment take (it is not warped)")
         performer = performer.strip()
@@ -364,7 +366,7 @@ def _check_performers(w: _Where, takes: list[TakeSpec]) -> None:
         if t.performer is None:
             continue
         key = (t.performer, t.mimics)
-        if key in seen:
+        if key in seen and t.kind != "none":  # any number of free-motion takes
             raise w.err(t.label(), f"performer {t.performer!r} already has a {t.mimics!r} take: "
                                    f"{seen[key].label()}")
         seen[key] = t
@@ -377,7 +379,7 @@ def _check_performers(w: _Where, takes: list[TakeSpec]) -> None:
                             f"{name!r}, mimics = \"rest\"): their enrolment is seen through their "
                             "own calibration")
         if not any(p == name and m != "rest" for p, m in seen):
-            raise w.err("", f"performer {name!r} has no cycle take to enrol")
+            raise w.err("", f"performer {name!r} has no cycle or none take to enrol (only a rest take)")
 
 
 def _check_coverage(w: _Where, creature: Creature, all_takes: list[TakeSpec]) -> None:

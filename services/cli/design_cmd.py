@@ -27,6 +27,7 @@ import argparse
 import math
 import re
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -111,7 +112,20 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 # -- enrol -------------------------------------------------------------------------------------
 
 
-def _enrol_entries(design: Path, rest: str, takes: list[str], topic: str | None) -> list[dict[str, Any]]:
+def _cropped(arg: str, flag: str, file: str, entry: dict[str, Any]) -> str:
+    """``file`` less its ``@START:END`` crop, which goes into ``entry`` (seconds)."""
+    crop = _CROP.search(file)
+    if crop:
+        file = file[: crop.start()]
+        entry["start_s"], entry["end_s"] = float(crop.group(1)), float(crop.group(2))
+        if entry["end_s"] <= entry["start_s"]:
+            raise _CliError(f"{flag} {arg!r}: the crop's end ({crop.group(2)} s) must come after "
+                            f"its start ({crop.group(1)} s)")
+    return file
+
+
+def _enrol_entries(design: Path, rest: str, takes: list[str], topic: str | None,
+                   none: Sequence[str] = ()) -> list[dict[str, Any]]:
     """The ``[[take]]`` tables of ``puppet design enrol``'s arguments (paths as the file will
     hold them: relative to the DESIGN.toml's folder when inside it)."""
 
@@ -129,13 +143,13 @@ def _enrol_entries(design: Path, rest: str, takes: list[str], topic: str | None)
             raise _CliError(f"--take {t!r}: expected CYCLE=FILE[@START:END] (for example "
                             "walk=bob_walk.mcap or walk=bob_session.mcap@3:8)")
         entry: dict[str, Any] = {"mimics": f"cycle:{cycle.strip()}"}
-        crop = _CROP.search(file)
-        if crop:
-            file = file[: crop.start()]
-            entry["start_s"], entry["end_s"] = float(crop.group(1)), float(crop.group(2))
-            if entry["end_s"] <= entry["start_s"]:
-                raise _CliError(f"--take {t!r}: the crop's end ({crop.group(2)} s) must come after "
-                                f"its start ({crop.group(1)} s)")
+        file = _cropped(t, "--take", file, entry)
+        out.append({"file": rel(file.strip()), **entry})
+    for t in none:
+        if not t.strip() or t.strip().startswith("@"):
+            raise _CliError(f"--none {t!r}: expected FILE[@START:END] (for example bob_free.mcap)")
+        entry = {"mimics": "none"}
+        file = _cropped(t, "--none", t, entry)
         out.append({"file": rel(file.strip()), **entry})
     if topic is not None:
         for e in out:
@@ -157,14 +171,15 @@ def _cmd_enrol(args: argparse.Namespace) -> int:
     try:
         if not who:
             raise _CliError("--performer must be a non-empty name")
-        if not args.take:
-            raise _CliError("give at least one --take CYCLE=FILE (the performer doing that cycle once)")
+        if not args.take and not args.none:
+            raise _CliError("give at least one --take CYCLE=FILE (the performer doing that cycle once) "
+                            "or --none FILE (the performer moving freely, doing no cycle)")
         text = design.read_text(encoding="utf-8")
         try:
             doc = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
             raise DesignSpecError(f"{design}: not valid TOML ({exc})") from None
-        entries = _enrol_entries(design, args.rest, args.take, args.topic)
+        entries = _enrol_entries(design, args.rest, args.take, args.topic, args.none)
         old = doc.get("take", [])
         kept = [t for t in old if not (isinstance(t, dict) and t.get("performer") == who)]
         doc["take"] = [*kept, *({**e, "performer": who} for e in entries)]
@@ -175,7 +190,7 @@ def _cmd_enrol(args: argparse.Namespace) -> int:
         _wrote(profile, report, out)
         others = [p for p in spec.performers if p != who]
         bias = MotionClassifier.from_arrays(profile.classifier).none_bias
-        print(f"enrolled {who!r}: {len(entries) - 1} cycle take(s) and a rest take"
+        print(f"enrolled {who!r}: {len(args.take)} cycle take(s), {len(args.none)} none take(s) and a rest take"
               + (f" (also enrolled: {', '.join(others)})" if others else "")
               + f"; operating point none_bias {bias:g} (enrolled_none_bias; to choose another, sweep it on a "
                 "rehearsal: puppet design evaluate --sweep-none-bias)")
@@ -356,6 +371,10 @@ def register(subparsers: Any) -> None:
     n.add_argument("--take", action="append", default=[], metavar="CYCLE=FILE[@START:END]",
                    help="the performer doing CYCLE once (repeat per cycle; @START:END crops, in "
                         "seconds from the recording's first frame)")
+    n.add_argument("--none", action="append", default=[], metavar="FILE[@START:END]",
+                   help="the performer moving freely, doing none of the cycles (repeatable): the "
+                        "motions the show must ignore, None data for the classifier. A crew member "
+                        "may give only these and a rest take")
     n.add_argument("--topic", default=None, help="skeleton topic of the recordings")
     n.add_argument("--save", action="store_true",
                    help="also add the takes to the DESIGN.toml (replacing this performer's earlier ones)")
