@@ -364,8 +364,9 @@ def register(subparsers: Any) -> None:
         "each cycle once (about 5 s each, recorded with `puppet record` or `puppet design "
         "record`); the profile is refitted with the designer's takes plus these, which the "
         "classifier sees through the performer's own calibration. Live, give the performer's "
-        "rest (`puppet rest capture`) as usual. --save keeps the takes in the DESIGN.toml "
-        "([[take]] tables with performer = NAME) so later fits include them."))
+        "rest (`puppet rest capture`) as usual. --none adds takes of them moving freely (the "
+        "motions the show must ignore; a crew member may give only these). --save keeps the "
+        "takes in the DESIGN.toml ([[take]] tables with performer = NAME) so later fits include them."))
     n.add_argument("--performer", required=True, help="the performer's name")
     n.add_argument("--rest", required=True, help="recording of the performer standing at rest")
     n.add_argument("--take", action="append", default=[], metavar="CYCLE=FILE[@START:END]",
