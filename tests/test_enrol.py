@@ -157,8 +157,9 @@ def test_enrol_design_keeps_other_content_and_other_performers() -> None:
         enrol_design('take = [{file = "a.mcap", mimics = "rom"}]\n', "bob", [])
 
 
-def test_enrolment_moves_the_performers_own_motion_into_its_class(example: Path) -> None:
-    """The performer's take, decided by the classifier before and after enrolling them."""
+def _example_positions(
+    example: Path,
+) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, Callable[..., np.ndarray], float]:
     d = example.parent
     spec = load_design(example)
     fps = spec.creature.rom.fps  # type: ignore[union-attr]
@@ -171,8 +172,12 @@ def test_enrolment_moves_the_performers_own_motion_into_its_class(example: Path)
         return np.where(perf.valid[..., None], perf.positions, np.nan)[a:b]
 
     cycles = {c: pos(f"cycle-{c}.mcap") for c in ("walk", "trunk_swing", "ear_flap")}
-    rest = pos("rest.mcap")
-    user_rest = pos("test-user-rest.mcap")
+    return cycles, pos("rest.mcap"), pos("test-user-rest.mcap"), pos, fps
+
+
+def test_enrolment_moves_the_performers_own_motion_into_its_class(example: Path) -> None:
+    """The performer's take, decided by the classifier before and after enrolling them."""
+    cycles, rest, user_rest, pos, fps = _example_positions(example)
     own = pos("test-user.mcap", 21.0, 26.0)  # the user's ear flap
     base = train_classifier(cycles, rest, fps)
     enrolled = train_classifier(cycles, rest, fps, performer_takes=[({"ear_flap": own}, user_rest)])
@@ -192,24 +197,6 @@ def test_enrolment_moves_the_performers_own_motion_into_its_class(example: Path)
     moved = train_classifier(cycles, rest, fps, ClassifierConfig(enrolled_none_bias=0.45),
                              performer_takes=[({"ear_flap": own}, user_rest)])
     assert moved.none_bias == 0.45
-
-
-def _example_positions(
-    example: Path,
-) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, Callable[..., np.ndarray], float]:
-    d = example.parent
-    spec = load_design(example)
-    fps = spec.creature.rom.fps  # type: ignore[union-attr]
-
-    def pos(name: str, start: float = 0.0, end: float | None = None) -> np.ndarray:
-        perf = load_take(d / name, "capture.skeleton")
-        if abs(perf.fps - fps) > 1e-6:
-            perf = perf.resample(fps)
-        a, b = round(start * fps), None if end is None else round(end * fps)
-        return np.where(perf.valid[..., None], perf.positions, np.nan)[a:b]
-
-    cycles = {c: pos(f"cycle-{c}.mcap") for c in ("walk", "trunk_swing", "ear_flap")}
-    return cycles, pos("rest.mcap"), pos("test-user-rest.mcap"), pos, fps
 
 
 def test_a_performers_free_motion_is_none_data(example: Path) -> None:
