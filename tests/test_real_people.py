@@ -260,3 +260,5 @@ def test_a_crew_joins_the_design_and_false_triggers_can_count_unseen_actions_onl
     # s3 is the only user (s2 is the crew), and only their draw_circle_cw frames are counted
     assert res.false_other["s1"][1] == sum(a == only for a in s3.actions) > 0
     assert set(res.false_by_action) == {only}
+    with pytest.raises(ValueError, match="crew must be 0..1"):
+        rp.run_lopo(utd, cset, crew=2)  # three people: a designer, one crew member, one user

@@ -171,7 +171,11 @@ class SvmDecision:
 
     def predict_index(self, x: FloatArray) -> IntArray:
         """Winning class index (into ``classes``) per row of ``x`` (T, D) -> (T,)."""
-        dec = np.atleast_2d(self.decision_function(x))
+        return self.vote_index(np.atleast_2d(self.decision_function(x)))
+
+    def vote_index(self, dec: FloatArray) -> IntArray:
+        """Winning class index (into ``classes``) of pair decisions ``dec`` (T, pairs), as
+        :meth:`decision_function` gives them (or shifted: a caller's own intercepts)."""
         n_cls = len(self.classes)
         votes = np.zeros((dec.shape[0], n_cls), dtype=np.int64)
         for p, (i, j) in enumerate(self._pairs):

@@ -881,8 +881,9 @@ def train_classifier(
         performer_takes: optional enrolment (:mod:`puppetry.design.enrol`): per performer,
             ``(cycles, rest)`` or ``(cycles, rest, none_takes)``: their own short take of some
             cycles (class name -> (T, 15, 3)), their rest take, and optionally takes of them
-            doing anything but the cycles (None data, as ``none_takes`` are the designer's). Each is seen through the performer's own calibration, as the
-            live classifier sees them once calibrated on that rest take. The fitted classifier
+            doing anything but the cycles (None data, as ``none_takes`` are the designer's).
+            Each is seen through the performer's own calibration, as the live classifier sees
+            them once calibrated on that rest take. The fitted classifier
             then sits at ``config.enrolled_none_bias`` instead of ``config.none_bias`` (when
             a performer gave a cycle take).
         cycle_repetitions: optional, per class name, the frame counts of the repetitions the

@@ -132,16 +132,7 @@ def fit_labelled(x: Sequence[FloatArray], y: Sequence[IntArray], stride: int = S
 def votes_at_bias(svm: SvmDecision, dec: FloatArray, bias: float) -> IntArray:
     """The labels the one-vs-one vote gives pair decisions ``dec`` (T, pairs) at ``bias``."""
     shifted = dec - svm.intercept + biased_intercepts(svm.intercept, svm.classes, bias)
-    n_cls = len(svm.classes)
-    votes = np.zeros((dec.shape[0], n_cls), dtype=np.int64)
-    k = 0
-    for i in range(n_cls):
-        for j in range(i + 1, n_cls):
-            pos = shifted[:, k] > 0.0
-            votes[:, i] += pos
-            votes[:, j] += ~pos
-            k += 1
-    return np.asarray(svm.classes)[np.argmax(votes, axis=1)].astype(np.int64)
+    return np.asarray(svm.classes)[svm.vote_index(shifted)].astype(np.int64)
 
 
 def ceiling_curve(

@@ -278,6 +278,12 @@ def rest_take(ds: Dataset, person: str, actions: Sequence[str] = ()) -> FloatArr
     return np.concatenate(parts)
 
 
+#: One performer's takes: (cycles, rest) or (cycles, rest, none takes): ``train_classifier``'s
+#: ``performer_takes`` entries.
+PerformerTakes = (tuple[dict[str, FloatArray], FloatArray]
+                  | tuple[dict[str, FloatArray], FloatArray, list[FloatArray]])
+
+
 @dataclass
 class DesignerTakes:
     """What a designer gives the design phase: cycle takes, a rest take and none takes."""
@@ -287,7 +293,7 @@ class DesignerTakes:
     none: list[FloatArray]
     #: Enrolment (optional): per performer, their short take of each cycle and their rest take
     #: (and, for a crew member, their none takes).
-    performers: list[tuple[dict[str, FloatArray], FloatArray] | tuple[dict[str, FloatArray], FloatArray, list[FloatArray]]] = field(default_factory=list)
+    performers: list[PerformerTakes] = field(default_factory=list)
     #: Per cycle: the frame counts of the repetition cores its take joins (the template gate's
     #: repetitions, ``train_classifier(cycle_repetitions=...)``).
     cycle_reps: dict[str, list[int]] = field(default_factory=dict)
@@ -523,6 +529,9 @@ def run_lopo(
     sweep: dict[float, tuple[Evaluation, list[int]]] = {}
     train_s = []
     sessions: dict[str, UserSession] = {}
+    if not 0 <= crew <= len(people) - 2:
+        raise ValueError(f"run_lopo: crew must be 0..{len(people) - 2} ({ds.name} has {len(people)} people: "
+                         f"a designer, the crew and at least one user), got {crew}")
     for d in who:
         takes = designer_takes(ds, cset, d)
         at = people.index(d)
