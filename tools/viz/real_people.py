@@ -68,6 +68,38 @@ def own_point(curve: Curve) -> float | None:
     return None
 
 
+def _panels(n: int) -> tuple[Any, Any]:
+    """A figure with ``n`` side-by-side panels (one per cycle set)."""
+    fig, axes = plt.subplots(1, n, figsize=(4.6 * n, 4.2), dpi=100, squeeze=False)
+    return fig, axes[0]
+
+
+def _shade_target(ax: Any) -> None:
+    ax.fill_between([0.0, TARGET_FALSE], TARGET_ACC, 100.0, color="#55a868", alpha=0.25, lw=0,
+                    label=f"target (>= {TARGET_ACC:g} %, <= {TARGET_FALSE:g} %)")
+
+
+def _finish_panel(ax: Any, name: str, max_false_pct: float | None = None) -> None:
+    ax.set_title(name)
+    ax.set_xlabel("false triggers on other actions (% of their frames)")
+    ax.set_ylabel("mean per-class accuracy, raw (%)")
+    if max_false_pct is None:
+        ax.set_xlim(left=0.0)
+    else:
+        ax.set_xlim(0.0, max_false_pct)
+    ax.set_ylim(top=100.0)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+
+
+def _save(fig: Any, title: str, out: Path) -> Path:
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
 def plot_operating_curves(result: Mapping[str, Any], path: str | Path) -> Path:
     """Write the curves of a ``real_people.json`` document to ``path`` (PNG) and return it;
     ValueError when the document holds no sweep (a run older than the sweep)."""
@@ -75,11 +107,10 @@ def plot_operating_curves(result: Mapping[str, Any], path: str | Path) -> Path:
     if not sets:
         raise ValueError("no none_bias sweep in this result (run bench/bench_real_people.py)")
     out = Path(path)
-    fig, axes = plt.subplots(1, len(sets), figsize=(4.6 * len(sets), 4.2), dpi=100, squeeze=False)
+    fig, axes = _panels(len(sets))
     colours = {"zero-shot": "#4c72b0", "enrolled": "#dd8452"}
-    for ax, (name, kinds) in zip(axes[0], sets.items()):
-        ax.fill_between([0.0, TARGET_FALSE], TARGET_ACC, 100.0, color="#55a868", alpha=0.25, lw=0,
-                        label=f"target (>= {TARGET_ACC:g} %, <= {TARGET_FALSE:g} %)")
+    for ax, (name, kinds) in zip(axes, sets.items()):
+        _shade_target(ax)
         for kind, curve in kinds.items():
             bias, ft, acc = _curve(curve[0])
             colour = colours.get(kind, "#333333")
@@ -91,18 +122,8 @@ def plot_operating_curves(result: Mapping[str, Any], path: str | Path) -> Path:
                             color="#333333")
                 if b == mine:
                     ax.plot([x], [y], "o", ms=11, mfc="none", mec=colour, mew=1.5)
-        ax.set_title(name)
-        ax.set_xlabel("false triggers on other actions (% of their frames)")
-        ax.set_ylabel("mean per-class accuracy, raw (%)")
-        ax.set_xlim(left=0.0)
-        ax.set_ylim(top=100.0)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="lower right")
-    fig.suptitle("Real people, leave-one-person-out: the operating curves (labels: none_bias)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+        _finish_panel(ax, name)
+    return _save(fig, "Real people, leave-one-person-out: the operating curves (labels: none_bias)", out)
 
 
 def plot_ceiling(result: Mapping[str, Any], path: str | Path,
@@ -116,11 +137,10 @@ def plot_ceiling(result: Mapping[str, Any], path: str | Path,
         raise ValueError("no ceiling curve in this result (run bench/bench_real_people_ceiling.py)")
     shipped = curves_of(zero_shot) if zero_shot else {}
     out = Path(path)
-    fig, axes = plt.subplots(1, len(sets), figsize=(4.6 * len(sets), 4.2), dpi=100, squeeze=False)
+    fig, axes = _panels(len(sets))
     cmap = plt.get_cmap("viridis")
-    for ax, (name, s) in zip(axes[0], sets.items()):
-        ax.fill_between([0.0, TARGET_FALSE], TARGET_ACC, 100.0, color="#55a868", alpha=0.25, lw=0,
-                        label=f"target (>= {TARGET_ACC:g} %, <= {TARGET_FALSE:g} %)")
+    for ax, (name, s) in zip(axes, sets.items()):
+        _shade_target(ax)
         curves = sorted(s["curves"], key=lambda c: int(c["training_people"]))
         for k, c in enumerate(curves):
             _, ft, acc = _curve(c["curve"])
@@ -130,16 +150,6 @@ def plot_ceiling(result: Mapping[str, Any], path: str | Path,
         if "zero-shot" in shipped.get(name, {}):
             _, ft, acc = _curve(shipped[name]["zero-shot"][0])
             ax.plot(ft, acc, "--s", ms=3, color="#c44e52", label="shipped, one designer (zero-shot)")
-        ax.set_title(name)
-        ax.set_xlabel("false triggers on other actions (% of their frames)")
-        ax.set_ylabel("mean per-class accuracy, raw (%)")
-        ax.set_xlim(0.0, max_false_pct)
-        ax.set_ylim(top=100.0)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="lower right")
-    fig.suptitle("The labelled-people ceiling: the shipped features, trained on k other people's labelled sessions",
-                 fontsize=10)
-    fig.tight_layout()
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+        _finish_panel(ax, name, max_false_pct)
+    return _save(fig, "The labelled-people ceiling: the shipped features, trained on k other people's "
+                 "labelled sessions", out)
