@@ -10,7 +10,10 @@ recipe) leave-one-person-out with richer design data:
   other one in the data set's order) besides those few;
 - **+ crew of 2**: the same, and the two people after the designer join as performers (their
   cycles, rest and the same kinds of free motion: ``puppet design enrol --take ... --none``);
-  they are nobody's user.
+  they are nobody's user;
+- **+ background of 2**: the same two people give only their rest and the same kinds of free
+  motion, never the cycles (``puppet design enrol --rest ... --none``): a background library
+  of other people, which needs nothing of them for this creature.
 
 False triggers are counted **only on the other actions no variant's takes showed** (the other
 half, less the few), so the variants are compared on motion none of their design data held.
@@ -50,7 +53,7 @@ def split(ds: Any, cset: Any) -> tuple[list[str], list[str]]:
 
 
 def run_set(name: str, data: Path, quick: bool) -> dict[str, Any]:
-    """The three variants of one cycle set."""
+    """The variants of one cycle set."""
     from puppetry.design import real_people as rp
 
     cset = rp.CYCLE_SETS[name]
@@ -59,10 +62,12 @@ def run_set(name: str, data: Path, quick: bool) -> dict[str, Any]:
     seen, unseen = split(ds, cset)
     more = dataclasses.replace(cset, designer_none=tuple(seen))
     out: dict[str, Any] = {"seen_other_actions": seen, "unseen_other_actions": unseen, "variants": {}}
-    for label, cs, crew in (("shipped", cset, 0), ("more free motion", more, 0), ("+ crew of 2", more, 2)):
+    variants = (("shipped", cset, 0, True), ("more free motion", more, 0, True), ("+ crew of 2", more, 2, True),
+                ("+ background of 2", more, 2, False))
+    for label, cs, crew, crew_cycles in variants:
         t0 = time.monotonic()
         r = rp.run_lopo(ds, cs, designers=people, users=people, rules=("fast",), biases=BIASES,
-                        false_actions=set(unseen), crew=crew)
+                        false_actions=set(unseen), crew=crew, crew_cycles=crew_cycles)
         s = r.summary(rules=("fast",))["pooled"]
         out["variants"][label] = {
             "class_accuracy_raw": s["class_accuracy_raw"], "per_class_raw": s["per_class_raw"],
@@ -117,7 +122,8 @@ def main(argv: list[str] | None = None) -> int:
         futures = {n: pool.submit(run_set, n, args.data, args.quick) for n in names}
         sets = {n: f.result() for n, f in futures.items()}
     figures = figures_of(sets)
-    title = ("bench_real_people_data: the shipped design phase with more kinds of free motion and a crew "
+    title = ("bench_real_people_data: the shipped design phase with more kinds of free motion, a crew "
+             "and a background "
              "(false triggers on other actions no take showed)")
     print_table(figures, title)
     path = write_result("real_people_data", {"title": title, "quick": args.quick, "biases": list(BIASES),

@@ -262,3 +262,25 @@ def test_a_crew_joins_the_design_and_false_triggers_can_count_unseen_actions_onl
     assert set(res.false_by_action) == {only}
     with pytest.raises(ValueError, match="crew must be 0..1"):
         rp.run_lopo(utd, cset, crew=2)  # three people: a designer, one crew member, one user
+
+
+def test_a_background_crew_gives_only_rest_and_free_motion(utd: rp.Dataset) -> None:
+    """``run_lopo(crew=1, crew_cycles=False)``: the crew member is a background person, whose
+    rest and none takes (the designer's kinds) reach the trainer but none of their cycles."""
+    cset = rp.CYCLE_SETS["utd-arms"]
+    given: list[rp.PerformerTakes] = []
+    inner = rp.default_trainer()
+
+    def trainer(t: rp.DesignerTakes) -> Any:
+        given.extend(t.performers)
+        return inner(t)
+
+    res = rp.run_lopo(utd, cset, trainer, designers=["s1"], rules=(), crew=1, crew_cycles=False)
+    (cycles, rest, none), = given  # type: ignore[misc]
+    assert cycles == {}
+    want = rp.crew_takes(utd, cset, "s2")
+    assert np.array_equal(rest, want[1]) and len(none) == len(want[2]) > 0
+    assert all(np.array_equal(a, b) for a, b in zip(none, want[2], strict=True))
+    s3 = rp.user_session(utd, cset, "s3")  # the only user: s2 is the background
+    assert list(res.per_designer) == ["s1"]
+    assert res.false_other["s1"][1] == sum(a not in cset.cycles for a in s3.actions) > 0

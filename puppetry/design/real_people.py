@@ -498,6 +498,7 @@ def run_lopo(
     biases: Sequence[float] = (),
     false_actions: Collection[str] | None = None,
     crew: int = 0,
+    crew_cycles: bool = True,
 ) -> LopoResult:
     """Every designer in turn, scored on every other user (module docstring).
 
@@ -512,6 +513,8 @@ def run_lopo(
     triggers (default: every action that is not a cycle), e.g. only kinds no training take
     showed. ``crew``: the ``crew`` people after the designer (in :attr:`Dataset.people` order,
     wrapping) join the design as performers (:func:`crew_takes`) and are nobody's user.
+    ``crew_cycles=False``: they give only their rest take and free motion (a background of
+    other people who never did the cycles).
     """
     import time
 
@@ -537,7 +540,7 @@ def run_lopo(
         at = people.index(d)
         members = [people[(at + 1 + j) % len(people)] for j in range(crew)]
         if members:
-            takes = dataclasses.replace(takes, performers=[crew_takes(ds, cset, p) for p in members])
+            takes = dataclasses.replace(takes, performers=[crew_takes(ds, cset, p, crew_cycles) for p in members])
         t0 = time.perf_counter()
         clf = train(takes)
         train_s.append(time.perf_counter() - t0)
@@ -594,11 +597,12 @@ def run_lopo(
     return LopoResult(cset.name, per, f_other, f_idle, train_s, f_fast, by_action, sweep)
 
 
-def crew_takes(ds: Dataset, cset: CycleSet, person: str) -> tuple[dict[str, FloatArray], FloatArray, list[FloatArray]]:
-    """A crew member's performer takes: their cycle takes, rest take and none takes, as the
-    designer's are made (:func:`designer_takes`)."""
+def crew_takes(ds: Dataset, cset: CycleSet, person: str,
+               cycles: bool = True) -> tuple[dict[str, FloatArray], FloatArray, list[FloatArray]]:
+    """A crew member's performer takes: their cycle takes (none if not ``cycles``), rest take
+    and none takes, as the designer's are made (:func:`designer_takes`)."""
     t = designer_takes(ds, cset, person)
-    return t.cycles, t.rest, t.none
+    return (t.cycles if cycles else {}), t.rest, t.none
 
 
 def _sweep_session(clf: MotionClassifier, s: UserSession, body: NDArray[np.float64], feats: NDArray[np.float64],
