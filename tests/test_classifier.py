@@ -529,6 +529,18 @@ def test_training_records_its_time_and_cv() -> None:
     assert clf.num_classes == 3 and sorted(clf.svm.classes.tolist()) == [NONE, 0, 1, 2]
 
 
+def test_grid_search_threads_give_the_same_classifier() -> None:
+    # The grid search's fits run on a thread pool; the result may not depend on how many.
+    _, takes, rest = _designer("spider")
+    one, two = (train_classifier(takes, rest, FPS, ClassifierConfig(), np.random.default_rng(2), workers=w)
+                for w in (1, 2))
+    assert len(one.info["cv_scores"]) == 6 and one.info["cv_scores"] == two.info["cv_scores"]
+    for name in ("support_vectors", "dual_coef", "intercept"):
+        assert np.array_equal(getattr(one.svm, name), getattr(two.svm, name))
+    with pytest.raises(ValueError, match="workers must be at least 1"):
+        train_classifier(takes, rest, FPS, ClassifierConfig(), np.random.default_rng(2), workers=0)
+
+
 # -- accuracy on unseen naive users ----------------------------------------------------------
 
 

@@ -79,7 +79,9 @@ cut into ``cv_folds`` contiguous time blocks and fold k holds out block k of eve
 every sample generated from it), so neighbouring, nearly identical frames never sit on both
 sides of a split. ``balanced`` (off by default) weights the classes by their inverse frequency. The score is the mean per-class recall (balanced accuracy). For the robust
 recipe the held-out blocks contain augmented variants, so the search rewards generalisation to
-other tempos and amplitudes rather than memorising the designer.
+other tempos and amplitudes rather than memorising the designer. The grid's fits run on a
+thread pool (``train_classifier(workers=...)``, default every usable CPU; libsvm trains without
+the GIL), with the same result for any number of threads.
 
 
 Everything is stored as explicit arrays (:meth:`MotionClassifier.to_arrays`), no pickles; the
@@ -91,6 +93,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import os
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -854,6 +857,51 @@ def _balanced_accuracy(y: IntArray, pred: IntArray) -> float:
     return float(np.mean([np.mean(pred[y == c] == c) for c in labels]))
 
 
+def _usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity where the OS has one)."""
+    affinity = getattr(os, "sched_getaffinity", None)
+    return len(affinity(0)) if affinity is not None else max(1, os.cpu_count() or 1)
+
+
+def _grid_fold_scores(grid: Sequence[tuple[float, float]], z: FloatArray, y: NDArray[np.int64],
+                      blocks: NDArray[np.int64], folds: int, class_weight: str | None,
+                      workers: int | None) -> list[list[float]]:
+    """Per grid point (C, gamma per dimension), the balanced accuracy of each held-out fold.
+
+    The fits are independent and libsvm releases the GIL while it trains, so they run on a
+    thread pool: on 2 cores the grid search takes about half the time. Each fold's score
+    does not depend on the order they finish in, so any ``workers`` gives the same scores."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from sklearn.svm import SVC
+
+    dim = z.shape[1]
+    jobs = [(i, k) for i in range(len(grid)) for k in range(folds)
+            if len(np.unique(y[blocks != k])) >= 2 and bool(np.any(blocks == k))]
+
+    def score(job: tuple[int, int]) -> float:
+        (c_val, g_val), k = grid[job[0]], job[1]
+        tr, te = blocks != k, blocks == k
+        m = SVC(C=c_val, gamma=g_val / dim, kernel="rbf", class_weight=class_weight).fit(z[tr], y[tr])
+        # The held-out fold through the numpy decision (the runtime's, one kernel matmul):
+        # libsvm's per-sample predict cost as much as the fits.
+        fold = arrays_from_sklearn(m)
+        dec = SvmDecision(fold["support_vectors"], fold["dual_coef"], fold["intercept"],
+                          fold["n_support"], float(fold["gamma"]), fold["classes"])
+        return _balanced_accuracy(y[te], dec.predict(z[te]))
+
+    n = workers if workers is not None else _usable_cpus()
+    if n == 1 or len(jobs) < 2:
+        results = [score(j) for j in jobs]
+    else:
+        with ThreadPoolExecutor(max_workers=min(n, len(jobs))) as pool:
+            results = list(pool.map(score, jobs))
+    out: list[list[float]] = [[] for _ in grid]
+    for (i, _), r in zip(jobs, results, strict=True):
+        out[i].append(r)
+    return out
+
+
 def train_classifier(
     cycle_takes: Mapping[str, Any],
     rest_take: Any,
@@ -865,6 +913,7 @@ def train_classifier(
     | None = None,
     cycle_repetitions: Mapping[str, Sequence[int]] | None = None,
     none_repetitions: Sequence[Sequence[int] | None] | None = None,
+    workers: int | None = None,
 ) -> MotionClassifier:
     """Train the motion classifier from the designer's takes.
 
@@ -892,6 +941,8 @@ def train_classifier(
             them is cut into equal chunks.
         none_repetitions: optional, per none take (in order), the frame counts of the separate
             recordings it joins: the template gate's none windows stay inside each.
+        workers: threads for the grid search's SVM fits (default: the CPUs this process may
+            use); the fitted classifier is the same for any value.
 
     Returns:
         the classifier; ``info`` holds the chosen C and gamma, the CV scores, sample counts and
@@ -901,6 +952,8 @@ def train_classifier(
     from sklearn.svm import SVC
 
     t_start = time.perf_counter()
+    if workers is not None and workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
     cfg = config if config is not None else ClassifierConfig()
     gen = rng if rng is not None else np.random.default_rng(0)
     if not cycle_takes:
@@ -1097,19 +1150,8 @@ def train_classifier(
     best = grid[0]
     if len(grid) > 1:
         best_score = -1.0
-        for c_val, g_val in grid:
-            accs = []
-            for k in range(folds):
-                tr, te = b_all != k, b_all == k
-                if len(np.unique(y_all[tr])) < 2 or not te.any():
-                    continue
-                m = SVC(C=c_val, gamma=g_val / dim, kernel="rbf", class_weight=cw).fit(z[tr], y_all[tr])
-                # The held-out fold through the numpy decision (the runtime's, one kernel matmul):
-                # libsvm's per-sample predict cost as much as the fits.
-                fold = arrays_from_sklearn(m)
-                dec = SvmDecision(fold["support_vectors"], fold["dual_coef"], fold["intercept"],
-                                  fold["n_support"], float(fold["gamma"]), fold["classes"])
-                accs.append(_balanced_accuracy(y_all[te], dec.predict(z[te])))
+        fold_scores = _grid_fold_scores(grid, z, y_all, b_all, folds, cw, workers)
+        for (c_val, g_val), accs in zip(grid, fold_scores, strict=True):
             score = float(np.mean(accs)) if accs else 0.0
             scores[f"C={c_val:g},gamma={g_val:g}/D"] = round(score, 4)
             if score > best_score + 1e-9:
