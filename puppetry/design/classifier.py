@@ -876,8 +876,9 @@ def _grid_fold_scores(grid: Sequence[tuple[float, float]], z: FloatArray, y: NDA
     from sklearn.svm import SVC
 
     dim = z.shape[1]
-    jobs = [(i, k) for i in range(len(grid)) for k in range(folds)
-            if len(np.unique(y[blocks != k])) >= 2 and bool(np.any(blocks == k))]
+    # A fold counts if it holds samples out and leaves at least two classes to train on.
+    valid = [k for k in range(folds) if np.any(blocks == k) and len(np.unique(y[blocks != k])) >= 2]
+    jobs = [(i, k) for i in range(len(grid)) for k in valid]
 
     def score(job: tuple[int, int]) -> float:
         (c_val, g_val), k = grid[job[0]], job[1]
